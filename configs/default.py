@@ -1,0 +1,36 @@
+"""Default config: small sizes that run on 2 CPU cores in minutes on synthetic data.
+
+Run: python main.py --out runs/main   (or: make main)
+"""
+import ml_collections
+
+
+def get_planner_config() -> ml_collections.ConfigDict:
+  """Planner settings (DIPP's constants unless noted)."""
+  p = ml_collections.ConfigDict()
+  p.dt = 0.1                  # s, control and state step
+  p.wheelbase = 3.089         # m, kinematic bicycle wheelbase (DIPP)
+  p.max_accel = 5.0           # m/s^2, smooth bound a_max * tanh(u / a_max)
+  p.max_steer = 0.5           # rad, smooth bound on the front-wheel angle
+  # Residual terms, in order; each names an entry of jaxplan.planner.costs.COST_TERMS.
+  p.terms = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading', 'safety')
+  p.lane_stride = 2           # lane terms at every 2nd step (DIPP's odd steps)
+  p.key_times = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)  # 1-based future steps of the safety term
+  p.cvar_delta = 0.1          # CVaR level: k = ceil(M * delta) worst samples
+  p.safety_margin = 5.0       # m, longitudinal eps = (L_ev + L_sa) / 2 + margin
+  p.lateral_margin = 0.5      # m, corridor half width = (W_ev + W_sa) / 2 + margin
+  p.stop_margin = 3.0         # m, red-light residual starts this far before the stop line
+  p.damping = 1e-4            # Levenberg damping added to J^T J (relative to its mean diagonal)
+  p.fixed_weights = ml_collections.ConfigDict(dict(red_light=10.0, safety=10.0))
+  p.default_weights = ml_collections.ConfigDict(dict(
+      speed=1.0, acc=1.0, jerk=1.0, steer=1.0, steer_rate=1.0, lane_xy=2.0, lane_heading=10.0))
+  p.train = ml_collections.ConfigDict(dict(iterations=2, step_size=0.4, tol=0.0))
+  p.test = ml_collections.ConfigDict(dict(iterations=50, step_size=0.2, tol=1e-2))
+  return p
+
+
+def get_config() -> ml_collections.ConfigDict:
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+  config.planner = get_planner_config()
+  return config

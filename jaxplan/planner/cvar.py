@@ -1,0 +1,88 @@
+"""Empirical CVaR over sampled futures: the safety residual of the paper.
+
+For each sample m and key time t, the *interacting agent* is the closest valid agent ahead of the
+EV in its corridor (Frenet frame of the route); its gap is d_gap = max(eps - d, 0) with
+eps = (L_ev + L_sa) / 2 + margin and d the EV-agent distance. Over the M samples, the k = ceil(M delta)
+largest gaps at each t are kept, and j_safety = (1/k) sum_t sum_{i<=k} d_gap^(i),t.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+
+
+def top_k_mean(values, k, valid=None):
+  """Mean of the k largest valid entries along the last axis.
+
+  Args:
+    values: [..., M].
+    k: int or integer array broadcastable to [...]; clipped to the number of valid entries.
+    valid: optional bool [..., M]; invalid entries never count.
+
+  Returns:
+    [...]; 0 where no entry is valid.
+  """
+  if valid is None:
+    valid = jnp.ones(values.shape, bool)
+  x = jnp.where(valid, values, -jnp.inf)
+  order = jnp.argsort(-jax.lax.stop_gradient(x), axis=-1)
+  xs = jnp.take_along_axis(jnp.where(valid, values, 0.0), order, -1)
+  rank = jnp.arange(values.shape[-1])
+  kk = jnp.minimum(jnp.asarray(k)[..., None], jnp.sum(valid, -1, keepdims=True))
+  w = (rank < kk).astype(values.dtype)
+  return jnp.sum(w * xs, -1) / jnp.maximum(jnp.sum(w, -1), 1.0)
+
+
+def cvar_k(num_valid, delta):
+  """k = ceil(M_valid * delta), at least 1 (integer array)."""
+  return jnp.maximum(1, jnp.ceil(num_valid * delta - 1e-6).astype(jnp.int32))
+
+
+def top_k_residuals(gaps, delta, sample_valid):
+  """CVaR residual rows from gaps [K, M]: the k largest per key time, divided by k.
+
+  Returns [K, k_max] with k_max = ceil(M * delta) static; entries past the dynamic
+  k = ceil(M_valid * delta) are zero. Their sum equals (1/k) sum_t sum_{i<=k} gap^(i),t.
+  """
+  m = gaps.shape[-1]
+  k_max = max(1, math.ceil(m * delta - 1e-9))
+  k = cvar_k(jnp.sum(sample_valid), delta)
+  g = jnp.where(sample_valid[None, :], gaps, -jnp.inf)
+  _, idx = jax.lax.top_k(jax.lax.stop_gradient(g), k_max)          # [K, k_max]
+  top = jnp.take_along_axis(jnp.where(sample_valid[None, :], gaps, 0.0), idx, -1)
+  keep = (jnp.arange(k_max) < k)[None, :]
+  return jnp.where(keep, top, 0.0) / k.astype(gaps.dtype)
+
+
+def safety_gaps(ev_xy, ev_s, ev_l, ctx, key_idx, lateral_margin, safety_margin):
+  """Gap to the interacting agent per sample and key time.
+
+  Args:
+    ev_xy: [K, 2] planned EV positions at the key times.
+    ev_s, ev_l: [K] their Frenet coordinates (used without gradient to pick the agent).
+    ctx: PlanContext (agents [M, N, T, 3], agents_s/agents_l [M, N, K], sizes, masks).
+    key_idx: K static 0-based step indices.
+    lateral_margin: m added to the half widths for the corridor test.
+    safety_margin: m added to the half lengths for eps.
+
+  Returns:
+    gaps [K, M] >= 0; 0 where a sample has no interacting agent or is padded.
+  """
+  s_a, l_a = ctx.agents_s, ctx.agents_l                            # [M, N, K]
+  ev_s = jax.lax.stop_gradient(ev_s)
+  ev_l = jax.lax.stop_gradient(ev_l)
+  width = ctx.ev_size[1] + ctx.agents_size[:, 1]                  # [N]
+  corridor = 0.5 * width[None, :, None] + lateral_margin
+  interacting = (ctx.agents_valid[None, :, None] & ctx.sample_valid[:, None, None]
+                 & (s_a - ev_s > 0) & (jnp.abs(ev_l - l_a) < corridor))   # [M, N, K]
+  agent_xy = jnp.moveaxis(ctx.agents[:, :, jnp.asarray(key_idx), :2], 2, 0)  # [K, M, N, 2]
+  diff = ev_xy[:, None, None, :] - agent_xy
+  dist = jnp.sqrt(jnp.sum(diff * diff, -1) + 1e-9)                 # [K, M, N]
+  inter = jnp.moveaxis(interacting, 2, 0)                          # [K, M, N]
+  masked = jnp.where(inter, jax.lax.stop_gradient(dist), jnp.inf)
+  nearest = jnp.argmin(masked, axis=-1)                            # [K, M]
+  d = jnp.take_along_axis(dist, nearest[..., None], -1)[..., 0]
+  length = ctx.agents_size[nearest, 0]                             # [K, M]
+  eps = 0.5 * (ctx.ev_size[0] + length) + safety_margin
+  any_inter = jnp.any(inter, -1)
+  return jnp.where(any_inter, jax.nn.relu(eps - d), 0.0)

@@ -1,0 +1,136 @@
+"""The kinematic bicycle model: the only one in the project.
+
+The planner, the losses, the metrics and the closed-loop simulator all call `rollout`, so a plan is
+scored with exactly the model it was optimised with (DIPP had three variants; see DESIGN.md).
+
+State s = (x, y, heading, v) in metres, radians and m/s; controls u = (accel m/s^2, steer rad).
+The raw controls are bounded smoothly, a = a_max tanh(u_a / a_max), delta = d_max tanh(u_d / d_max),
+so gradients never vanish at a hard clamp. With one step dt (semi-implicit Euler, as DIPP):
+
+    v_t     = v_{t-1} + a_t dt
+    theta_t = theta_{t-1} + v_t tan(delta_t) / L dt
+    x_t     = x_{t-1} + v_t cos(theta_t) dt
+    y_t     = y_{t-1} + v_t sin(theta_t) dt
+
+Each recursion is a running sum, computed as a product with a lower-triangular matrix: one GEMM
+per channel, which vectorises far better under `jax.jacfwd`/`vmap` than a sequential scan.
+The speed is not clamped at zero (a clamp has no gradient); reversing is discouraged by the cost.
+"""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class BicycleParams(NamedTuple):
+  """Static constants of the model (hashable, so usable as a jit static argument)."""
+  dt: float = 0.1          # s
+  wheelbase: float = 3.089  # m
+  max_accel: float = 5.0   # m/s^2
+  max_steer: float = 0.5   # rad
+
+
+def bound_controls(controls, params: BicycleParams):
+  """Smoothly bounded physical controls. controls [..., T, 2] -> [..., T, 2]."""
+  limits = jnp.asarray([params.max_accel, params.max_steer], controls.dtype)
+  return limits * jnp.tanh(controls / limits)
+
+
+def _running_sum(x):
+  """Cumulative sum over the leading (time) axis as a lower-triangular product. x [T, ...]."""
+  t = x.shape[0]
+  tri = jnp.tril(jnp.ones((t, t), x.dtype))
+  return jnp.tensordot(tri, x, axes=1)
+
+
+def rollout(state0, controls, params: BicycleParams = BicycleParams()):
+  """Integrates the bicycle model from one current state.
+
+  Args:
+    state0: current state [4] (x, y, heading, v).
+    controls: raw controls [T, 2] (accel, steer), bounded inside by `bound_controls`.
+    params: model constants.
+
+  Returns:
+    states [T, 4] (x, y, heading, v) at steps 1..T (the current state is not included).
+    Headings are not wrapped (they are continuous); wrap where an angle is compared.
+  """
+  phys = bound_controls(controls, params)
+  dt = params.dt
+  v = state0[3] + _running_sum(phys[:, 0] * dt)
+  theta = state0[2] + _running_sum(v * jnp.tan(phys[:, 1]) / params.wheelbase * dt)
+  x = state0[0] + _running_sum(v * jnp.cos(theta) * dt)
+  y = state0[1] + _running_sum(v * jnp.sin(theta) * dt)
+  return jnp.stack([x, y, theta, v], axis=-1)
+
+
+def wrap_angle(angle):
+  """Wraps angles to [-pi, pi)."""
+  return (angle + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def smooth_wrap_angle(angle):
+  """Wraps to (-pi, pi] with atan2: differentiable everywhere (used in residuals)."""
+  return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+def _excl_cumsum(x):
+  """[0, x_0, x_0 + x_1, ...] : the running sum up to but excluding each index. [T]"""
+  return _running_sum(x) - x
+
+
+def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
+  """The rollout and its exact Jacobian w.r.t. the raw controls, in closed form.
+
+  Every channel is a running sum, so d(state_t)/d(u_s) is lower triangular in (t, s), and each
+  block is an outer difference of running sums (no matrix product):
+    dv_t/da_s  = [s<=t] dt g_a,s                                     (g = d bound / d u)
+    dth_t/da_s = [s<=t] dt g_a,s (K_t - K_{s-1}),   K = cumsum(tan(delta) / L dt)
+    dth_t/dd_s = [s<=t] h_s,                        h = v dt sec^2(delta) g_d / L
+    dx_t/da_s  = [s<=t] dt g_a,s ((C_t - C_{s-1}) - (Q_t - Q_{s-1}) + K_{s-1} (S_t - S_{s-1}))
+    dx_t/dd_s  = -[s<=t] h_s (S_t - S_{s-1})
+  with c = dt cos(th), q = dt v sin(th) K, S = cumsum(dt v sin(th)), C = cumsum(c), Q = cumsum(q);
+  y alike with (sin, -cos).
+
+  Args:
+    state0: [4]; controls: [T, 2].
+
+  Returns:
+    states [T, 4] and jac [T, 4, T, 2] with jac[t, i, s, j] = d states[t, i] / d controls[s, j].
+  """
+  t_len = controls.shape[0]
+  dt, wb = params.dt, params.wheelbase
+  limits = jnp.asarray([params.max_accel, params.max_steer], controls.dtype)
+  th_u = jnp.tanh(controls / limits)
+  phys = limits * th_u
+  gain = 1.0 - th_u * th_u                                          # [T, 2]
+  a, delta = phys[:, 0], phys[:, 1]
+  v = state0[3] + _running_sum(a * dt)
+  tan_d = jnp.tan(delta)
+  kappa = tan_d / wb * dt
+  theta = state0[2] + _running_sum(v * kappa)
+  cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
+  x = state0[0] + _running_sum(v * cos_t * dt)
+  y = state0[1] + _running_sum(v * sin_t * dt)
+  states = jnp.stack([x, y, theta, v], -1)
+
+  lower = jnp.tril(jnp.ones((t_len, t_len), controls.dtype))
+  def outer(f):  # [t, s] -> F_t - F_{s-1} for the running sum F of f
+    cum = _running_sum(f)
+    return cum[:, None] - (cum - f)[None, :]
+  ga = dt * gain[:, 0]
+  k_excl = _excl_cumsum(kappa)
+  h = v * dt * (1.0 + tan_d * tan_d) * gain[:, 1] / wb
+  vs, vc = dt * v * sin_t, dt * v * cos_t
+  s_out, c_out = outer(vs), outer(vc)
+  jv_a = lower * ga[None, :]
+  jth_a = lower * ga[None, :] * outer(kappa)
+  jth_d = lower * h[None, :]
+  k = _running_sum(kappa)
+  jx_a = lower * ga[None, :] * (outer(dt * cos_t) - outer(vs * k) + k_excl[None, :] * s_out)
+  jy_a = lower * ga[None, :] * (outer(dt * sin_t) + outer(vc * k) - k_excl[None, :] * c_out)
+  jx_d = -lower * h[None, :] * s_out
+  jy_d = lower * h[None, :] * c_out
+  zeros = jnp.zeros_like(jv_a)
+  jac = jnp.stack([jnp.stack([jx_a, jx_d], -1), jnp.stack([jy_a, jy_d], -1),
+                   jnp.stack([jth_a, jth_d], -1), jnp.stack([jv_a, zeros], -1)], 1)
+  return states, jac

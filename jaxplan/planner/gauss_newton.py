@@ -1,0 +1,99 @@
+"""Damped Gauss-Newton with a fixed step under `lax.scan`, differentiable by unrolling.
+
+`solve(residual_fn, u0, args, ...)` minimises J(u) = 1/2 ||r(u, args)||^2. Each iteration forms the
+normal equations (J^T J + lambda I) du = -J^T r by Cholesky and steps u <- u + alpha du. The
+iteration count is fixed (shapes are static, reverse mode works, vmap costs nothing extra);
+a problem that has converged stops changing through a mask.
+
+Convergence (Theseus semantics, as DIPP's test setting): converged once |J_prev - J| < tol.
+Damping is Levenberg-style, lambda = damping * (mean diag(J^T J) + 1), so a switched-off term
+never makes the system singular (DIPP's singular-Cholesky failure); a non-finite step is replaced
+by zero and reported in the stats instead of raising.
+
+Gradients: unrolled through every iteration (valid at any iteration count, as in training with 2
+iterations). Implicit differentiation would only be valid at a converged stationary point and
+would give zero gradient w.r.t. the initial guess u0, which the paper trains; so it is not used.
+"""
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+
+class SolveStats(NamedTuple):
+  """Per-iteration diagnostics, each [iterations]."""
+  cost: jax.Array        # cost at the iterate the step started from
+  step_norm: jax.Array   # ||alpha du|| actually applied (0 once converged)
+  converged: jax.Array   # bool, converged before this step
+  finite_step: jax.Array  # bool, the linear solve gave a finite step
+
+
+class Solution(NamedTuple):
+  u: jax.Array           # solution, same shape as u0
+  cost: jax.Array        # [] cost at u
+  converged: jax.Array   # [] bool
+  stats: SolveStats
+
+
+def normal_fn_from_residual(residual_fn: Callable) -> Callable:
+  """Builds normal_fn(u_flat, args) -> (cost, J^T J, J^T r) with a forward-mode Jacobian."""
+  def normal_fn(u_flat, args):
+    r, jvp_fn = jax.linearize(lambda v: residual_fn(v, args), u_flat)
+    jac = jax.vmap(jvp_fn, in_axes=1, out_axes=1)(jnp.eye(u_flat.shape[0], dtype=u_flat.dtype))
+    return 0.5 * jnp.sum(r * r), jac.T @ jac, jac.T @ r
+  return normal_fn
+
+
+def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: float = 1.0,
+          tol: float = 0.0, damping: float = 1e-6, normal_fn: Optional[Callable] = None,
+          track_best: bool = False) -> Solution:
+  """Minimises 1/2 ||residual_fn(u, args)||^2 from u0.
+
+  Args:
+    residual_fn: (u, args) -> residuals [K]; u has u0's shape.
+    u0: initial guess, any shape (flattened internally) [n].
+    args: pytree passed through to residual_fn / normal_fn.
+    iterations: fixed number of GN steps (static).
+    step_size: alpha in u <- u + alpha du.
+    tol: converged when the cost changes by less than tol between iterations (0 disables).
+    damping: relative Levenberg damping.
+    normal_fn: optional (u_flat, args) -> (cost, J^T J [n, n], J^T r [n]) exploiting structure;
+      by default built from residual_fn with a forward-mode Jacobian.
+    track_best: return the lowest-cost iterate seen instead of the last (DIPP's test setting).
+
+  Returns:
+    Solution(u, cost, converged, stats).
+  """
+  shape = u0.shape
+  flat_res = lambda v, a: residual_fn(v.reshape(shape), a)
+  if normal_fn is None:
+    normal_fn = normal_fn_from_residual(flat_res)
+  u = u0.reshape(-1)
+  n = u.shape[0]
+  eye = jnp.eye(n, dtype=u.dtype)
+
+  def step(carry, _):
+    u, prev_cost, done, best_u, best_cost = carry
+    cost, jtj, jtr = normal_fn(u, args)
+    done = done | (jnp.abs(prev_cost - cost) < tol)
+    better = cost < best_cost
+    best_u = jnp.where(better, u, best_u)
+    best_cost = jnp.where(better, cost, best_cost)
+    lam = damping * (jnp.trace(jtj) / n + 1.0)
+    chol = jnp.linalg.cholesky(jtj + lam * eye)
+    du = -jax.scipy.linalg.cho_solve((chol, True), jtr)
+    finite = jnp.all(jnp.isfinite(du))
+    du = jnp.where(finite & ~done, step_size * du, 0.0)
+    stats = (cost, jnp.sqrt(jnp.sum(du * du)), done, finite)
+    return (u + du, cost, done, best_u, best_cost), stats
+
+  inf = jnp.asarray(jnp.inf, u.dtype)
+  init = (u, inf, jnp.asarray(False), u, inf)
+  (u, _, done, best_u, best_cost), stats = jax.lax.scan(step, init, None, length=iterations)
+  r = flat_res(u, args)
+  cost = 0.5 * jnp.sum(r * r)
+  if track_best:
+    better = cost < best_cost
+    u = jnp.where(better, u, best_u)
+    cost = jnp.where(better, cost, best_cost)
+  return Solution(u.reshape(shape), cost, done, SolveStats(*stats))
