@@ -1,0 +1,124 @@
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from jaxplan.planner import PlannerConfig, plan
+from tests.helpers import WEIGHTS, batch, crossing_problem, random_problem
+
+TERMS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading', 'safety')
+CFG = PlannerConfig(terms=TERMS)
+NO_SAFETY = PlannerConfig(terms=TERMS[:-1])
+W = {k: WEIGHTS[k] for k in TERMS}
+
+
+@functools.partial(jax.jit, static_argnames=('cfg', 'iterations', 'step_size'))
+def _plan(p, weights, cfg=CFG, iterations=50, step_size=0.2):
+  return plan(p['ev_state'], p['u0'], p['agents'], p['agents_size'], p['agents_valid'],
+              p['route'], p['speed_limit'], weights, cfg=cfg, ev_size=p['ev_size'],
+              iterations=iterations, step_size=step_size, tol=1e-2)
+
+
+def _x_at(result, step):
+  return float(result.states[0, step - 1, 0])
+
+
+def test_cvar_yields_to_a_minority_crossing_sample_but_single_prediction_does_not():
+  p = batch(crossing_problem(num_samples=10, num_crossing=3), 1)
+  cvar = _plan(p, W)
+  off = _plan(p, {k: W[k] for k in TERMS[:-1]}, cfg=NO_SAFETY)
+  # A single prediction that misses the crossing (one of the 7 waiting samples):
+  single = dict(p, agents=p['agents'][:, 5:6])
+  one = _plan(single, W)
+  x_cvar, x_off, x_one = _x_at(cvar, 30), _x_at(off, 30), _x_at(one, 30)
+  assert x_off > 28.0                     # without the safety term it keeps ~10 m/s
+  assert x_cvar < x_off - 3.0             # CVaR (k = 1) slows down for the 3/10 crossing mode
+  assert float(cvar.states[0, :30, 3].min()) < 8.5
+  assert abs(x_one - x_off) < 0.5         # a single non-crossing prediction sees no risk
+
+
+def test_batched_plan_equals_per_scene_plans():
+  rng = np.random.default_rng(0)
+  probs = [random_problem(rng) for _ in range(3)]
+  stacked = {k: np.stack([q[k] for q in probs]) for k in probs[0]}
+  res = _plan(stacked, W)
+  for i, q in enumerate(probs):
+    single = _plan(batch(q, 1), W)
+    np.testing.assert_allclose(res.controls[i], single.controls[0], atol=2e-4)
+
+
+def test_cost_non_increasing_on_smooth_lane_keeping():
+  rng = np.random.default_rng(1)
+  p = batch(random_problem(rng), 1)
+  cfg = PlannerConfig(terms=('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy',
+                             'lane_heading'))
+  res = _plan(p, {k: W[k] for k in cfg.terms}, cfg=cfg, iterations=30, step_size=0.5)
+  costs = np.r_[np.asarray(res.cost_history[0]), float(res.cost[0])]
+  assert costs[-1] < 0.2 * costs[0]
+  assert np.all(np.diff(costs) <= 1e-3 * costs[0])
+
+
+def test_gradients_match_central_finite_differences():
+  rng = np.random.default_rng(2)
+  with jax.enable_x64(True):
+    p = {k: (v.astype(np.float64) if np.asarray(v).dtype == np.float32 else v)
+         for k, v in batch(crossing_problem(num_crossing=3), 1).items()}
+    p['agents'] = np.nan_to_num(p['agents'])
+    p['u0'] = rng.normal(size=p['u0'].shape) * 0.3
+    w0 = {k: jnp.asarray(v, jnp.float64) for k, v in W.items()}
+    target = jnp.asarray(np.linspace(0, 35, 50))
+
+    def loss(u0, agents, weights):
+      q = dict(p, u0=u0, agents=agents)
+      r = plan(q['ev_state'], q['u0'], q['agents'], q['agents_size'], q['agents_valid'],
+               q['route'], q['speed_limit'], weights, cfg=CFG, ev_size=q['ev_size'],
+               iterations=2, step_size=0.4)
+      return jnp.sum((r.states[0, :, 0] - target) ** 2) + jnp.sum(r.states[0, :, 1] ** 2)
+
+    args = (jnp.asarray(p['u0']), jnp.asarray(p['agents']), w0)
+    grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
+    f = jax.jit(loss)
+    eps = 1e-6
+    for i, g in enumerate(grads[:2]):
+      v = rng.normal(size=args[i].shape)
+      if i == 1:
+        v = v * (np.arange(4) == 0)[None, None, :, None, None]  # valid agent only
+      plus = list(args); minus = list(args)
+      plus[i] = args[i] + eps * v; minus[i] = args[i] - eps * v
+      fd = (f(*plus) - f(*minus)) / (2 * eps)
+      np.testing.assert_allclose(float(jnp.sum(g * v)), float(fd), rtol=1e-5, atol=1e-6)
+      assert float(jnp.abs(g).max()) > 0
+    for k in ('speed', 'lane_xy', 'safety', 'jerk'):
+      wp = dict(w0); wm = dict(w0)
+      wp[k] = w0[k] + eps; wm[k] = w0[k] - eps
+      fd = (f(args[0], args[1], wp) - f(args[0], args[1], wm)) / (2 * eps)
+      np.testing.assert_allclose(float(grads[2][k]), float(fd), rtol=1e-5, atol=1e-6)
+    assert abs(float(grads[2]['safety'])) > 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000),
+       mode=st.sampled_from(['one_weight', 'huge', 'zero_speed', 'no_agents', 'nan_masked']),
+       keep=st.sampled_from(TERMS))
+def test_outputs_always_finite(seed, mode, keep):
+  rng = np.random.default_rng(seed)
+  p = batch(random_problem(rng), 1)
+  w = dict(W)
+  if mode == 'one_weight':
+    w = {k: (v if k == keep else 0.0) for k, v in W.items()}
+  elif mode == 'huge':
+    w = {k: 1e6 for k in W}
+  elif mode == 'zero_speed':
+    p['ev_state'][:, 3] = 0.0
+  elif mode == 'no_agents':
+    p['agents_valid'][:] = False
+  elif mode == 'nan_masked':
+    p['agents_valid'][0, -1] = False
+    p['agents'][0, :, -1] = np.nan
+    p['agents_size'][0, -1] = np.nan
+  res = _plan(p, {k: jnp.float32(v) for k, v in w.items()})
+  for arr in (res.controls, res.states, res.cost):
+    assert np.all(np.isfinite(np.asarray(arr))), mode
