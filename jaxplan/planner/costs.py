@@ -25,12 +25,14 @@ class CostTerm(NamedTuple):
     'linear': affine in the controls (constant Jacobian, computed once per solve);
     'state': ignores the controls and each row depends on the state at one step only, given by
       steps(cfg, T, M) -> tuple of 0-based step indices, one per row (the solver then needs
-      only 4 forward-mode passes, one per state channel, for all rows at once);
+      only 4 forward-mode passes, one per state channel, for all rows at once); with
+      speed_only the rows read only v, and their J^T J has a closed form (no matrix product);
     'general': anything else (full forward-mode Jacobian).
   """
   fn: Callable                      # (controls, states, ctx, cfg) -> [T_i]
   kind: str = 'general'
   steps: Optional[Callable] = None  # for kind 'state'
+  speed_only: bool = False          # 'state' rows that read only the speed channel v
 
 
 def speed_residual(controls, states, ctx, cfg):
@@ -126,7 +128,7 @@ def _safety_rows(cfg, num_steps, num_samples):
 
 
 COST_TERMS = {
-    'speed': CostTerm(speed_residual, 'state', _every_step),
+    'speed': CostTerm(speed_residual, 'state', _every_step, speed_only=True),
     'acc': CostTerm(acc_residual, 'linear'),
     'jerk': CostTerm(jerk_residual, 'linear'),
     'steer': CostTerm(steer_residual, 'linear'),

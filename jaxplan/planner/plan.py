@@ -3,6 +3,7 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxplan.planner.costs import get_terms
 from jaxplan.planner.dynamics import rollout, rollout_jacobian
@@ -49,6 +50,8 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
   table = get_terms(cfg.terms if terms is None else terms)
   groups = {k: {n: t for n, t in table.items() if t.kind == k}
             for k in ('linear', 'state', 'general')}
+  groups['speed'] = {n: t for n, t in groups['state'].items() if t.speed_only}
+  groups['state'] = {n: t for n, t in groups['state'].items() if not t.speed_only}
 
   def group_res(kind, u, states, ctx, weights):
     items = groups[kind].items()
@@ -63,22 +66,47 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
     jac = jax.vmap(jvp_fn, in_axes=1, out_axes=1)(jnp.eye(num_steps * 2, dtype=dtype))
     return jac, b, jac.T @ jac
 
+  def _speed_rows(u, states, ctx, weights):
+    """Rows that read only v: J[r, (s, a)] = p_r dt g_s [s <= t_r] (dv_t / da_s of the rollout).
+
+    So (J^T J)[s, s'] = dt^2 g_s g_s' sum_{t >= max(s, s')} c_t with c_t = sum_{r at t} p_r^2,
+    and (J^T r)[s] = dt g_s sum_{t >= s} q_t with q_t = sum_{r at t} p_r r_r: O(T^2), no GEMM.
+    """
+    t_len = u.shape[0]
+    r_v, jvp_fn = jax.linearize(lambda v: group_res('speed', u, states.at[:, 3].set(v), ctx,
+                                                    weights), states[:, 3])
+    p_v = jvp_fn(jnp.ones((t_len,), u.dtype))                       # [rows]
+    steps = sum((t.steps(cfg, t_len, ctx.agents.shape[0]) for t in groups['speed'].values()), ())
+    onehot = jnp.asarray(np.eye(t_len)[np.asarray(steps, np.int64)], u.dtype)   # [rows, T]
+    c = onehot.T @ (p_v * p_v)
+    q = onehot.T @ (p_v * r_v)
+    tri = jnp.tril(jnp.ones((t_len, t_len), u.dtype))
+    c_rev, q_rev = tri.T @ c, tri.T @ q                              # sums over t >= s
+    idx = jnp.arange(t_len)
+    c_max = c_rev[jnp.maximum(idx[:, None], idx[None, :])]          # [T, T]
+    ga = cfg.dt * (1.0 - jnp.tanh(u[:, 0] / cfg.max_accel) ** 2)
+    block = ga[:, None] * ga[None, :] * c_max
+    h = jnp.zeros((t_len, 2, t_len, 2), u.dtype).at[:, 0, :, 0].set(block)
+    g = jnp.zeros((t_len, 2), u.dtype).at[:, 0].set(ga * q_rev)
+    return 0.5 * jnp.sum(r_v * r_v), h.reshape(2 * t_len, 2 * t_len), g.reshape(-1)
+
   def normal_fn(u_flat, args):
     ctx, weights, (jac_l, b_l, jtj_l) = args
     u = u_flat.reshape(-1, 2)
     t_len, m = u.shape[0], ctx.agents.shape[0]
     r_l = jac_l @ u_flat + b_l
     states, js = rollout_jacobian(ctx.ev_state, u, cfg.bicycle)      # [T, 4], [T, 4, T, 2]
-    js = js.reshape(t_len, 4, t_len * 2)
     r_s, jvp_fn = jax.linearize(lambda s: group_res('state', u, s, ctx, weights), states)
     tangents = jnp.eye(4, dtype=u.dtype)[:, None, :] * jnp.ones((1, t_len, 1), u.dtype)
     partials = jax.vmap(jvp_fn)(tangents).T                         # [rows, 4]
-    steps = [t.steps(cfg, t_len, m) for t in groups['state'].values()]
-    steps = jnp.asarray(sum(steps, ()), jnp.int32)
-    jac_s = jnp.einsum('rj,rjn->rn', partials, js[steps])           # [rows, 2T]
+    steps = sum((t.steps(cfg, t_len, m) for t in groups['state'].values()), ())
+    jac_s = _select_rows(js.reshape(t_len, 4, t_len * 2), partials, steps)   # [rows, 2T]
     cost = 0.5 * (jnp.sum(r_l * r_l) + jnp.sum(r_s * r_s))
     jtj = jtj_l + jac_s.T @ jac_s
     jtr = jac_l.T @ r_l + jac_s.T @ r_s
+    if groups['speed']:
+      c_v, h_v, g_v = _speed_rows(u, states, ctx, weights)
+      cost, jtj, jtr = cost + c_v, jtj + h_v, jtr + g_v
     if groups['general']:
       r_g, jvp_g = jax.linearize(
           lambda v: group_res('general', v.reshape(-1, 2),
@@ -91,6 +119,33 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
     return cost, jtj, jtr
 
   return linear_part, normal_fn
+
+
+def _select_rows(js, partials, steps):
+  """J_rows[r] = partials[r] . js[steps[r]] for static steps, without a dense selector.
+
+  Runs of steps that form an arithmetic progression become strided slices (a gather here is
+  fused by XLA with the Jacobian's formulas and recomputes them per row: measured 10x slower).
+  js [T, 4, n]; partials [rows, 4] -> [rows, n].
+  """
+  if not steps:
+    return jnp.zeros((0, js.shape[-1]), js.dtype)
+  runs, start = [], 0
+  while start < len(steps):
+    end = start + 1
+    if end < len(steps) and steps[end] > steps[start]:
+      stride = steps[end] - steps[start]
+      while end < len(steps) and steps[end] - steps[end - 1] == stride:
+        end += 1
+    else:
+      stride = 1
+    runs.append((start, end, steps[start], stride))
+    start = end
+  out = []
+  for lo, hi, first, stride in runs:
+    rows = js[first:first + stride * (hi - lo):stride]                 # [run, 4, n]
+    out.append(jnp.einsum('rj,rjn->rn', partials[lo:hi], rows))
+  return jnp.concatenate(out, 0)
 
 
 def solve_scene(ctx: PlanContext, u0, weights, cfg: PlannerConfig, *, iterations: int,

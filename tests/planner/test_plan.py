@@ -42,12 +42,13 @@ def test_cvar_yields_to_a_minority_crossing_sample_but_single_prediction_does_no
 
 def test_batched_plan_equals_per_scene_plans():
   rng = np.random.default_rng(0)
-  probs = [random_problem(rng) for _ in range(3)]
-  stacked = {k: np.stack([q[k] for q in probs]) for k in probs[0]}
-  res = _plan(stacked, W)
-  for i, q in enumerate(probs):
-    single = _plan(batch(q, 1), W)
-    np.testing.assert_allclose(res.controls[i], single.controls[0], atol=2e-4)
+  with jax.enable_x64(True):   # float64, so 50 iterations of rounding do not blur the check
+    probs = [random_problem(rng, dtype=np.float64) for _ in range(3)]
+    stacked = {k: np.stack([q[k] for q in probs]) for k in probs[0]}
+    res = _plan(stacked, W)
+    for i, q in enumerate(probs):
+      single = _plan(batch(q, 1), W)
+      np.testing.assert_allclose(res.controls[i], single.controls[0], atol=1e-8)
 
 
 def test_cost_non_increasing_on_smooth_lane_keeping():

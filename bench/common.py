@@ -1,0 +1,64 @@
+"""Shared benchmark helpers: timing jitted calls, machine facts, markdown output."""
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+
+
+def time_jitted(fn, *args, repeats=10, min_time=1.0):
+  """Returns (compile_s, per_call_s_median, per_call_s_min) of a jitted fn on fixed args."""
+  t0 = time.perf_counter()
+  compiled = jax.jit(fn).lower(*args).compile()
+  compile_s = time.perf_counter() - t0
+  jax.block_until_ready(compiled(*args))   # warm up
+  times = []
+  start = time.perf_counter()
+  while len(times) < repeats or (time.perf_counter() - start < min_time and len(times) < 200):
+    t = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    times.append(time.perf_counter() - t)
+  return compile_s, float(np.median(times)), float(np.min(times))
+
+
+def machine() -> str:
+  cpu = platform.processor() or platform.machine()
+  try:
+    with open('/proc/cpuinfo') as f:
+      for line in f:
+        if line.startswith('model name'):
+          cpu = line.split(':', 1)[1].strip()
+          break
+  except OSError:
+    pass
+  return (f'{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, '
+          f'jax {jax.__version__} ({jax.default_backend()})')
+
+
+def header(title: str) -> str:
+  cmd = 'python ' + ' '.join(sys.argv)
+  try:
+    rev = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True,
+                         text=True, check=False).stdout.strip()
+  except OSError:
+    rev = '?'
+  return (f'# {title}\n\n- command: `{cmd}`\n- machine: {machine()}\n'
+          f'- date: {datetime.date.today().isoformat()}, commit {rev}\n\n')
+
+
+def table(columns, rows) -> str:
+  out = '| ' + ' | '.join(columns) + ' |\n|' + '|'.join('---' for _ in columns) + '|\n'
+  for r in rows:
+    out += '| ' + ' | '.join(str(x) for x in r) + ' |\n'
+  return out
+
+
+def write(path: str, text: str):
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path, 'w') as f:
+    f.write(text)
+  print(text)
