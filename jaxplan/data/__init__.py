@@ -1,0 +1,1 @@
+"""Data sources -> Scene, and Scene -> Sample -> Batch features."""

@@ -1,0 +1,159 @@
+"""The embedded default data source: seeded, procedural, multimodal driving scenes.
+
+`generate_scene(seed)` draws a layout (4-way junction, T-junction, straight multi-lane road or
+on-ramp merge), spawns vehicles and pedestrians, and runs `traffic.Simulator` (IDM car following,
+random route choice at junctions, random gap acceptance at conflicts and crosswalks, lane
+changes). The EV is a cautious vehicle that, on junction layouts, approaches the junction.
+`generate_scene(seed, future_seed=k)` keeps the past (up to `current_index`) and re-draws the
+future: the basis of the multimodality check.
+
+CLI: python -m jaxplan.data.synthetic --num 1000 --seed 0 --out DIR [--duration 9.1]
+writes DIR/scene_<seed>.npz in the format of `jaxplan.data.scene_io`.
+"""
+import argparse
+import multiprocessing as mp
+import os
+
+import numpy as np
+from tqdm import tqdm
+
+from jaxplan.data.layouts import LAYOUTS
+from jaxplan.data.scene_io import save_scene
+from jaxplan.data.traffic import Network, Pedestrian, Simulator, Vehicle
+from jaxplan.scene import Scene
+
+DEFAULT_LAYOUT_WEIGHTS = {'junction4': 0.4, 'tjunction': 0.25, 'straight': 0.2, 'merge': 0.15}
+
+
+def _spawn_vehicles(rng, layout, net):
+  vehicles = []
+  for lid in layout.entries:
+    lane = net.lanes[lid]
+    length = net.cum[lid][-1]
+    if layout.name in ('straight', 'merge') and length > 150:
+      lo, hi = length / 2 - 90, length / 2 + 40
+    else:
+      lo, hi = 2.0, length - 6.0
+    s = hi - rng.uniform(0, 15)
+    while s > lo:
+      if rng.random() < 0.7:
+        veh_len, veh_w = rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.1)
+        v_factor = rng.uniform(0.85, 1.1)
+        v = lane.speed_limit * v_factor * rng.uniform(0.4, 0.9)
+        vehicles.append(Vehicle(path=[lid], offsets=[0.0, length], s=float(s), v=float(v),
+                                length=veh_len, width=veh_w, v_factor=v_factor,
+                                headway=rng.uniform(1.0, 1.8), a_max=rng.uniform(1.2, 2.0),
+                                b_comf=rng.uniform(1.8, 2.6), gap_accept=rng.uniform(1.5, 5.0)))
+      s -= rng.uniform(14.0, 35.0)
+  return vehicles
+
+
+def _spawn_pedestrians(rng, layout):
+  peds = []
+  for c, poly in enumerate(layout.crosswalks):
+    if rng.random() > 0.6:
+      continue
+    a = 0.5 * (poly[0] + poly[1])
+    b = 0.5 * (poly[2] + poly[3])
+    d = (b - a) / np.linalg.norm(b - a)
+    along = (poly[1] - poly[0]) / np.linalg.norm(poly[1] - poly[0])
+    for k in range(int(rng.integers(1, 3))):
+      start, end = (a - 0.5 * d, b + 0.5 * d) if rng.random() < 0.5 else (b + 0.5 * d, a - 0.5 * d)
+      jitter = (-0.6 if k == 0 else 0.6) * along
+      peds.append(Pedestrian(start=start + jitter, end=end + jitter, crosswalk=c,
+                             speed=rng.uniform(1.1, 1.6), hazard=rng.uniform(0.01, 0.08),
+                             gap_accept=rng.uniform(2.5, 6.0)))
+  return peds
+
+
+def _choose_ev(rng, layout, net, vehicles):
+  """Index of the EV: on junctions a vehicle 20-50 m before the junction, else near x = -30."""
+  cands = []
+  for i, v in enumerate(vehicles):
+    lane_len = net.cum[v.path[0]][-1]
+    if layout.junction and layout.name != 'merge':
+      ok = 20.0 < lane_len - v.s < 50.0
+    else:
+      ok = abs(v.s - lane_len / 2 + 30) < 25
+    if ok:
+      cands.append(i)
+  if not cands:
+    return None
+  return int(cands[int(rng.integers(len(cands)))])
+
+
+def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: float = 0.1,
+                   current_index: int = 19, warmup: float = 2.0, future_seed: int = None,
+                   layout_weights=None) -> Scene:
+  """One synthetic Scene (world frame).
+
+  Args:
+    seed: draws the layout, the agents and every random decision of the past.
+    layout: one of LAYOUTS, or None to draw one with `layout_weights`.
+    duration: seconds recorded (9.1 like WOMD's standard scenes, 20 like training_20s).
+    current_index: step of "now"; decisions after it use `future_seed`'s stream.
+    warmup: seconds simulated before recording starts (so histories are already consistent).
+    future_seed: None to continue the past's stream, or an int to re-draw the future.
+  """
+  rng = np.random.default_rng([seed, 0])
+  weights = layout_weights or DEFAULT_LAYOUT_WEIGHTS
+  for attempt in range(20):
+    name = layout or rng.choice(list(weights), p=np.array(list(weights.values())) / sum(weights.values()))
+    lay = LAYOUTS[name](rng)
+    net = Network.create(lay)
+    vehicles = _spawn_vehicles(rng, lay, net)
+    ev = _choose_ev(rng, lay, net, vehicles)
+    if ev is not None:
+      break
+  else:
+    raise RuntimeError(f'synthetic: seed {seed}: no EV candidate after 20 layouts')
+  e = vehicles[ev]
+  e.is_ev, e.gap_accept, e.headway, e.a_max, e.b_comf, e.v_factor = True, 5.0, 1.6, 1.5, 2.2, 0.95
+  vehicles = [e] + vehicles[:ev] + vehicles[ev + 1:]          # EV first
+  peds = _spawn_pedestrians(rng, lay)
+  n_warm = int(round(warmup / dt))
+  n_steps = int(round(duration / dt))
+  rng_past = np.random.default_rng([seed, 1])
+  rng_future = rng_past if future_seed is None else np.random.default_rng([seed, 2, future_seed])
+  sim = Simulator(net, vehicles, peds, dt, rng_past, rng_future,
+                  switch_step=n_warm + current_index - 1)
+  for _ in range(n_warm):
+    sim.step()
+  rows = []
+  for k in range(n_steps):
+    rows.append(sim.record())
+    if k < n_steps - 1:
+      sim.step()
+  tracks = np.stack(rows, 1)                                   # [A, S, 10]
+  return Scene.build(tracks=tracks, track_ids=np.arange(tracks.shape[0]), sdc_index=0, dt=dt,
+                     current_index=current_index, lanes=lay.lanes, crosswalks=lay.crosswalks,
+                     scenario_id=f'synthetic-{lay.name}-{seed}')
+
+
+def _write(args):
+  seed, out, duration = args
+  path = os.path.join(out, f'scene_{seed:07d}.npz')
+  if not os.path.exists(path):
+    save_scene(path, generate_scene(seed, duration=duration))
+  return path
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description='Generate synthetic scenes as .npz files.')
+  ap.add_argument('--num', type=int, default=100)
+  ap.add_argument('--seed', type=int, default=0, help='first seed; scene i uses seed + i')
+  ap.add_argument('--out', required=True)
+  ap.add_argument('--duration', type=float, default=9.1)
+  ap.add_argument('--workers', type=int, default=os.cpu_count() or 1)
+  args = ap.parse_args(argv)
+  os.makedirs(args.out, exist_ok=True)
+  jobs = [(args.seed + i, args.out, args.duration) for i in range(args.num)]
+  with mp.Pool(args.workers) as pool:
+    for _ in tqdm(pool.imap_unordered(_write, jobs, chunksize=4), total=len(jobs),
+                  desc='scenes', unit='scene'):
+      pass
+  print(f'wrote {len(jobs)} scenes to {args.out}')
+
+
+if __name__ == '__main__':
+  main()
