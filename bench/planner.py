@@ -23,6 +23,7 @@ from jaxplan.planner.examples import batch, random_problem  # noqa: E402
 from jaxplan.planner.plan import make_residual_fn  # noqa: E402
 
 CFG = PlannerConfig()
+UNDAMPED = PlannerConfig(damping=0.0)   # for the like-for-like optimistix comparison
 W = dict(speed=1.0, acc=1.0, jerk=1.0, steer=1.0, steer_rate=1.0, lane_xy=2.0, lane_heading=10.0,
          safety=10.0)
 
@@ -33,10 +34,10 @@ def problems(b, m, seed=0):
   return {k: np.stack([probs[i % len(probs)][k] for i in range(b)]) for k in probs[0]}
 
 
-def plan_fn(iterations, step_size, tol):
+def plan_fn(iterations, step_size, tol, cfg=CFG):
   def f(p, w):
     return plan(p['ev_state'], p['u0'], p['agents'], p['agents_size'], p['agents_valid'],
-                p['route'], p['speed_limit'], w, cfg=CFG, ev_size=p['ev_size'],
+                p['route'], p['speed_limit'], w, cfg=cfg, ev_size=p['ev_size'],
                 iterations=iterations, step_size=step_size, tol=tol).controls
   return f
 
@@ -119,9 +120,9 @@ def main():
   for b in (1, 32):
     p = problems(b, 10)
     for iters, alpha in ((2, 0.4), (50, 0.2)):
-      c1, ours, _ = time_jitted(plan_fn(iters, alpha, 0.0), p, w)
+      c1, ours, _ = time_jitted(plan_fn(iters, alpha, 0.0, UNDAMPED), p, w)
       c2, theirs, _ = time_jitted(optimistix_fn(iters, alpha), p, w)
-      u_ours = jax.jit(plan_fn(iters, alpha, 0.0))(p, w)
+      u_ours = jax.jit(plan_fn(iters, alpha, 0.0, UNDAMPED))(p, w)
       u_opt = jax.jit(optimistix_fn(iters, alpha))(p, w)
       diff = float(jnp.max(jnp.abs(u_ours - u_opt)))
       cmp_rows.append((b, iters, f'{ours * 1e3 / b:.3f}', f'{theirs * 1e3 / b:.3f}',
@@ -130,8 +131,10 @@ def main():
   text += ('\n## Side by side with optimistix 0.1.0\n\nSame residual function '
            '(`make_residual_fn`), same fixed step and iteration count (`max_steps` = iterations + 1: '
            'optimistix\'s first step only evaluates the residual), '
-           'rtol = atol = 0), `lx.Normal(lx.Cholesky())`, forward-mode Jacobian; optimistix is '
-           'undamped, ours adds 1e-4 relative damping, hence the small difference in controls.\n\n')
+           'rtol = atol = 0), `lx.Normal(lx.Cholesky())`, forward-mode Jacobian, no damping on either '
+           'side (ours runs with `damping=0` here). The last column is the largest difference in '
+           'the planned controls (float32 rounding, amplified over the iterations by the '
+           'non-smooth safety term).\n\n')
   text += table(('B', 'iterations', 'ours ms / plan', 'optimistix ms / plan', 'ratio',
                  'max |u_ours - u_optx|'), cmp_rows)
   write(args.out, text)

@@ -29,8 +29,34 @@ def get_planner_config() -> ml_collections.ConfigDict:
   return p
 
 
+def get_data_config() -> ml_collections.ConfigDict:
+  """Feature sizes (DESIGN.md section 3) and the synthetic source."""
+  d = ml_collections.ConfigDict()
+  d.dt = 0.1                  # s
+  d.num_agents = 10           # N nearest agents around the EV (A = N + 1 with the EV)
+  d.history = 20              # H steps including the current one (2 s)
+  d.future = 50               # T steps (5 s)
+  d.window_stride = 10        # steps between windows of one scenario (1 s)
+  d.lane_radius = 60.0        # m, lane-graph nodes with a point this close to the EV
+  d.segment_length = 10.0     # m, lane segments (graph nodes)
+  d.points_per_segment = 10   # P
+  d.max_lanes = 64            # L
+  d.crosswalk_radius = 50.0   # m
+  d.max_crosswalks = 4        # C
+  d.crosswalk_points = 16     # Pc, polygon outline resampled
+  d.route_points = 200        # R
+  d.route_spacing = 1.0       # m
+  d.route_behind = 30.0       # m of route behind the EV
+  d.local_lanes = 6           # per-agent lanes for the vectorized-map ablation
+  d.local_points = 100        # points per local lane
+  d.local_length = 50.0       # m ahead of the agent
+  d.synthetic = ml_collections.ConfigDict(dict(duration=9.1, current_index=19, warmup=2.0))
+  return d
+
+
 def get_config() -> ml_collections.ConfigDict:
   config = ml_collections.ConfigDict()
   config.seed = 0
+  config.data = get_data_config()
   config.planner = get_planner_config()
   return config
