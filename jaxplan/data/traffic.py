@@ -20,7 +20,7 @@ import numpy as np
 from jaxplan.scene import PEDESTRIAN, VEHICLE
 
 LOOKAHEAD = 50.0      # m of path scanned for leaders
-EXTEND_AT = 30.0      # m of remaining path below which the next lane is drawn (late: multimodal)
+EXTEND_AT = 20.0      # m of remaining path below which the next lane is drawn (late: multimodal)
 IDM_DELTA = 4.0
 ZONE_DIST = 3.0       # m: lanes closer than this form a conflict zone
 MAX_DECEL = 7.5       # m/s^2, hard bound
@@ -104,6 +104,7 @@ class Vehicle:
   lc_t: float = 0.0
   lc_sign: float = 0.0
   committed: set = dataclasses.field(default_factory=set)
+  accept: dict = dataclasses.field(default_factory=dict)   # zone -> accepted gap (s)
   ended: bool = False    # path ran off the map
   cache: tuple = None    # (path key, xy [P, 2], arc length [P]) of the concatenated path
 
@@ -276,7 +277,9 @@ class Simulator:
           if o_rear > b1 or o_front < b0 - LOOKAHEAD:
             continue
           ttc = (b0 - o_front) / max(other.v, 0.5)
-          if (other_lane, lid) in other.committed or o_front > b0 or ttc < veh.gap_accept:
+          if key not in veh.accept:               # drawn at the first encounter of this zone
+            veh.accept[key] = veh.gap_accept * float(self.rng.uniform(0.5, 1.5))
+          if (other_lane, lid) in other.committed or o_front > b0 or ttc < veh.accept[key]:
             stops.append(a0 - front - 1.0)
             break
         else:
@@ -291,11 +294,19 @@ class Simulator:
     return stops
 
   def _desired_speed(self, veh):
+    """IDM desired speed: the lane's limit, lowered ahead of slower lanes. Before the next lane
+    is drawn, the slowest possible successor counts (drivers slow down at junctions whatever
+    their turn)."""
     lid = veh.path[self.lane_at(veh, veh.s)]
     v0 = veh.v_factor * self.net.lanes[lid].speed_limit
-    for k, (nid, off) in enumerate(zip(veh.path, veh.offsets[:-1])):
+    ahead = list(zip(veh.path[1:], veh.offsets[1:-1]))
+    last = self.net.lanes[veh.path[-1]]
+    if last.successors:
+      slowest = min(last.successors, key=lambda n: self.net.lanes[n].speed_limit)
+      ahead.append((slowest, veh.offsets[-1]))
+    for nid, off in ahead:
       dist = off - veh.s
-      if 0 < dist < 60.0:
+      if 0 < dist < 80.0:
         lim = veh.v_factor * self.net.lanes[nid].speed_limit
         v0 = min(v0, np.sqrt(lim ** 2 + 2.0 * veh.b_comf * 0.6 * dist))
     return max(v0, 1.0)

@@ -1,0 +1,64 @@
+import multiprocessing as mp
+import os
+
+import numpy as np
+import pytest
+
+from jaxplan.data import sanity
+from jaxplan.data.synthetic import generate_scene, main as synthetic_main
+from jaxplan.scene import X, Y
+
+
+@pytest.fixture(scope='module')
+def scenes():
+  return [generate_scene(s) for s in range(60)]
+
+
+def test_same_seed_same_scene_and_layouts_vary(scenes):
+  np.testing.assert_array_equal(generate_scene(7).tracks, scenes[7].tracks)
+  names = {s.scenario_id.split('-')[1] for s in scenes}
+  assert names == {'junction4', 'tjunction', 'straight', 'merge'}
+
+
+def test_agents_never_start_overlapping(scenes):
+  for s in scenes:
+    assert sanity.overlaps_at(s, 0) == [], s.scenario_id
+
+
+def test_trajectories_are_kinematically_plausible(scenes):
+  for s in scenes:
+    acc, yaw = sanity.vehicle_kinematics(s)
+    assert acc < 8.0 and yaw < 1.5, (s.scenario_id, acc, yaw)
+    d, between = sanity.lane_offsets(s)
+    assert np.all((d < 1.5) | between), (s.scenario_id, d.max())
+
+
+def _collides(seed):
+  return seed if sanity.ev_collision_steps(generate_scene(seed)) else None
+
+
+@pytest.mark.slow
+def test_ev_log_has_no_collision_in_1000_scenes():
+  with mp.get_context('spawn').Pool(os.cpu_count() or 1) as pool:
+    bad = [s for s in pool.map(_collides, range(1000), chunksize=25) if s is not None]
+  assert bad == []
+
+
+def test_futures_are_multimodal_and_pasts_identical():
+  counts = []
+  for seed in range(12):
+    past_same, modes = sanity.future_endpoint_modes(seed, num_futures=6,
+                                                    layout='junction4' if seed % 2 else 'tjunction')
+    assert past_same
+    counts.append(modes)
+  frac = np.mean(np.array(counts) >= 2)
+  assert frac >= 0.5, counts
+
+
+def test_cli_writes_scene_files(tmp_path):
+  synthetic_main(['--num', '3', '--seed', '5', '--out', str(tmp_path), '--workers', '1'])
+  files = sorted(os.listdir(tmp_path))
+  assert files == ['scene_0000005.npz', 'scene_0000006.npz', 'scene_0000007.npz']
+  from jaxplan.data.scene_io import load_scene
+  back = load_scene(tmp_path / files[0])
+  np.testing.assert_array_equal(back.tracks, generate_scene(5).tracks)
