@@ -148,10 +148,14 @@ def main(argv=None):
   args = ap.parse_args(argv)
   os.makedirs(args.out, exist_ok=True)
   jobs = [(args.seed + i, args.out, args.duration) for i in range(args.num)]
-  with mp.Pool(args.workers) as pool:
-    for _ in tqdm(pool.imap_unordered(_write, jobs, chunksize=4), total=len(jobs),
-                  desc='scenes', unit='scene'):
-      pass
+  if args.workers <= 1:
+    for job in tqdm(jobs, desc='scenes', unit='scene'):
+      _write(job)
+  else:
+    with mp.get_context('spawn').Pool(args.workers) as pool:
+      for _ in tqdm(pool.imap_unordered(_write, jobs, chunksize=4), total=len(jobs),
+                    desc='scenes', unit='scene'):
+        pass
   print(f'wrote {len(jobs)} scenes to {args.out}')
 
 

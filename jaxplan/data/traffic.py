@@ -235,9 +235,11 @@ class Simulator:
       dmin = d[np.arange(len(others)), k]
       for o, j in enumerate(others):
         other = self.veh[j]
-        near = dmin[o] < 0.5 * (veh.width + other.width) + 0.4
+        rel = poses[j, 2] - heading_ahead[k[o]]
+        # the other's half extent across my path, from its heading relative to the path
+        across = 0.5 * (abs(other.length * np.sin(rel)) + abs(other.width * np.cos(rel)))
+        near = dmin[o] < across + 0.5 * veh.width + 0.4
         if near and k[o] > 0:
-          rel = poses[j, 2] - heading_ahead[k[o]]
           out.append((k[o] - 0.5 * (veh.length + other.length), other.v * max(np.cos(rel), 0.0)))
     if len(ped_xy):
       d = np.linalg.norm(ped_xy[:, None, :] - pts[None], axis=-1)

@@ -1,0 +1,125 @@
+"""DDPM training in the x0 parameterisation and DDIM sampling under `lax.scan`.
+
+K diffusion steps, k = 0..K-1, with alpha_bar_k the cumulative product of (1 - beta).
+  q_sample:  x_k = sqrt(alpha_bar_k) x0 + sqrt(1 - alpha_bar_k) eps
+  DDIM step from k to k' < k given the model's x0:
+    eps_hat = (x_k - sqrt(ab_k) x0) / sqrt(1 - ab_k)
+    sigma   = eta sqrt((1 - ab_k') / (1 - ab_k)) sqrt(1 - ab_k / ab_k')
+    x_k'    = sqrt(ab_k') x0 + sqrt(1 - ab_k' - sigma^2) eps_hat + sigma z
+  with ab at the final step set to 1 (so the last step returns x0 itself).
+Timesteps are spaced "trailing": (K - 1) - i * (K // n), i = 0..n-1, so one step starts from
+k = K - 1 and equals the single-step sampler used in joint training.
+"""
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Schedule(NamedTuple):
+  betas: jax.Array        # [K]
+  alpha_bar: jax.Array    # [K]
+
+  @property
+  def num_steps(self) -> int:
+    return self.betas.shape[0]
+
+
+def cosine_schedule(num_steps: int, s: float = 0.008, max_beta: float = 0.999) -> Schedule:
+  """Nichol & Dhariwal's cosine schedule (diffusers' squaredcos_cap_v2):
+  alpha_bar(t) = cos((t + s) / (1 + s) * pi / 2)^2, beta_i = min(1 - ab((i+1)/K) / ab(i/K), max)."""
+  f = lambda t: np.cos((t + s) / (1 + s) * np.pi / 2) ** 2
+  i = np.arange(num_steps)
+  betas = np.minimum(1 - f((i + 1) / num_steps) / f(i / num_steps), max_beta)
+  return Schedule(jnp.asarray(betas, jnp.float32), jnp.asarray(np.cumprod(1 - betas), jnp.float32))
+
+
+def linear_schedule(num_steps: int, beta_start: float = 1e-4, beta_end: float = 0.02) -> Schedule:
+  """beta linear from beta_start to beta_end (DDPM)."""
+  betas = np.linspace(beta_start, beta_end, num_steps)
+  return Schedule(jnp.asarray(betas, jnp.float32), jnp.asarray(np.cumprod(1 - betas), jnp.float32))
+
+
+SCHEDULES = {'cosine': cosine_schedule, 'linear': linear_schedule}
+
+
+def q_sample(schedule: Schedule, x0, k, noise):
+  """Noisy sample x_k. x0, noise [B, ...]; k [B] int."""
+  ab = schedule.alpha_bar[k].reshape((-1,) + (1,) * (x0.ndim - 1))
+  return jnp.sqrt(ab) * x0 + jnp.sqrt(1.0 - ab) * noise
+
+
+def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key):
+  """x0-parameterised denoising loss: mean over valid entries of (denoise(x_k, k) - x0)^2.
+
+  denoise_fn(x_k [B, ...], k [B]) -> x0_hat [B, ...]; mask broadcastable to x0 (1 = counts).
+  Returns (loss, x0_hat).
+  """
+  k_key, n_key = jax.random.split(key)
+  k = jax.random.randint(k_key, (x0.shape[0],), 0, schedule.num_steps)
+  noise = jax.random.normal(n_key, x0.shape, x0.dtype)
+  x0_hat = denoise_fn(q_sample(schedule, x0, k, noise), k)
+  mask = jnp.broadcast_to(mask, x0.shape).astype(x0.dtype)
+  err = (x0_hat - x0) ** 2 * mask
+  return jnp.sum(err) / jnp.maximum(jnp.sum(mask), 1.0), x0_hat
+
+
+def ddim_timesteps(num_train: int, num_inference: int):
+  """Trailing spacing: [(K-1) - i * (K // n) for i < n] (static numpy)."""
+  if not 1 <= num_inference <= num_train:
+    raise ValueError(f'ddim: num_inference must be in [1, {num_train}], got {num_inference}')
+  return (num_train - 1) - np.arange(num_inference) * (num_train // num_inference)
+
+
+def ddim_sample(denoise_fn: Callable, schedule: Schedule, shape, key, *, num_steps: int = 20,
+                eta: float = 0.0, clip: float = None):
+  """DDIM sampling from pure noise, as a `lax.scan` over the timesteps.
+
+  denoise_fn(x_k, k [B]) -> x0_hat, same shape as x_k [B, ...]. Returns x0 [B, ...].
+  """
+  steps = ddim_timesteps(schedule.num_steps, num_steps)
+  prev = np.r_[steps[1:], -1]
+  ab = schedule.alpha_bar
+  noise_key, key = jax.random.split(key)
+  x = jax.random.normal(noise_key, shape)
+  b = shape[0]
+
+  def body(x, inp):
+    k, kp, step_key = inp
+    x0 = denoise_fn(x, jnp.full((b,), k, jnp.int32))
+    if clip is not None:
+      x0 = jnp.clip(x0, -clip, clip)
+    ab_k = ab[k]
+    ab_p = jnp.where(kp >= 0, ab[jnp.maximum(kp, 0)], 1.0)
+    eps = (x - jnp.sqrt(ab_k) * x0) / jnp.sqrt(1.0 - ab_k)
+    sigma = eta * jnp.sqrt((1 - ab_p) / (1 - ab_k)) * jnp.sqrt(1 - ab_k / ab_p)
+    z = jax.random.normal(step_key, x.shape)
+    x_prev = jnp.sqrt(ab_p) * x0 + jnp.sqrt(jnp.maximum(1 - ab_p - sigma ** 2, 0.0)) * eps + sigma * z
+    return x_prev, None
+
+  keys = jax.random.split(key, len(steps))
+  x, _ = jax.lax.scan(body, x, (jnp.asarray(steps, jnp.int32), jnp.asarray(prev, jnp.int32), keys))
+  return x
+
+
+def single_step_sample(denoise_fn: Callable, schedule: Schedule, shape, key, clip: float = None):
+  """One denoising call from pure noise at k = K - 1 (joint training). Returns x0 [B, ...]."""
+  noise_key, _ = jax.random.split(key)
+  x = jax.random.normal(noise_key, shape)
+  x0 = denoise_fn(x, jnp.full((shape[0],), schedule.num_steps - 1, jnp.int32))
+  return x0 if clip is None else jnp.clip(x0, -clip, clip)
+
+
+def actions_to_states(current, actions):
+  """States by cumulative sum of actions from the current state. current [..., 5],
+  actions [..., T, 5] -> [..., T, 5]."""
+  return current[..., None, :] + jnp.cumsum(actions, axis=-2)
+
+
+def states_to_actions(current, states):
+  """Inverse of `actions_to_states`: per-step differences [..., T, 5], the heading difference
+  wrapped to [-pi, pi) (the cumulative sum then gives an unwrapped, equivalent heading)."""
+  prev = jnp.concatenate([current[..., None, :], states[..., :-1, :]], axis=-2)
+  d = states - prev
+  return d.at[..., 2].set((d[..., 2] + jnp.pi) % (2 * jnp.pi) - jnp.pi)

@@ -1,0 +1,1 @@
+"""Networks: graph attention, scene encoders, the diffusion denoiser, the predictor."""

@@ -1,0 +1,68 @@
+"""Multi-head graph attention over the directed lane graph, as a pure function of params.
+
+For node i with neighbours j (edges[i, j] = t > 0, plus a self loop of type 0):
+  z_t(j)  = W_t h_j                                   (one projection per edge type)
+  e_ij    = LeakyReLU(a_dst . W_0 h_i + a_src_t . z_t(j))   per head
+  alpha   = softmax_j(e_ij) over valid neighbours
+  h'_i    = ELU(concat_heads(sum_j alpha_ij z_t(j))) + h_i    (residual), 0 for padded i
+Padded nodes are neither neighbours nor outputs, so they never influence real nodes.
+"""
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+NUM_EDGE_TYPES = 5   # 0 self, 1 successor, 2 predecessor, 3 left, 4 right
+
+
+def init_gat_layer(key, dim, num_heads):
+  """Params of one layer: w [5, D, D], a_src [5, heads, D/heads], a_dst [heads, D/heads]."""
+  if dim % num_heads:
+    raise ValueError(f'graph attention: dim {dim} not divisible by num_heads {num_heads}')
+  k1, k2, k3 = jax.random.split(key, 3)
+  dh = dim // num_heads
+  return dict(w=jax.random.normal(k1, (NUM_EDGE_TYPES, dim, dim)) / jnp.sqrt(dim),
+              a_src=jax.random.normal(k2, (NUM_EDGE_TYPES, num_heads, dh)) * 0.1,
+              a_dst=jax.random.normal(k3, (num_heads, dh)) * 0.1)
+
+
+def graph_attention(params, h, edges, mask):
+  """One GAT layer. h [L, D], edges [L, L] int, mask [L] bool -> [L, D] (vmap for a batch)."""
+  num_l, dim = h.shape
+  heads, dh = params['a_dst'].shape
+  z = jnp.einsum('ld,tde->tle', h, params['w']).reshape(NUM_EDGE_TYPES, num_l, heads, dh)
+  types = jnp.where(jnp.eye(num_l, dtype=bool), 0, edges)                  # [L, L] (i, j)
+  adj = ((edges > 0) | jnp.eye(num_l, dtype=bool)) & mask[:, None] & mask[None, :]
+  src = jnp.einsum('tjhd,thd->tjh', z, params['a_src'])                    # [5, L, heads]
+  dst = jnp.einsum('ihd,hd->ih', z[0], params['a_dst'])                    # [L, heads]
+  src_ij = jnp.take_along_axis(src.transpose(1, 0, 2)[None], types[..., None, None], 2)[:, :, 0]
+  # src_ij [L(i), L(j), heads]: score of neighbour j under the type of edge (i, j)
+  logits = jax.nn.leaky_relu(dst[:, None, :] + src_ij, 0.2)
+  logits = jnp.where(adj[..., None], logits, -1e30)
+  alpha = jax.nn.softmax(logits, axis=1) * adj[..., None]
+  z_ij = jnp.take_along_axis(z.transpose(1, 0, 2, 3)[None], types[..., None, None, None], 2)[:, :, 0]
+  # z_ij [L(i), L(j), heads, dh]
+  out = jnp.einsum('ijh,ijhd->ihd', alpha, z_ij).reshape(num_l, dim)
+  out = jax.nn.elu(out) + h
+  return jnp.where(mask[:, None], out, 0.0)
+
+
+def graph_attention_stack(layers, h, edges, mask):
+  """Applies layers (a list of param dicts) in turn; [L, D] -> [L, D]."""
+  h = jnp.where(mask[:, None], h, 0.0)
+  for p in layers:
+    h = graph_attention(p, h, edges, mask)
+  return h
+
+
+class GraphAttention(nnx.Module):
+  """nnx wrapper holding the params of a stack of `graph_attention` layers (batched input)."""
+
+  def __init__(self, dim, num_heads, num_layers, *, rngs: nnx.Rngs):
+    keys = jax.random.split(rngs.params(), num_layers)
+    self.layers = nnx.List([nnx.Dict({k: nnx.Param(v) for k, v in init_gat_layer(kk, dim, num_heads).items()})
+                            for kk in keys])
+
+  def __call__(self, h, edges, mask):
+    """h [B, L, D], edges [B, L, L], mask [B, L] -> [B, L, D]."""
+    layers = [{k: v[...] for k, v in layer.items()} for layer in self.layers]
+    return jax.vmap(lambda a, b, c: graph_attention_stack(layers, a, b, c))(h, edges, mask)

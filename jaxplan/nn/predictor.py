@@ -1,0 +1,175 @@
+"""The predictor behind a pure functional boundary: params pytree in, arrays out.
+
+    net, params = init(key, batch, cfg)      # cfg: PredictorConfig
+    enc = net.encode(params, batch)          # Encoding (memory, masks, current states)
+    x0 = net.denoise(params, enc, x_k, k)    # one denoiser call
+    actions = net.sample(params, enc, key, num_samples=M)   # [B, M, A, T, 5] via DDIM
+    u0 = net.initial_controls(params, actions[:, 0, 0])     # [B, T, 2]
+    w = net.cost_weights(params)             # dict of positive planner weights
+    loss, metrics = net.loss(params, batch, key)             # DDPM x0 loss (pre-training)
+
+Inside, the Flax NNX modules are split once (`nnx.split`) into a static graphdef and a params
+state; every function merges them, so jit, vmap and grad see pure functions of `params`.
+"""
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from jaxplan import diffusion
+from jaxplan.nn.denoiser import Denoiser
+from jaxplan.nn.encoders import ENCODERS, MLP
+
+LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
+
+
+@dataclasses.dataclass(frozen=True)
+class PredictorConfig:
+  encoder: str = 'graph'          # 'graph' (paper) or 'vector' (DIPP-style ablation)
+  dim: int = 64
+  heads: int = 4
+  gat_layers: int = 2
+  denoiser_layers: int = 2
+  diffusion_steps: int = 100
+  schedule: str = 'cosine'
+  ddim_steps: int = 20
+  eta: float = 0.0
+  num_samples: int = 10
+  clip: float = 5.0
+  action_scale: tuple = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dth, dvx, dvy)
+  fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
+
+  @classmethod
+  def from_config(cls, cfg) -> 'PredictorConfig':
+    names = {f.name for f in dataclasses.fields(cls)}
+    values = {}
+    for k in cfg.keys():
+      if k not in names:
+        raise ValueError(f'predictor config: unknown key {k!r}; known: {sorted(names)}')
+      v = cfg[k]
+      values[k] = tuple(v) if isinstance(v, (list, tuple)) else v
+    if 'fixed_weights' in values and not isinstance(values['fixed_weights'], tuple):
+      values['fixed_weights'] = tuple(sorted(dict(values['fixed_weights']).items()))
+    out = cls(**values)
+    if out.encoder not in ENCODERS:
+      raise ValueError(f'predictor config: encoder must be one of {sorted(ENCODERS)}, '
+                       f'got {out.encoder!r}')
+    if out.schedule not in diffusion.SCHEDULES:
+      raise ValueError(f'predictor config: schedule must be one of {sorted(diffusion.SCHEDULES)}')
+    if out.dim % out.heads:
+      raise ValueError(f'predictor config: dim {out.dim} not divisible by heads {out.heads}')
+    if len(out.action_scale) != 5 or min(out.action_scale) <= 0:
+      raise ValueError('predictor config: action_scale needs 5 positive values')
+    return out
+
+
+class Encoding(NamedTuple):
+  memory: jax.Array         # [B, A * H, D]
+  memory_mask: jax.Array    # [B, A * H]
+  agent_mask: jax.Array     # [B, A] valid at the current step
+  current: jax.Array        # [B, A, 5] current states (EV frame)
+
+
+class PredictorNet(nnx.Module):
+  def __init__(self, cfg: PredictorConfig, num_agents, history, horizon, *, rngs: nnx.Rngs):
+    self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs)
+    self.denoiser = Denoiser(num_agents, horizon, history, cfg.dim, cfg.heads,
+                             cfg.denoiser_layers, rngs=rngs)
+    self.controls = MLP([horizon * 5, 2 * cfg.dim, horizon * 2], rngs=rngs)
+    self.weights = MLP([1, 32, len(LEARNED_WEIGHTS)], rngs=rngs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Predictor:
+  """Pure functions over `params`; hashable, so it can be a static argument or a closure."""
+  graphdef: nnx.GraphDef
+  cfg: PredictorConfig
+  horizon: int
+
+  def _net(self, params):
+    return nnx.merge(self.graphdef, params)
+
+  @property
+  def schedule(self):
+    return diffusion.SCHEDULES[self.cfg.schedule](self.cfg.diffusion_steps)
+
+  def encode(self, params, batch) -> Encoding:
+    net = self._net(params)
+    obs, agent_mask = net.encoder(batch)
+    memory, mem_mask = net.denoiser.memory(obs, batch.agents_valid)
+    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1])
+
+  def denoise(self, params, enc: Encoding, x_k, k):
+    """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
+    return self._net(params).denoiser(x_k, k, enc.memory, enc.memory_mask, enc.agent_mask)
+
+  def normalise(self, actions):
+    return actions / jnp.asarray(self.cfg.action_scale)
+
+  def unnormalise(self, x):
+    return x * jnp.asarray(self.cfg.action_scale)
+
+  def targets(self, batch):
+    """Normalised ground-truth actions [B, A, T, 5] and their mask [B, A, T]."""
+    actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)
+    prev_valid = jnp.concatenate([batch.agents_valid[:, :, -1:], batch.future_valid[:, :, :-1]], -1)
+    mask = batch.future_valid & prev_valid & batch.agents_valid[:, :, -1:]
+    return self.normalise(actions), mask
+
+  def loss(self, params, batch, key):
+    """DDPM loss in the x0 parameterisation over valid agent steps."""
+    enc = self.encode(params, batch)
+    x0, mask = self.targets(batch)
+    loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
+                                  x0, mask[..., None], key)
+    return loss, {'denoise_loss': loss}
+
+  def sample(self, params, enc: Encoding, key, num_samples=None, num_steps=None, eta=None,
+             single_step=False):
+    """M joint futures as actions [B, M, A, T, 5] (physical units), one call for all M."""
+    m = num_samples or self.cfg.num_samples
+    b, a = enc.agent_mask.shape
+    shape = (b, a, self.horizon, 5)
+    den = lambda x, k: self.denoise(params, enc, x, k)
+
+    def one(k):
+      if single_step:
+        return diffusion.single_step_sample(den, self.schedule, shape, k, clip=self.cfg.clip)
+      return diffusion.ddim_sample(den, self.schedule, shape, k,
+                                   num_steps=num_steps or self.cfg.ddim_steps,
+                                   eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip)
+    x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
+    return self.unnormalise(jnp.moveaxis(x, 0, 1))
+
+  def states(self, enc: Encoding, actions):
+    """Actions [B, M, A, T, 5] -> states by cumulative sum from the current states."""
+    return diffusion.actions_to_states(enc.current[:, None], actions)
+
+  def initial_controls(self, params, ev_actions):
+    """EV predicted actions [B, T, 5] (physical) -> initial controls [B, T, 2]."""
+    b = ev_actions.shape[0]
+    x = self.normalise(ev_actions).reshape(b, -1)
+    return self._net(params).controls(x).reshape(b, self.horizon, 2)
+
+  def cost_weights(self, params):
+    """Planner weights: learned ones positive (softplus of an MLP on a fixed dummy input),
+    collision (safety) and red-light weights fixed from the config."""
+    raw = self._net(params).weights(jnp.ones((1, 1)))[0]
+    w = {n: jax.nn.softplus(raw[i]) for i, n in enumerate(LEARNED_WEIGHTS)}
+    w.update({n: jnp.asarray(v, jnp.float32) for n, v in self.cfg.fixed_weights})
+    return w
+
+
+def init(key, batch, cfg: PredictorConfig):
+  """Builds the networks for batches shaped like `batch`; returns (Predictor, params)."""
+  _, a, h, _ = batch.agents.shape
+  t = batch.future.shape[2]
+  net = PredictorNet(cfg, a, h, t, rngs=nnx.Rngs(params=key))
+  graphdef, params = nnx.split(net)
+  return Predictor(graphdef, cfg, t), params
+
+
+def count_params(params) -> int:
+  return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))

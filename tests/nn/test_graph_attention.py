@@ -1,0 +1,68 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxplan.nn.graph_attention import graph_attention_stack, init_gat_layer
+
+D, HEADS, L = 8, 2, 7
+
+
+def _layers(n=2, seed=0):
+  return [init_gat_layer(k, D, HEADS) for k in jax.random.split(jax.random.PRNGKey(seed), n)]
+
+
+def _chain():
+  """0 -> 1 -> 2 -> 3 -> 4 (successor, with predecessor back-edges); 5, 6 isolated."""
+  e = np.zeros((L, L), np.int32)
+  for i in range(4):
+    e[i, i + 1], e[i + 1, i] = 1, 2
+  return e
+
+
+def _run(layers, h, e, mask):
+  return np.asarray(graph_attention_stack(layers, jnp.asarray(h), jnp.asarray(e), jnp.asarray(mask)))
+
+
+def test_unreachable_nodes_do_not_influence():
+  rng = np.random.default_rng(0)
+  h = rng.normal(size=(L, D)).astype(np.float32)
+  e, mask = _chain(), np.ones(L, bool)
+  layers = _layers(2)
+  base = _run(layers, h, e, mask)
+  far = h.copy()
+  far[3] += 5.0                       # 3 hops from node 0: outside 2 layers
+  far[5] += 5.0                       # no path at all
+  out = _run(layers, far, e, mask)
+  np.testing.assert_allclose(out[0], base[0], atol=1e-6)
+  near = h.copy()
+  near[2] += 5.0                      # 2 hops: inside
+  assert np.abs(_run(layers, near, e, mask)[0] - base[0]).max() > 1e-3
+
+
+def test_permuting_nodes_permutes_outputs():
+  rng = np.random.default_rng(1)
+  h = rng.normal(size=(L, D)).astype(np.float32)
+  e, mask = _chain(), np.ones(L, bool)
+  mask[6] = False
+  perm = rng.permutation(L)
+  layers = _layers(2)
+  base = _run(layers, h, e, mask)
+  out = _run(layers, h[perm], e[np.ix_(perm, perm)], mask[perm])
+  np.testing.assert_allclose(out, base[perm], atol=1e-5)
+
+
+def test_edge_types_matter_and_padding_is_inert():
+  rng = np.random.default_rng(2)
+  h = rng.normal(size=(L, D)).astype(np.float32)
+  e, mask = _chain(), np.ones(L, bool)
+  layers = _layers(1)
+  base = _run(layers, h, e, mask)
+  swapped = np.where(e == 1, 2, np.where(e == 2, 1, e))
+  assert np.abs(_run(layers, h, swapped, mask) - base)[:5].max() > 1e-3
+  # a padded node connected to real ones changes nothing, whatever its features
+  mask[4] = False
+  pad = _run(layers, h, e, mask)
+  h2 = h.copy()
+  h2[4] = 1e3
+  np.testing.assert_allclose(_run(layers, h2, e, mask), pad, atol=1e-6)
+  assert np.all(pad[4] == 0)

@@ -1,0 +1,110 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jaxplan.batch import collate
+from jaxplan.data.features import FeatureConfig, make_samples
+from jaxplan.data.synthetic import generate_scene
+from jaxplan.nn.predictor import PredictorConfig, init
+
+CFG = PredictorConfig(dim=32, heads=2, gat_layers=2, denoiser_layers=1, num_samples=4,
+                      ddim_steps=5)
+
+
+@pytest.fixture(scope='module')
+def batch():
+  samples = [s for seed in (0, 2) for s in make_samples(generate_scene(seed), FeatureConfig())]
+  b = collate(samples[:4])
+  # make padding explicit: last agent slot, last 8 lane nodes and the last crosswalk are padded
+  return b.replace(agents_valid=b.agents_valid.at[:, -1].set(False),
+                   future_valid=b.future_valid.at[:, -1].set(False),
+                   lanes_valid=b.lanes_valid.at[:, -8:].set(False),
+                   lane_edges=b.lane_edges.at[:, -8:, :].set(0).at[:, :, -8:].set(0),
+                   crosswalks_valid=b.crosswalks_valid.at[:, -1].set(False),
+                   local_lanes_valid=b.local_lanes_valid.at[:, -1].set(False))
+
+
+@pytest.fixture(scope='module')
+def nets(batch):
+  return {enc: init(jax.random.PRNGKey(0), batch, dataclasses.replace(CFG, encoder=enc))
+          for enc in ('graph', 'vector')}
+
+
+def _perturb_padding(b, key):
+  k = jax.random.split(key, 4)
+  noise = lambda kk, x: x + 100.0 * jax.random.normal(kk, x.shape)
+  agents = b.agents.at[:, -1].set(noise(k[0], b.agents[:, -1]))
+  lanes = b.lanes.at[:, -8:].set(noise(k[1], b.lanes[:, -8:]))
+  cws = b.crosswalks.at[:, -1].set(noise(k[2], b.crosswalks[:, -1]))
+  local = b.local_lanes.at[:, -1].set(noise(k[3], b.local_lanes[:, -1]))
+  edges = b.lane_edges.at[:, -8:, :5].set(1)       # edges from padded nodes to real ones
+  return b.replace(agents=agents, lanes=lanes, crosswalks=cws, local_lanes=local,
+                   agents_size=b.agents_size.at[:, -1].set(7.0), lane_edges=edges)
+
+
+@pytest.mark.parametrize('enc', ['graph', 'vector'])
+def test_padding_never_changes_real_outputs(batch, nets, enc):
+  net, params = nets[enc]
+  pert = _perturb_padding(batch, jax.random.PRNGKey(1))
+  e1 = jax.jit(net.encode)(params, batch)
+  e2 = jax.jit(net.encode)(params, pert)
+  real = np.asarray(batch.agents_valid)[..., None].reshape(4, -1, 1)
+  np.testing.assert_allclose(np.asarray(e1.memory) * real, np.asarray(e2.memory) * real, atol=1e-5)
+  x = jax.random.normal(jax.random.PRNGKey(2), batch.future.shape)
+  k = jnp.array([3, 50, 99, 0])
+  d1 = net.denoise(params, e1, x, k)
+  d2 = net.denoise(params, e2, x.at[:, -1].set(1e3), k)     # padded agent's noise changes too
+  np.testing.assert_allclose(d1[:, :-1], d2[:, :-1], atol=1e-5)
+
+
+def test_both_encoders_train_through_the_same_step(batch, nets):
+  for enc, (net, params) in nets.items():
+    loss, grads = jax.jit(jax.value_and_grad(lambda p: net.loss(p, batch, jax.random.PRNGKey(3))[0]))(params)
+    assert np.isfinite(float(loss))
+    norms = [float(jnp.linalg.norm(g)) for g in jax.tree_util.tree_leaves(grads)]
+    assert all(np.isfinite(norms)) and sum(n > 0 for n in norms) > 0.8 * len(norms), enc
+
+
+def test_sampling_shapes_keys_and_heads(batch, nets):
+  net, params = nets['graph']
+  enc = net.encode(params, batch)
+  s1 = net.sample(params, enc, jax.random.PRNGKey(0))
+  s2 = net.sample(params, enc, jax.random.PRNGKey(0))
+  s3 = net.sample(params, enc, jax.random.PRNGKey(1))
+  assert s1.shape == (4, 4, 11, 50, 5)
+  np.testing.assert_array_equal(s1, s2)
+  assert float(jnp.abs(s1 - s3).max()) > 1e-3
+  assert float(jnp.abs(s1[:, 0] - s1[:, 1]).max()) > 1e-3      # the M samples differ
+  u0 = net.initial_controls(params, s1[:, 0, 0])
+  assert u0.shape == (4, 50, 2)
+  w = net.cost_weights(params)
+  assert all(float(v) > 0 for v in w.values()) and float(w['safety']) == 10.0
+
+
+def _train(net, params, batch, steps, lr=3e-3, key=0):
+  tx = optax.adam(lr)
+  opt = tx.init(params)
+
+  @jax.jit
+  def step(params, opt, key):
+    loss, g = jax.value_and_grad(lambda p: net.loss(p, batch, key)[0])(params)
+    upd, opt = tx.update(g, opt, params)
+    return optax.apply_updates(params, upd), opt, loss
+
+  losses = []
+  keys = jax.random.split(jax.random.PRNGKey(key), steps)
+  for k in keys:
+    params, opt, loss = step(params, opt, k)
+    losses.append(float(loss))
+  return params, np.array(losses)
+
+
+def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets):
+  net, params = nets['graph']
+  _, losses = _train(net, params, batch, 300)
+  first, last = losses[:10].mean(), losses[-20:].mean()
+  assert last < first / 10, (first, last)
