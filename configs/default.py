@@ -54,9 +54,32 @@ def get_data_config() -> ml_collections.ConfigDict:
   return d
 
 
+def get_predictor_config() -> ml_collections.ConfigDict:
+  """Predictor sizes (paper: 256 wide; the CPU default is small)."""
+  p = ml_collections.ConfigDict()
+  p.encoder = 'graph'          # 'graph' (directed lane graph + GAT) or 'vector' (DIPP-style)
+  p.dim = 64                   # embedding width
+  p.heads = 4
+  p.gat_layers = 2
+  p.denoiser_layers = 2
+  p.ff_mult = 2                # denoiser feed-forward width / dim (paper-style: 4)
+  p.memory_stride = 4          # denoiser memory keeps every 4th history step (paper-style: 1)
+  p.steps_per_token = 2        # future steps per denoiser token (paper-style: 1)
+  p.diffusion_steps = 100      # DDPM steps in training
+  p.schedule = 'cosine'        # or 'linear'
+  p.ddim_steps = 20            # DDIM steps at test
+  p.eta = 0.0                  # DDIM stochasticity
+  p.num_samples = 10           # M joint futures
+  p.clip = 5.0                 # |normalised x0| clip while sampling
+  p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step
+  p.fixed_weights = ml_collections.ConfigDict(dict(red_light=10.0, safety=10.0))
+  return p
+
+
 def get_config() -> ml_collections.ConfigDict:
   config = ml_collections.ConfigDict()
   config.seed = 0
   config.data = get_data_config()
   config.planner = get_planner_config()
+  config.predictor = get_predictor_config()
   return config

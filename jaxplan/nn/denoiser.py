@@ -1,11 +1,14 @@
 """The minGPT-style transformer denoiser (as Diffusion Policy's TransformerForDiffusion).
 
-Tokenisation: one token per future step holding the joint action of all A agents
-(A x 5 = (dx, dy, dtheta, dvx, dvy) per agent), so the sequence is T tokens long whatever A is,
-and joint structure between agents is modelled inside each token. The diffusion step k enters
+Tokenisation: one token per `steps_per_token` future steps holding the joint action of all A
+agents over those steps (g x A x 5 numbers, (dx, dy, dtheta, dvx, dvy) per agent and step), so
+the sequence is T / g tokens long whatever A is, and joint structure between agents is modelled
+inside each token. g = 1 is the paper's one token per step; the CPU default uses g = 2, which
+halves the sequence (and the sampling cost) at the price of a coarser causal mask. The diffusion step k enters
 as a sinusoidal embedding turned into a token prepended to the sequence; self-attention over
 [k, a_1..a_T] is causal. The conditioning memory is O_t flattened over (agent, time) [A * H, D]
-with learned agent and time position embeddings, attended by cross-attention. Output: the clean
+with learned agent and time position embeddings, attended by cross-attention whose keys and
+values are computed once per scene (not per step or sample). Output: the clean
 sample x0 for every token. Padded agents' inputs are zeroed, so their noise cannot leak.
 """
 import jax
@@ -24,52 +27,95 @@ def sinusoidal_embedding(k, dim):
   return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], -1)
 
 
+class CrossAttention(nnx.Module):
+  """Multi-head cross-attention whose keys and values are computed once per encoding
+  (`keys_values`) and reused by every denoising step and sample."""
+
+  def __init__(self, dim, heads, *, rngs: nnx.Rngs):
+    self.heads = heads
+    self.q = nnx.Linear(dim, dim, rngs=rngs)
+    self.kv = nnx.Linear(dim, 2 * dim, rngs=rngs)
+    self.o = nnx.Linear(dim, dim, rngs=rngs)
+
+  def keys_values(self, memory):
+    """memory [B, S, D] -> (k, v) each [B, heads, S, D / heads]."""
+    b, s, d = memory.shape
+    kv = self.kv(memory).reshape(b, s, 2, self.heads, d // self.heads)
+    return kv[:, :, 0].transpose(0, 2, 1, 3), kv[:, :, 1].transpose(0, 2, 1, 3)
+
+  def __call__(self, x, kv, mask):
+    """x [B, Q, D], kv from keys_values, mask [B, S] -> [B, Q, D] (0 where no key is valid)."""
+    k, v = kv
+    b, q_len, d = x.shape
+    q = self.q(x).reshape(b, q_len, self.heads, d // self.heads).transpose(0, 2, 1, 3)
+    logits = jnp.einsum('bhqd,bhsd->bhqs', q, k) / jnp.sqrt(d // self.heads)
+    logits = jnp.where(mask[:, None, None, :], logits, -1e30)
+    w = jax.nn.softmax(logits, -1) * mask[:, None, None, :]
+    out = jnp.einsum('bhqs,bhsd->bhqd', w, v).transpose(0, 2, 1, 3).reshape(b, q_len, d)
+    return jnp.where(jnp.any(mask, -1)[:, None, None], self.o(out), 0.0)
+
+
 class DecoderBlock(nnx.Module):
   """Pre-norm: x += causal SelfAttn(LN x); x += CrossAttn(LN x, memory); x += FF(LN x)."""
 
-  def __init__(self, dim, heads, *, rngs: nnx.Rngs):
+  def __init__(self, dim, heads, ff_mult=4, *, rngs: nnx.Rngs):
     self.ln1, self.ln2, self.ln3 = (nnx.LayerNorm(dim, rngs=rngs) for _ in range(3))
-    self.self_attn = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False, keep_rngs=False)
-    self.cross_attn = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False, keep_rngs=False)
-    self.ff = MLP([dim, 4 * dim, dim], rngs=rngs)
+    self.self_attn = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False,
+                                            keep_rngs=False)
+    self.cross_attn = CrossAttention(dim, heads, rngs=rngs)
+    self.ff = MLP([dim, ff_mult * dim, dim], rngs=rngs)
 
-  def __call__(self, x, memory, memory_mask, causal):
+  def __call__(self, x, kv, memory_mask, causal):
     x = x + self.self_attn(self.ln1(x), mask=causal, decode=False)
-    cross = self.cross_attn(self.ln2(x), memory, mask=memory_mask[:, None, None, :], decode=False)
-    x = x + jnp.where(jnp.any(memory_mask, -1)[:, None, None], cross, 0.0)
+    x = x + self.cross_attn(self.ln2(x), kv, memory_mask)
     return x + self.ff(self.ln3(x))
 
 
 class Denoiser(nnx.Module):
-  def __init__(self, num_agents, horizon, history, dim, heads, layers, *, rngs: nnx.Rngs):
+  def __init__(self, num_agents, horizon, history, dim, heads, layers, ff_mult=4,
+               memory_stride=1, steps_per_token=1, *, rngs: nnx.Rngs):
+    if horizon % steps_per_token:
+      raise ValueError(f'denoiser: horizon {horizon} not divisible by steps_per_token '
+                       f'{steps_per_token}')
     self.num_agents, self.horizon, self.dim = num_agents, horizon, dim
-    self.in_proj = nnx.Linear(num_agents * 5, dim, rngs=rngs)
+    self.steps_per_token = steps_per_token
+    n_tok = horizon // steps_per_token
+    # memory keeps every memory_stride-th history step, always including the current one
+    self.memory_steps = tuple(range(history - 1, -1, -memory_stride))[::-1]
+    self.in_proj = nnx.Linear(steps_per_token * num_agents * 5, dim, rngs=rngs)
     self.k_mlp = MLP([dim, 2 * dim, dim], rngs=rngs)
     init = nnx.initializers.normal(0.02)
-    self.pos = nnx.Param(init(rngs.params(), (horizon + 1, dim)))
+    self.pos = nnx.Param(init(rngs.params(), (n_tok + 1, dim)))
     self.agent_pos = nnx.Param(init(rngs.params(), (num_agents, dim)))
-    self.time_pos = nnx.Param(init(rngs.params(), (history, dim)))
-    self.blocks = nnx.List([DecoderBlock(dim, heads, rngs=rngs) for _ in range(layers)])
+    self.time_pos = nnx.Param(init(rngs.params(), (len(self.memory_steps), dim)))
+    self.blocks = nnx.List([DecoderBlock(dim, heads, ff_mult, rngs=rngs) for _ in range(layers)])
     self.ln = nnx.LayerNorm(dim, rngs=rngs)
-    self.out = nnx.Linear(dim, num_agents * 5, rngs=rngs)
+    self.out = nnx.Linear(dim, steps_per_token * num_agents * 5, rngs=rngs)
 
   def memory(self, obs, obs_valid):
-    """O [B, A, H, D], valid [B, A, H] -> memory [B, A * H, D], mask [B, A * H]."""
+    """O [B, A, H, D], valid [B, A, H] -> (per-block cross-attention keys/values, mask [B, A*H'])
+    with H' the kept history steps (every memory_stride-th, ending at the current one).
+
+    Computed once per scene: every denoising step and every sample reuses it."""
+    steps = jnp.asarray(self.memory_steps)
+    obs, obs_valid = obs[:, :, steps], obs_valid[:, :, steps]
     b, a, h, d = obs.shape
     mem = obs + self.agent_pos[...][None, :, None] + self.time_pos[...][None, None]
-    mem = jnp.where(obs_valid[..., None], mem, 0.0)
-    return mem.reshape(b, a * h, d), obs_valid.reshape(b, a * h)
+    mem = jnp.where(obs_valid[..., None], mem, 0.0).reshape(b, a * h, d)
+    return tuple(blk.cross_attn.keys_values(mem) for blk in self.blocks), obs_valid.reshape(b, a * h)
 
   def __call__(self, x_k, k, memory, memory_mask, agent_mask):
     """x_k [B, A, T, 5] (normalised), k [B] -> x0_hat [B, A, T, 5]."""
     b, a, t, _ = x_k.shape
+    g = self.steps_per_token
+    n = t // g
     x_k = jnp.where(agent_mask[:, :, None, None], x_k, 0.0)
-    tokens = self.in_proj(x_k.transpose(0, 2, 1, 3).reshape(b, t, a * 5))     # [B, T, D]
+    tokens = self.in_proj(x_k.transpose(0, 2, 1, 3).reshape(b, n, g * a * 5))  # [B, T/g, D]
     k_tok = self.k_mlp(sinusoidal_embedding(k, self.dim))[:, None]            # [B, 1, D]
     x = jnp.concatenate([k_tok, tokens], 1) + self.pos[...][None]
-    causal = jnp.tril(jnp.ones((t + 1, t + 1), bool))[None, None]
-    for blk in self.blocks:
-      x = blk(x, memory, memory_mask, causal)
-    y = self.out(self.ln(x[:, 1:]))                                           # [B, T, A * 5]
+    causal = jnp.tril(jnp.ones((n + 1, n + 1), bool))[None, None]
+    for blk, kv in zip(self.blocks, memory):
+      x = blk(x, kv, memory_mask, causal)
+    y = self.out(self.ln(x[:, 1:]))                                           # [B, T/g, g*A*5]
     y = y.reshape(b, t, a, 5).transpose(0, 2, 1, 3)
     return jnp.where(agent_mask[:, :, None, None], y, 0.0)

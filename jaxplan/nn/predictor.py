@@ -32,6 +32,9 @@ class PredictorConfig:
   heads: int = 4
   gat_layers: int = 2
   denoiser_layers: int = 2
+  ff_mult: int = 4                # denoiser feed-forward width / dim
+  memory_stride: int = 1          # history steps kept in the denoiser's memory: every k-th
+  steps_per_token: int = 1        # future steps per denoiser token
   diffusion_steps: int = 100
   schedule: str = 'cosine'
   ddim_steps: int = 20
@@ -50,8 +53,8 @@ class PredictorConfig:
         raise ValueError(f'predictor config: unknown key {k!r}; known: {sorted(names)}')
       v = cfg[k]
       values[k] = tuple(v) if isinstance(v, (list, tuple)) else v
-    if 'fixed_weights' in values and not isinstance(values['fixed_weights'], tuple):
-      values['fixed_weights'] = tuple(sorted(dict(values['fixed_weights']).items()))
+    if 'fixed_weights' in cfg.keys():
+      values['fixed_weights'] = tuple(sorted(dict(cfg['fixed_weights']).items()))
     out = cls(**values)
     if out.encoder not in ENCODERS:
       raise ValueError(f'predictor config: encoder must be one of {sorted(ENCODERS)}, '
@@ -66,8 +69,8 @@ class PredictorConfig:
 
 
 class Encoding(NamedTuple):
-  memory: jax.Array         # [B, A * H, D]
-  memory_mask: jax.Array    # [B, A * H]
+  memory: tuple             # per denoiser block (keys, values), each [B, heads, A * H', D / heads]
+  memory_mask: jax.Array    # [B, A * H'] (H' history steps kept, see memory_stride)
   agent_mask: jax.Array     # [B, A] valid at the current step
   current: jax.Array        # [B, A, 5] current states (EV frame)
 
@@ -76,7 +79,8 @@ class PredictorNet(nnx.Module):
   def __init__(self, cfg: PredictorConfig, num_agents, history, horizon, *, rngs: nnx.Rngs):
     self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs)
     self.denoiser = Denoiser(num_agents, horizon, history, cfg.dim, cfg.heads,
-                             cfg.denoiser_layers, rngs=rngs)
+                             cfg.denoiser_layers, cfg.ff_mult, cfg.memory_stride,
+                             cfg.steps_per_token, rngs=rngs)
     self.controls = MLP([horizon * 5, 2 * cfg.dim, horizon * 2], rngs=rngs)
     self.weights = MLP([1, 32, len(LEARNED_WEIGHTS)], rngs=rngs)
 

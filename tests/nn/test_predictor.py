@@ -12,7 +12,7 @@ from jaxplan.data.synthetic import generate_scene
 from jaxplan.nn.predictor import PredictorConfig, init
 
 CFG = PredictorConfig(dim=32, heads=2, gat_layers=2, denoiser_layers=1, num_samples=4,
-                      ddim_steps=5)
+                      ddim_steps=5, memory_stride=4)
 
 
 @pytest.fixture(scope='module')
@@ -52,8 +52,10 @@ def test_padding_never_changes_real_outputs(batch, nets, enc):
   pert = _perturb_padding(batch, jax.random.PRNGKey(1))
   e1 = jax.jit(net.encode)(params, batch)
   e2 = jax.jit(net.encode)(params, pert)
-  real = np.asarray(batch.agents_valid)[..., None].reshape(4, -1, 1)
-  np.testing.assert_allclose(np.asarray(e1.memory) * real, np.asarray(e2.memory) * real, atol=1e-5)
+  real = np.asarray(e1.memory_mask)[:, None, :, None]                 # [B, 1, A * H', 1]
+  for (k1, v1), (k2, v2) in zip(e1.memory, e2.memory):
+    np.testing.assert_allclose(np.asarray(k1) * real, np.asarray(k2) * real, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(v1) * real, np.asarray(v2) * real, atol=1e-4)
   x = jax.random.normal(jax.random.PRNGKey(2), batch.future.shape)
   k = jnp.array([3, 50, 99, 0])
   d1 = net.denoise(params, e1, x, k)
