@@ -41,6 +41,22 @@ class Lane:
 
 
 @dataclasses.dataclass(frozen=True)
+class Boundary:
+  """A road line or road edge. polyline [P, 2] (P >= 2); type: WOMD RoadLineType 1..8 for lines,
+  8 + RoadEdgeType (9 boundary, 10 median) for edges, 0 unknown."""
+  id: int
+  polyline: np.ndarray
+  type: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class StopSign:
+  """A stop sign at position [2] controlling the given lane ids."""
+  position: np.ndarray
+  lanes: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
 class Scene:
   """One scenario. A agents, S steps.
 
@@ -49,6 +65,7 @@ class Scene:
   track_ids: [A] int, unique.  sdc_index: the EV's row.  dt: s.  current_index: the step "now".
   lanes: tuple of Lane (ids unique).  crosswalks: tuple of [Q, 2] polygons.
   signals: optional dict lane_id -> [S] int state (WOMD's numbering; 0 unknown).
+  boundaries: tuple of Boundary (road lines and edges).  stop_signs: tuple of StopSign.
   dropped: counts of what Scene.build removed, e.g. {'one_point_lanes': 1, 'dangling_ids': 3}.
   """
   tracks: np.ndarray
@@ -59,6 +76,8 @@ class Scene:
   lanes: tuple = ()
   crosswalks: tuple = ()
   signals: Optional[dict] = None
+  boundaries: tuple = ()
+  stop_signs: tuple = ()
   scenario_id: str = ''
   dropped: dict = dataclasses.field(default_factory=dict)
 
@@ -110,6 +129,11 @@ class Scene:
         if missing:
           raise ValueError(f'Scene {self.scenario_id!r}: field lanes: lane {lane.id} {rel} names '
                            f'unknown ids {missing[:5]} (use Scene.build to drop them)')
+    for b in self.boundaries:
+      pl = np.asarray(b.polyline)
+      if pl.ndim != 2 or pl.shape[1] != 2 or pl.shape[0] < 2 or not np.all(np.isfinite(pl)):
+        raise ValueError(f'Scene {self.scenario_id!r}: field boundaries: boundary {b.id} must be a '
+                         f'finite [P >= 2, 2] polyline, got {pl.shape}')
     for i, cw in enumerate(self.crosswalks):
       cw = np.asarray(cw)
       if cw.ndim != 2 or cw.shape[1] != 2 or cw.shape[0] < 3 or not np.all(np.isfinite(cw)):
@@ -117,9 +141,19 @@ class Scene:
                          f'[Q >= 3, 2] polygon, got {cw.shape}')
 
   @classmethod
-  def build(cls, *, lanes=(), crosswalks=(), **kwargs) -> 'Scene':
-    """Drops 1-point lanes, dangling edge ids and degenerate crosswalks, counting them."""
+  def build(cls, *, lanes=(), crosswalks=(), boundaries=(), stop_signs=(), **kwargs) -> 'Scene':
+    """Drops 1-point lanes and boundaries, dangling edge ids and degenerate crosswalks, counting
+    them."""
     dropped = dict(kwargs.pop('dropped', {}))
+    good_b = []
+    for b in boundaries:
+      pl = np.asarray(b.polyline, np.float64).reshape(-1, 2)
+      if pl.shape[0] >= 2 and np.all(np.isfinite(pl)):
+        good_b.append(dataclasses.replace(b, polyline=pl))
+      else:
+        dropped['short_boundaries'] = dropped.get('short_boundaries', 0) + 1
+    kwargs['boundaries'] = tuple(good_b)
+    kwargs['stop_signs'] = tuple(stop_signs)
     kept = []
     for lane in lanes:
       if np.asarray(lane.polyline).shape[0] < 2:

@@ -5,12 +5,14 @@ Keys (A agents, S steps, L lanes, C crosswalks):
   scenario_id (str), lane_ids [L], lane_speed_limits [L], lane_types [L],
   lane_points [sum P, 2] with lane_splits [L + 1] (lane i is points[splits[i]:splits[i+1]]),
   lane_<rel> / lane_<rel>_splits for rel in successors, predecessors, left, right (ragged id lists),
-  crosswalk_points [sum Q, 2] with crosswalk_splits [C + 1], dropped_keys / dropped_counts.
+  crosswalk_points [sum Q, 2] with crosswalk_splits [C + 1], dropped_keys / dropped_counts,
+  boundary_points / boundary_splits / boundary_ids / boundary_types (road lines and edges),
+  stop_sign_positions [K, 2] with stop_sign_lanes / stop_sign_lanes_splits.
 Signals, when present: signal_lane_ids [G], signal_states [G, S].
 """
 import numpy as np
 
-from jaxplan.scene import Lane, Scene
+from jaxplan.scene import Boundary, Lane, Scene, StopSign
 
 RELATIONS = ('successors', 'predecessors', 'left', 'right')
 
@@ -35,6 +37,13 @@ def save_scene(path, scene: Scene):
     out[f'lane_{rel}'], out[f'lane_{rel}_splits'] = flat.astype(np.int64), sp
   cw, cws = _ragged(list(scene.crosswalks))
   out['crosswalk_points'], out['crosswalk_splits'] = cw.reshape(-1, 2), cws
+  bp, bs = _ragged([b.polyline for b in scene.boundaries])
+  out['boundary_points'], out['boundary_splits'] = bp.reshape(-1, 2), bs
+  out['boundary_ids'] = np.array([b.id for b in scene.boundaries], np.int64)
+  out['boundary_types'] = np.array([b.type for b in scene.boundaries], np.int64)
+  out['stop_sign_positions'] = np.array([s.position for s in scene.stop_signs], np.float64).reshape(-1, 2)
+  sl, sls = _ragged([np.asarray(s.lanes, np.int64) for s in scene.stop_signs])
+  out['stop_sign_lanes'], out['stop_sign_lanes_splits'] = sl.astype(np.int64), sls
   out['dropped_keys'] = np.array(list(scene.dropped.keys()), dtype=str)
   out['dropped_counts'] = np.array(list(scene.dropped.values()), np.int64)
   if scene.signals:
@@ -65,7 +74,15 @@ def load_scene(path) -> Scene:
     if 'signal_lane_ids' in z.files:
       signals = {int(k): v for k, v in zip(z['signal_lane_ids'], z['signal_states'])}
     dropped = {str(k): int(v) for k, v in zip(get('dropped_keys'), get('dropped_counts'))}
+    boundaries, stop_signs = (), ()
+    if 'boundary_points' in z.files:       # absent in files written before boundaries existed
+      bp, bs = z['boundary_points'], z['boundary_splits']
+      boundaries = tuple(Boundary(int(i), bp[bs[k]:bs[k + 1]], int(t)) for k, (i, t) in
+                         enumerate(zip(z['boundary_ids'], z['boundary_types'])))
+      sl, sls = z['stop_sign_lanes'], z['stop_sign_lanes_splits']
+      stop_signs = tuple(StopSign(p, tuple(int(x) for x in sl[sls[k]:sls[k + 1]]))
+                         for k, p in enumerate(z['stop_sign_positions']))
     return Scene(tracks=get('tracks'), track_ids=get('track_ids'), sdc_index=int(get('sdc_index')),
                  dt=float(get('dt')), current_index=int(get('current_index')), lanes=tuple(lanes),
-                 crosswalks=crosswalks, signals=signals, scenario_id=str(get('scenario_id')),
-                 dropped=dropped)
+                 crosswalks=crosswalks, signals=signals, boundaries=boundaries,
+                 stop_signs=stop_signs, scenario_id=str(get('scenario_id')), dropped=dropped)

@@ -4,14 +4,15 @@
 `scenario/` format). A file in WOMD's `tf_example` format is recognised and refused with a
 clear message. Headings are wrapped (WOMD's are not, despite the proto comment), speed limits
 converted from mph, 1-point lanes and dangling lane ids dropped with counts (Scene.build).
-Road lines and edges are not kept: the lane graph and crosswalks are what the features use.
+Road lines and edges become `Scene.boundaries` (edge types offset by 8, as DIPP), stop signs
+`Scene.stop_signs`; lane neighbours keep their ids (index ranges are not kept).
 """
 import numpy as np
 from google.protobuf.message import DecodeError
 
 from jaxplan.data.tfrecord import TFRecordReader
 from jaxplan.data.womd_schema import Example, Scenario
-from jaxplan.scene import Lane, Scene
+from jaxplan.scene import Boundary, Lane, Scene, StopSign
 
 MPH = 0.44704
 
@@ -51,7 +52,7 @@ def parse_scenario(data: bytes, source: str = '<bytes>') -> Scene:
   ts = np.asarray(msg.timestamps_seconds)
   dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 0.1
   dt = round(dt, 2) if abs(dt - 0.1) < 0.02 else dt
-  lanes, crosswalks = [], []
+  lanes, crosswalks, boundaries, stop_signs = [], [], [], []
   for f in msg.map_features:
     if f.HasField('lane'):
       ln = f.lane
@@ -63,6 +64,13 @@ def parse_scenario(data: bytes, source: str = '<bytes>') -> Scene:
                         right=tuple(int(n.feature_id) for n in ln.right_neighbors)))
     elif f.HasField('crosswalk'):
       crosswalks.append(np.array([(p.x, p.y) for p in f.crosswalk.polygon]).reshape(-1, 2))
+    elif f.HasField('road_line') or f.HasField('road_edge'):
+      line = f.road_line if f.HasField('road_line') else f.road_edge
+      typ = int(line.type) + (0 if f.HasField('road_line') else 8)
+      boundaries.append(Boundary(int(f.id), np.array([(p.x, p.y) for p in line.polyline]), typ))
+    elif f.HasField('stop_sign'):
+      stop_signs.append(StopSign(np.array([f.stop_sign.position.x, f.stop_sign.position.y]),
+                                 tuple(int(i) for i in f.stop_sign.lane)))
   signals = {}
   for s, dms in enumerate(msg.dynamic_map_states):
     for ls in dms.lane_states:
@@ -72,6 +80,7 @@ def parse_scenario(data: bytes, source: str = '<bytes>') -> Scene:
                        sdc_index=int(msg.sdc_track_index), dt=dt,
                        current_index=int(msg.current_time_index), lanes=lanes,
                        crosswalks=crosswalks, signals=signals or None,
+                       boundaries=boundaries, stop_signs=stop_signs,
                        scenario_id=str(msg.scenario_id))
   except ValueError as e:
     raise WomdFormatError(f'{source}: {e}') from e
@@ -107,7 +116,17 @@ def scene_to_scenario_bytes(scene: Scene) -> bytes:
       f.lane.left_neighbors.add(feature_id=n)
     for n in lane.right:
       f.lane.right_neighbors.add(feature_id=n)
-  next_id = max([l.id for l in scene.lanes], default=0) + 1
+  for b in scene.boundaries:
+    f = msg.map_features.add(id=b.id)
+    line = f.road_edge if b.type > 8 else f.road_line
+    line.type = b.type - 8 if b.type > 8 else b.type
+    for x, y in b.polyline:
+      line.polyline.add(x=x, y=y)
+  next_id = max([l.id for l in scene.lanes] + [b.id for b in scene.boundaries], default=0) + 1
+  for i, ss in enumerate(scene.stop_signs):
+    f = msg.map_features.add(id=next_id + len(scene.crosswalks) + i)
+    f.stop_sign.position.x, f.stop_sign.position.y = float(ss.position[0]), float(ss.position[1])
+    f.stop_sign.lane.extend(ss.lanes)
   for i, cw in enumerate(scene.crosswalks):
     f = msg.map_features.add(id=next_id + i)
     for x, y in cw:

@@ -85,3 +85,20 @@ def test_corrupt_record_names_file_and_record(tmp_path):
   path.write_bytes(bytes(raw))
   with pytest.raises(TFRecordError, match=r'two.tfrecord: record 0 at byte 0: data CRC'):
     list(load_womd(path))
+
+
+@needs_real
+def test_boundaries_and_stop_signs_survive_both_formats(real_scene, tmp_path):
+  from jaxplan.data.scene_io import load_scene, save_scene
+  sc = real_scene
+  # 59 road lines + 28 road edges, one of them a single point (dropped, counted); 8 stop signs
+  assert len(sc.boundaries) == 86 and sc.dropped['short_boundaries'] == 1
+  assert sum(b.type > 8 for b in sc.boundaries) == 28 and len(sc.stop_signs) == 8
+  save_scene(tmp_path / 's.npz', sc)
+  for back in (load_scene(tmp_path / 's.npz'), parse_scenario(scene_to_scenario_bytes(sc))):
+    assert [(b.id, b.type) for b in back.boundaries] == [(b.id, b.type) for b in sc.boundaries]
+    for a, b in zip(back.boundaries, sc.boundaries):
+      np.testing.assert_allclose(a.polyline, b.polyline)
+    assert [s.lanes for s in back.stop_signs] == [s.lanes for s in sc.stop_signs]
+    np.testing.assert_allclose([s.position for s in back.stop_signs],
+                               [s.position for s in sc.stop_signs])
