@@ -21,4 +21,6 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/planner.py
+	$(BIN)/python bench/predictor.py
 	$(BIN)/python bench/data.py
+	$(BIN)/python bench/convert.py
