@@ -108,10 +108,6 @@ class Vehicle:
   ended: bool = False    # path ran off the map
   cache: tuple = None    # (path key, xy [P, 2], arc length [P]) of the concatenated path
 
-  @property
-  def path_end(self):
-    return self.offsets[-1]
-
 
 @dataclasses.dataclass
 class Pedestrian:
@@ -181,9 +177,6 @@ class Simulator:
   def pose(self, veh, s):
     x, y, h = self.poses_at(veh, [s])[0]
     return x, y, h
-
-  def path_points(self, veh, s0, length, step=1.0):
-    return self.poses_at(veh, s0 + step * np.arange(int(length / step) + 1))[:, :2]
 
   def position(self, veh):
     """(x, y, heading) including the lateral offset of a lane change in progress."""
