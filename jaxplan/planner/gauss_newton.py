@@ -10,6 +10,10 @@ Damping is Levenberg-style, lambda = damping * (mean diag(J^T J) + 1), so a swit
 never makes the system singular (DIPP's singular-Cholesky failure); a non-finite step is replaced
 by zero and reported in the stats instead of raising.
 
+The linear solve has a custom VJP (`spd_solve`) that reuses the Cholesky factor in the backward
+pass, so reverse mode (grad, vjp) is supported and fast; forward mode (jvp, jacfwd) through
+`solve` is not.
+
 Gradients: unrolled through every iteration (valid at any iteration count, as in training with 2
 iterations). Implicit differentiation would only be valid at a converged stationary point and
 would give zero gradient w.r.t. the initial guess u0, which the paper trains; so it is not used.
@@ -33,6 +37,33 @@ class Solution(NamedTuple):
   cost: jax.Array        # [] cost at u
   converged: jax.Array   # [] bool
   stats: SolveStats
+
+
+@jax.custom_vjp
+def spd_solve(a, b):
+  """x = a^{-1} b for symmetric positive definite a [n, n], b [n], by Cholesky.
+
+  The custom VJP reuses the factor: b_bar = a^{-1} x_bar and a_bar = -sym(b_bar x^T), one more
+  pair of triangular solves with a vector, instead of differentiating the factorisation (whose
+  matrix-valued triangular solves dominated the backward pass on CPU).
+  """
+  return _spd_solve_fwd(a, b)[0]
+
+
+def _spd_solve_fwd(a, b):
+  chol = jnp.linalg.cholesky(a)
+  x = jax.scipy.linalg.cho_solve((chol, True), b)
+  return x, (chol, x)
+
+
+def _spd_solve_bwd(res, x_bar):
+  chol, x = res
+  b_bar = jax.scipy.linalg.cho_solve((chol, True), x_bar)
+  a_bar = -0.5 * (jnp.outer(b_bar, x) + jnp.outer(x, b_bar))
+  return a_bar, b_bar
+
+
+spd_solve.defvjp(_spd_solve_fwd, _spd_solve_bwd)
 
 
 def normal_fn_from_residual(residual_fn: Callable) -> Callable:
@@ -80,8 +111,7 @@ def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: f
     best_u = jnp.where(better, u, best_u)
     best_cost = jnp.where(better, cost, best_cost)
     lam = damping * (jnp.trace(jtj) / n + 1.0)
-    chol = jnp.linalg.cholesky(jtj + lam * eye)
-    du = -jax.scipy.linalg.cho_solve((chol, True), jtr)
+    du = -spd_solve(jtj + lam * eye, jtr)
     finite = jnp.all(jnp.isfinite(du))
     du = jnp.where(finite & ~done, step_size * du, 0.0)
     stats = (cost, jnp.sqrt(jnp.sum(du * du)), done, finite)
