@@ -8,7 +8,6 @@ raw and physical controls agree (tanh is the identity to first order); beyond th
 keeps growing, so u never drifts into the saturated region where gradients vanish. It also makes
 these rows linear in u with a constant Jacobian, which `plan.make_structured_normal_fn` exploits (`CostTerm.kind`).
 """
-import math
 from typing import Callable, NamedTuple, Optional
 
 import jax.numpy as jnp
@@ -123,7 +122,7 @@ def _lane_rows(cfg, num_steps, num_samples):
 
 def _safety_rows(cfg, num_steps, num_samples):
   del num_steps
-  k_max = max(1, math.ceil(num_samples * cfg.cvar_delta - 1e-9))
+  k_max = cvar.static_k(num_samples, cfg.cvar_delta)
   return tuple(t - 1 for t in cfg.key_times for _ in range(k_max))
 
 

@@ -33,6 +33,11 @@ def top_k_mean(values, k, valid=None):
   return jnp.sum(w * xs, -1) / jnp.maximum(jnp.sum(w, -1), 1.0)
 
 
+def static_k(num_samples: int, delta: float) -> int:
+  """k_max = ceil(M * delta), at least 1: the static number of CVaR rows per key time."""
+  return max(1, math.ceil(num_samples * delta - 1e-9))
+
+
 def cvar_k(num_valid, delta):
   """k = ceil(M_valid * delta), at least 1 (integer array)."""
   return jnp.maximum(1, jnp.ceil(num_valid * delta - 1e-6).astype(jnp.int32))
@@ -45,7 +50,7 @@ def top_k_residuals(gaps, delta, sample_valid):
   k = ceil(M_valid * delta) are zero. Their sum equals (1/k) sum_t sum_{i<=k} gap^(i),t.
   """
   m = gaps.shape[-1]
-  k_max = max(1, math.ceil(m * delta - 1e-9))
+  k_max = static_k(m, delta)
   k = cvar_k(jnp.sum(sample_valid), delta)
   g = jnp.where(sample_valid[None, :], gaps, -jnp.inf)
   _, idx = jax.lax.top_k(jax.lax.stop_gradient(g), k_max)          # [K, k_max]

@@ -1,6 +1,5 @@
 """The planning problem: static settings (`PlannerConfig`) and per-scene arrays (`PlanContext`)."""
 import dataclasses
-import math
 from typing import Optional
 
 import flax.struct
@@ -31,10 +30,6 @@ class PlannerConfig:
   @property
   def bicycle(self) -> BicycleParams:
     return BicycleParams(self.dt, self.wheelbase, self.max_accel, self.max_steer)
-
-  def cvar_k(self, num_samples: int) -> int:
-    """k = ceil(M * delta), at least 1."""
-    return max(1, math.ceil(num_samples * self.cvar_delta - 1e-9))
 
   @classmethod
   def from_config(cls, cfg) -> 'PlannerConfig':
@@ -105,6 +100,6 @@ def make_context(ev_state, ev_size, route, speed_limit, agents, agents_size, age
   proj = project(jax.lax.stop_gradient(agents[:, :, key_idx, :2]), route)
   return PlanContext(
       ev_state=jnp.asarray(ev_state, agents.dtype), ev_size=jnp.asarray(ev_size, agents.dtype),
-      route=jnp.asarray(route, agents.dtype), speed_limit=jnp.asarray(speed_limit, agents.dtype), agents=agents,
+      route=route, speed_limit=jnp.asarray(speed_limit, agents.dtype), agents=agents,
       agents_size=agents_size, agents_valid=agents_valid, sample_valid=sample_valid,
       stop_s=stop_s, agents_s=proj.s, agents_l=proj.l)
