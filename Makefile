@@ -24,3 +24,4 @@ bench: $(STAMP)
 	$(BIN)/python bench/predictor.py
 	$(BIN)/python bench/data.py
 	$(BIN)/python bench/convert.py
+	$(BIN)/python bench/train.py

@@ -1,6 +1,11 @@
-"""Default config: small sizes that run on 2 CPU cores in minutes on synthetic data.
+"""Default config: small sizes that train on 2 CPU cores in minutes on synthetic data.
 
-Run: python main.py --out runs/main   (or: make main)
+Run: python train.py --config configs/default.py --workdir runs/default
+     (override any field: --config.batch_size 8 --config.train.num_steps 100)
+
+Variants (configs/*.py) import this module, call get_config() and override fields. The returned
+config is locked: assigning a key that does not exist raises, naming the key (use
+`with config.unlocked():` to add one on purpose).
 """
 import ml_collections
 
@@ -65,6 +70,7 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.ff_mult = 2                # denoiser feed-forward width / dim (paper-style: 4)
   p.memory_stride = 4          # denoiser memory keeps every 4th history step (paper-style: 1)
   p.steps_per_token = 2        # future steps per denoiser token (paper-style: 1)
+  p.agent_head = True          # per-agent output path added to the joint denoiser (not in paper)
   p.diffusion_steps = 100      # DDPM steps in training
   p.schedule = 'cosine'        # or 'linear'
   p.ddim_steps = 20            # DDIM steps at test
@@ -73,13 +79,71 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step
   p.fixed_weights = ml_collections.ConfigDict(dict(red_light=10.0, safety=10.0))
+  # Learned planner weights = weight_scale * 7 * softmax(logits): the planner's defaults at init.
+  p.weight_scale = get_planner_config().default_weights
   return p
+
+
+def get_input_config() -> ml_collections.ConfigDict:
+  """Where training and validation samples come from (jaxplan.data.pipeline)."""
+  i = ml_collections.ConfigDict()
+  i.source = 'synthetic'      # 'synthetic' (generated once, cached) or 'shards' (convert.py output)
+  i.train_dir = ''            # shards: folder of *.npz sample shards for training
+  i.val_dir = ''              # shards: folder for validation
+  i.train_scenes = 160        # synthetic: scenes in the training pool (3 windows each)
+  i.val_scenes = 12           # synthetic: held-out scenes (seeds disjoint from training)
+  i.scene_seed = 0            # synthetic: training scenes use seeds scene_seed + [0, train_scenes)
+  i.val_seed = 1_000_000      # synthetic: validation seeds start here
+  i.cache_dir = 'runs/cache'  # synthetic pools are written here once and reused
+  i.workers = 2               # processes generating synthetic scenes
+  i.shuffle_seed = 0
+  return i
+
+
+def get_train_config() -> ml_collections.ConfigDict:
+  """Optimisation and the two stages (pre-training the predictor, then joint training)."""
+  t = ml_collections.ConfigDict()
+  t.num_steps = 900           # total optimiser steps (or -1: num_epochs over the training set)
+  t.pretrain_steps = 600      # steps of stage 1 (diffusion pre-training alone)
+  t.num_epochs = -1.0         # used when num_steps == -1 (paper: 100 epochs)
+  t.pretrain_epochs = -1.0    # used when num_steps == -1 (paper: 80)
+  t.learning_rate = 1e-3      # peak (paper: 5e-4 at batch 512)
+  t.warmup_steps = 50         # linear warm-up (paper: 2000), then cosine decay to end_lr_factor
+  t.end_lr_factor = 0.05
+  t.clip_norm = 5.0           # global-norm gradient clipping
+  # Joint-stage loss: prediction * L_pred + cost * L_cost + planning * L_plan (+ denoise * DDPM).
+  # The paper has no DDPM term in the joint stage (denoise = 0 in configs/womd.py); the CPU
+  # default keeps it so the short pre-training does not drift away from multi-step sampling.
+  t.loss_weights = ml_collections.ConfigDict(dict(prediction=1.0, cost=1.0, planning=1.0,
+                                                  denoise=1.0))
+  t.cost_scale = 1e-3         # L_cost = cost_scale * mean planner cost (DIPP: 1e-3 / rows)
+  t.log_every = 25            # steps between logged training metrics
+  t.eval_every = 300          # steps between validations (and at the end)
+  t.checkpoint_every = 300    # steps between checkpoints (and at the end)
+  t.keep_checkpoints = 2      # latest K kept, plus the best by validation loss
+  t.async_checkpoints = True
+  return t
+
+
+def get_eval_config() -> ml_collections.ConfigDict:
+  """Validation during training and open-loop evaluation."""
+  e = ml_collections.ConfigDict()
+  e.batch_size = 18
+  e.num_samples = 10          # M
+  e.ddim_steps = 20
+  e.max_batches = -1          # -1: the whole split
+  return e
 
 
 def get_config() -> ml_collections.ConfigDict:
   config = ml_collections.ConfigDict()
   config.seed = 0
+  config.batch_size = 16       # global batch (split over devices)
   config.data = get_data_config()
+  config.input = get_input_config()
   config.planner = get_planner_config()
   config.predictor = get_predictor_config()
+  config.train = get_train_config()
+  config.eval = get_eval_config()
+  config.lock()
   return config

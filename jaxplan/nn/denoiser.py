@@ -73,7 +73,7 @@ class DecoderBlock(nnx.Module):
 
 class Denoiser(nnx.Module):
   def __init__(self, num_agents, horizon, history, dim, heads, layers, ff_mult=4,
-               memory_stride=1, steps_per_token=1, *, rngs: nnx.Rngs):
+               memory_stride=1, steps_per_token=1, agent_head=False, *, rngs: nnx.Rngs):
     if horizon % steps_per_token:
       raise ValueError(f'denoiser: horizon {horizon} not divisible by steps_per_token '
                        f'{steps_per_token}')
@@ -91,21 +91,26 @@ class Denoiser(nnx.Module):
     self.blocks = nnx.List([DecoderBlock(dim, heads, ff_mult, rngs=rngs) for _ in range(layers)])
     self.ln = nnx.LayerNorm(dim, rngs=rngs)
     self.out = nnx.Linear(dim, steps_per_token * num_agents * 5, rngs=rngs)
+    # Optional per-agent path: each agent's own current encoding -> its T x 5 actions, added to
+    # the joint tokens' output. Joint tokens must route all A agents through a few attention
+    # heads; at small widths that bottleneck dominates the error (see the closing note of #5).
+    self.agent_head = MLP([dim, 2 * dim, horizon * 5], rngs=rngs) if agent_head else None
 
   def memory(self, obs, obs_valid):
     """O [B, A, H, D], valid [B, A, H] -> (per-block cross-attention keys/values, mask [B, A*H'])
     with H' the kept history steps (every memory_stride-th, ending at the current one).
 
     Computed once per scene: every denoising step and every sample reuses it."""
-    steps = jnp.asarray(self.memory_steps)
+    steps = np.asarray(self.memory_steps)
     obs, obs_valid = obs[:, :, steps], obs_valid[:, :, steps]
     b, a, h, d = obs.shape
     mem = obs + self.agent_pos[...][None, :, None] + self.time_pos[...][None, None]
     mem = jnp.where(obs_valid[..., None], mem, 0.0).reshape(b, a * h, d)
     return tuple(blk.cross_attn.keys_values(mem) for blk in self.blocks), obs_valid.reshape(b, a * h)
 
-  def __call__(self, x_k, k, memory, memory_mask, agent_mask):
-    """x_k [B, A, T, 5] (normalised), k [B] -> x0_hat [B, A, T, 5]."""
+  def __call__(self, x_k, k, memory, memory_mask, agent_mask, agent_feat=None):
+    """x_k [B, A, T, 5] (normalised), k [B], agent_feat [B, A, D] (O at the current step, used by
+    the per-agent head) -> x0_hat [B, A, T, 5]."""
     b, a, t, _ = x_k.shape
     g = self.steps_per_token
     n = t // g
@@ -118,4 +123,6 @@ class Denoiser(nnx.Module):
       x = blk(x, kv, memory_mask, causal)
     y = self.out(self.ln(x[:, 1:]))                                           # [B, T/g, g*A*5]
     y = y.reshape(b, t, a, 5).transpose(0, 2, 1, 3)
+    if self.agent_head is not None:
+      y = y + self.agent_head(agent_feat).reshape(b, a, t, 5)
     return jnp.where(agent_mask[:, :, None, None], y, 0.0)

@@ -35,6 +35,7 @@ class PredictorConfig:
   ff_mult: int = 4                # denoiser feed-forward width / dim
   memory_stride: int = 1          # history steps kept in the denoiser's memory: every k-th
   steps_per_token: int = 1        # future steps per denoiser token
+  agent_head: bool = False        # add a per-agent output head to the joint denoiser
   diffusion_steps: int = 100
   schedule: str = 'cosine'
   ddim_steps: int = 20
@@ -43,6 +44,10 @@ class PredictorConfig:
   clip: float = 5.0
   action_scale: tuple = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dth, dvx, dvy)
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
+  # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
+  # they trade off against each other but cannot all collapse to 0 under the cost loss.
+  weight_scale: tuple = (('acc', 1.0), ('jerk', 1.0), ('lane_heading', 10.0), ('lane_xy', 2.0),
+                         ('speed', 1.0), ('steer', 1.0), ('steer_rate', 1.0))
 
   @classmethod
   def from_config(cls, cfg) -> 'PredictorConfig':
@@ -53,8 +58,9 @@ class PredictorConfig:
         raise ValueError(f'predictor config: unknown key {k!r}; known: {sorted(names)}')
       v = cfg[k]
       values[k] = tuple(v) if isinstance(v, (list, tuple)) else v
-    if 'fixed_weights' in cfg.keys():
-      values['fixed_weights'] = tuple(sorted(dict(cfg['fixed_weights']).items()))
+    for key in ('fixed_weights', 'weight_scale'):
+      if key in cfg.keys():
+        values[key] = tuple(sorted(dict(cfg[key]).items()))
     out = cls(**values)
     if out.encoder not in ENCODERS:
       raise ValueError(f'predictor config: encoder must be one of {sorted(ENCODERS)}, '
@@ -63,6 +69,10 @@ class PredictorConfig:
       raise ValueError(f'predictor config: schedule must be one of {sorted(diffusion.SCHEDULES)}')
     if out.dim % out.heads:
       raise ValueError(f'predictor config: dim {out.dim} not divisible by heads {out.heads}')
+    scale = dict(out.weight_scale)
+    if set(scale) != set(LEARNED_WEIGHTS) or min(scale.values()) <= 0:
+      raise ValueError(f'predictor config: weight_scale needs a positive value for each of '
+                       f'{LEARNED_WEIGHTS}, got {scale}')
     if len(out.action_scale) != 5 or min(out.action_scale) <= 0:
       raise ValueError('predictor config: action_scale needs 5 positive values')
     return out
@@ -73,6 +83,7 @@ class Encoding(NamedTuple):
   memory_mask: jax.Array    # [B, A * H'] (H' history steps kept, see memory_stride)
   agent_mask: jax.Array     # [B, A] valid at the current step
   current: jax.Array        # [B, A, 5] current states (EV frame)
+  agent_feat: jax.Array     # [B, A, D] encoder output at the current step (per-agent head)
 
 
 class PredictorNet(nnx.Module):
@@ -80,7 +91,7 @@ class PredictorNet(nnx.Module):
     self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs)
     self.denoiser = Denoiser(num_agents, horizon, history, cfg.dim, cfg.heads,
                              cfg.denoiser_layers, cfg.ff_mult, cfg.memory_stride,
-                             cfg.steps_per_token, rngs=rngs)
+                             cfg.steps_per_token, cfg.agent_head, rngs=rngs)
     self.controls = MLP([horizon * 5, 2 * cfg.dim, horizon * 2], rngs=rngs)
     self.weights = MLP([1, 32, len(LEARNED_WEIGHTS)], rngs=rngs)
 
@@ -103,11 +114,12 @@ class Predictor:
     net = self._net(params)
     obs, agent_mask = net.encoder(batch)
     memory, mem_mask = net.denoiser.memory(obs, batch.agents_valid)
-    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1])
+    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], obs[:, :, -1])
 
   def denoise(self, params, enc: Encoding, x_k, k):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
-    return self._net(params).denoiser(x_k, k, enc.memory, enc.memory_mask, enc.agent_mask)
+    return self._net(params).denoiser(x_k, k, enc.memory, enc.memory_mask, enc.agent_mask,
+                                      enc.agent_feat)
 
   def normalise(self, actions):
     return actions / jnp.asarray(self.cfg.action_scale)
@@ -158,10 +170,13 @@ class Predictor:
     return self._net(params).controls(x).reshape(b, self.horizon, 2)
 
   def cost_weights(self, params):
-    """Planner weights: learned ones positive (softplus of an MLP on a fixed dummy input),
-    collision (safety) and red-light weights fixed from the config."""
+    """Planner weights. Learned: scale_i * n * softmax(MLP(dummy input 1))_i over the n learned
+    terms (equal to weight_scale when the logits are equal); collision (safety) and red-light
+    weights fixed from the config."""
     raw = self._net(params).weights(jnp.ones((1, 1)))[0]
-    w = {n: jax.nn.softplus(raw[i]) for i, n in enumerate(LEARNED_WEIGHTS)}
+    share = jax.nn.softmax(raw) * len(LEARNED_WEIGHTS)
+    scale = dict(self.cfg.weight_scale)
+    w = {n: scale[n] * share[i] for i, n in enumerate(LEARNED_WEIGHTS)}
     w.update({n: jnp.asarray(v, jnp.float32) for n, v in self.cfg.fixed_weights})
     return w
 

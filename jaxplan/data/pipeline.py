@@ -1,0 +1,154 @@
+"""Input pipeline: grain datasets over sample shards (converted WOMD / AV2, or a cached synthetic
+pool), deterministic shuffling by seed, per-process sharding, checkpointable iterator state.
+
+    source = make_source(config, 'train')          # random access: len(source), source[i] -> dict
+    it = train_iterator(source, config)            # infinite, batches of the per-process batch
+    batch = to_batch(next(it))                     # Batch [B, ...] (numpy)
+    state = it.get_state(); it.set_state(state)    # exact resume (saved with the checkpoint)
+
+The synthetic default generates its scenes once (parallel workers, `jaxplan.data.convert`) into
+`input.cache_dir/synthetic-<hash>/<split>` and reuses them; the hash covers the feature config and
+the seeds, so a changed config never reads a stale pool.
+"""
+import functools
+import glob
+import hashlib
+import json
+import os
+
+import grain
+import jax
+import numpy as np
+
+from jaxplan.batch import FIELDS, Batch
+from jaxplan.data.features import FeatureConfig
+
+
+class ShardSource:
+  """Random-access source over a folder of `.npz` sample shards (grain RandomAccessDataSource).
+
+  Shard lengths are read once; shards are decompressed lazily and kept in a small LRU cache, so
+  memory stays bounded for large converted datasets.
+  """
+
+  def __init__(self, directory: str, cache_shards: int = 8):
+    self.directory = directory
+    if not os.path.isdir(directory):
+      raise FileNotFoundError(f'data directory {directory!r} does not exist (set input.train_dir '
+                              f'/ input.val_dir to the output of python -m jaxplan.data.convert)')
+    self.paths = sorted(glob.glob(os.path.join(directory, '*.npz')))
+    if not self.paths:
+      raise FileNotFoundError(f'data directory {directory!r} holds no .npz sample shards')
+    lengths = []
+    for p in self.paths:
+      with np.load(p) as z:
+        if 'speed_limit' not in z.files:
+          raise ValueError(f'{p}: not a sample shard (no speed_limit field)')
+        lengths.append(len(z['speed_limit']))
+    self.offsets = np.concatenate([[0], np.cumsum(lengths)])
+    self._load = functools.lru_cache(maxsize=cache_shards)(self._read)
+
+  def _read(self, i):
+    with np.load(self.paths[i]) as z:
+      missing = [f for f in FIELDS if f not in z.files]
+      if missing:
+        raise ValueError(f'{self.paths[i]}: not a sample shard (missing {missing[:3]})')
+      return {f: z[f] for f in FIELDS}
+
+  def __len__(self):
+    return int(self.offsets[-1])
+
+  def __getitem__(self, index):
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f'{self.directory}: sample {index} out of range [0, {len(self)})')
+    s = int(np.searchsorted(self.offsets, index, side='right')) - 1
+    arrays = self._load(s)
+    return {f: a[index - self.offsets[s]] for f, a in arrays.items()}
+
+  def __repr__(self):
+    return f'ShardSource({self.directory!r}, {len(self.paths)} shards, {len(self)} samples)'
+
+
+def synthetic_pool(cfg, split: str, progress: bool = True) -> str:
+  """Generates (once) and returns the folder of the synthetic `split` pool ('train' or 'val')."""
+  from jaxplan.data import convert
+  inp = cfg.input
+  n, first = ((inp.train_scenes, inp.scene_seed) if split == 'train'
+              else (inp.val_scenes, inp.val_seed))
+  if n <= 0:
+    raise ValueError(f'input.{split}_scenes must be > 0 for the synthetic source, got {n}')
+  fcfg = FeatureConfig.from_config(cfg.data)
+  key = json.dumps({'features': repr(fcfg), 'first': first, 'n': n,
+                    'synthetic': dict(cfg.data.synthetic)}, sort_keys=True)
+  out = os.path.join(inp.cache_dir, 'synthetic-' + hashlib.sha1(key.encode()).hexdigest()[:10],
+                     split)
+  if os.path.exists(os.path.join(out, 'summary.json')):
+    return out
+  seeds = list(range(first, first + n))
+  chunk = max(1, -(-n // (4 * max(1, inp.workers))))
+  items = [seeds[i:i + chunk] for i in range(0, n, chunk)]
+  convert.run('synthetic', items, out, workers=inp.workers, skip_corrupt=False, fcfg=fcfg,
+              progress=progress)
+  return out
+
+
+def make_source(cfg, split: str, progress: bool = True) -> ShardSource:
+  """The random-access source of a split ('train' or 'val') as the config says."""
+  inp = cfg.input
+  if inp.source == 'synthetic':
+    return ShardSource(synthetic_pool(cfg, split, progress))
+  if inp.source == 'shards':
+    d = inp.train_dir if split == 'train' else inp.val_dir
+    if not d:
+      raise ValueError(f'input.source is "shards" but input.{split}_dir is empty')
+    return ShardSource(d)
+  raise ValueError(f'input.source must be "synthetic" or "shards", got {inp.source!r}')
+
+
+def _stack(samples):
+  return {f: np.stack([s[f] for s in samples]) for f in FIELDS}
+
+
+def process_batch_size(global_batch: int) -> int:
+  n = jax.process_count()
+  if global_batch % n:
+    raise ValueError(f'batch_size {global_batch} is not divisible by {n} processes')
+  return global_batch // n
+
+
+def train_iterator(source, cfg, process_index=None, process_count=None):
+  """Infinite iterator of per-process training batches (dicts of numpy [b, ...]).
+
+  Reshuffled every epoch from `input.shuffle_seed`; each process reads a disjoint slice of
+  every epoch (process_index::process_count), so the global batch is the same for any number of
+  processes. `get_state()` / `set_state()` give exact resume.
+  """
+  pi = jax.process_index() if process_index is None else process_index
+  pc = jax.process_count() if process_count is None else process_count
+  b = cfg.batch_size // pc
+  if len(source) < cfg.batch_size:
+    raise ValueError(f'{source}: {len(source)} samples, fewer than batch_size {cfg.batch_size}')
+  ds = grain.MapDataset.source(source).shuffle(seed=cfg.input.shuffle_seed).repeat(None)
+  # Global batches of consecutive shuffled samples; process pi takes its contiguous part.
+  ds = ds.batch(cfg.batch_size, batch_fn=lambda xs: _stack(xs[pi * b:(pi + 1) * b]))
+  return iter(ds.to_iter_dataset())
+
+
+def eval_batches(source, batch_size: int, max_batches: int = -1):
+  """Ordered batches of a split (the last one padded by repetition) with a validity mask.
+
+  Yields (dict of numpy [batch_size, ...], valid [batch_size] bool).
+  """
+  n = len(source)
+  nb = -(-n // batch_size)
+  if max_batches > 0:
+    nb = min(nb, max_batches)
+  for i in range(nb):
+    idx = np.arange(i * batch_size, (i + 1) * batch_size)
+    valid = idx < n
+    yield _stack([source[int(j)] for j in np.where(valid, idx, n - 1)]), valid
+
+
+def to_batch(arrays) -> Batch:
+  return Batch(**arrays)

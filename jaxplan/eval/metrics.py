@@ -1,0 +1,147 @@
+"""Evaluation metrics: pure jnp, batched over [B], masks respected. One implementation, used by
+validation during training, open-loop and closed-loop evaluation.
+
+Definitions follow DIPP's evaluation code (../shared/reference/dipp-gameformer.md, section 1.6)
+unless stated; where DIPP has a bug we say so and do what it meant.
+"""
+import jax.numpy as jnp
+
+from jaxplan.data.geometry import box_corners, boxes_overlap
+
+L2_STEPS = {'1s': 9, '3s': 29, '5s': 49}   # 0-based future indices (DIPP: error[9], [29], [49])
+
+
+def displacement(pred_xy, gt_xy):
+  """||pred - gt|| per step: [..., T, 2] x2 -> [..., T]."""
+  return jnp.linalg.norm(pred_xy - gt_xy, axis=-1)
+
+
+def planning_l2(plan_xy, gt_xy, valid, steps=L2_STEPS):
+  """Planned EV vs logged EV at fixed horizons.
+
+  Args: plan_xy, gt_xy [B, T, 2]; valid [B, T].
+  Returns: dict name -> ([B] L2, [B] valid) for each horizon, plus 'mean' (ADE over valid steps).
+  """
+  err = displacement(plan_xy, gt_xy)
+  out = {k: (err[:, i], valid[:, i]) for k, i in steps.items()}
+  v = valid.astype(err.dtype)
+  out['mean'] = ((err * v).sum(-1) / jnp.maximum(v.sum(-1), 1.0), valid.any(-1))
+  return out
+
+
+def min_ade_fde(samples_xy, gt_xy, valid):
+  """Joint minADE / minFDE over M sampled futures of the surrounding agents.
+
+  For sample m, ADE_m is the mean displacement over every valid (agent, step) of the scene and
+  FDE_m the mean final-step displacement over agents whose final step is valid; minADE = min_m
+  ADE_m and minFDE = min_m FDE_m (each minimised on its own, as the paper reports them). A joint
+  metric: all agents of a scene must be right in the same sample.
+
+  Args:
+    samples_xy: [B, M, N, T, 2]; gt_xy: [B, N, T, 2]; valid: [B, N, T].
+  Returns:
+    (min_ade [B], min_fde [B], scene_valid [B]).
+  """
+  err = displacement(samples_xy, gt_xy[:, None])                      # [B, M, N, T]
+  v = valid[:, None].astype(err.dtype)
+  ade = (err * v).sum((-1, -2)) / jnp.maximum(v.sum((-1, -2)), 1.0)    # [B, M]
+  vf = v[..., -1]
+  fde = (err[..., -1] * vf).sum(-1) / jnp.maximum(vf.sum(-1), 1.0)
+  return ade.min(1), fde.min(1), valid.any((-1, -2))
+
+
+def _boxes(traj, size):
+  """traj [..., T, >=3], size [..., 2] -> corners [..., T, 4, 2]."""
+  return box_corners(traj[..., 0], traj[..., 1], traj[..., 2], size[..., None, 0],
+                     size[..., None, 1], xp=jnp)
+
+
+def circle_centers(traj, size):
+  """DIPP's circle decomposition: up to 5 centres along the heading, [..., T, 5, 2] and a mask
+  [..., 5]: L < 4 -> 2 centres at +-(L - W)/2; 4 <= L < 8 -> 3 (centre too); L >= 8 -> 5
+  (also +-(L - W)/4)."""
+  length, width = size[..., 0], size[..., 1]
+  off = (length - width)[..., None] * jnp.array([0.0, 0.5, -0.5, 0.25, -0.25])  # [..., 5]
+  use = jnp.stack([length >= 4, jnp.ones_like(length, bool), jnp.ones_like(length, bool),
+                   length >= 8, length >= 8], -1)
+  h = traj[..., 2:3]
+  c = traj[..., None, :2] + off[..., None, :, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
+  return c, use
+
+
+def collision(plan, ev_size, agents, agents_size, valid, method: str = 'box'):
+  """Collision of the planned EV with the logged agents at every future step.
+
+  Args:
+    plan: [B, T, >=3] planned EV (x, y, heading). ev_size: [B, 2] (length, width).
+    agents: [B, N, T, >=3] logged futures. agents_size: [B, N, 2]. valid: [B, N, T].
+    method: 'box' (oriented boxes, separating axes; touching counts) or 'circle' (DIPP: circle
+      centres closer than (W_ev + W_agent) / sqrt(3.8)).
+  Returns:
+    (collided [B] bool, first_step [B] int: the first colliding step, T if none).
+  """
+  if method == 'box':
+    hit = boxes_overlap(_boxes(plan, ev_size)[:, None], _boxes(agents, agents_size), xp=jnp)
+  elif method == 'circle':
+    ce, ue = circle_centers(plan, ev_size)                             # [B, T, 5, 2], [B, 5]
+    ca, ua = circle_centers(agents, agents_size)                       # [B, N, T, 5, 2]
+    d = jnp.linalg.norm(ce[:, None, :, :, None] - ca[:, :, :, None], axis=-1)  # [B,N,T,5,5]
+    thr = (ev_size[:, None, 1] + agents_size[..., 1]) / jnp.sqrt(3.8)  # [B, N]
+    pair = ue[:, None, None, :, None] & ua[:, :, None, None, :]
+    hit = jnp.any((d < thr[..., None, None, None]) & pair, (-1, -2))
+  else:
+    raise ValueError(f"collision method must be 'box' or 'circle', got {method!r}")
+  hit = jnp.any(hit & valid, 1)                                        # [B, T]
+  t = hit.shape[-1]
+  first = jnp.where(hit.any(-1), jnp.argmax(hit, -1), t)
+  return hit.any(-1), first
+
+
+def route_distance(points, route):
+  """Distance from points [B, T, 2] to the route polyline [B, R, >=2] (segments, not vertices)."""
+  a, b = route[:, None, :-1, :2], route[:, None, 1:, :2]               # [B, 1, R-1, 2]
+  p = points[:, :, None]
+  ab = b - a
+  t = jnp.clip(((p - a) * ab).sum(-1) / jnp.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+  return jnp.linalg.norm(a + t[..., None] * ab - p, axis=-1).min(-1)   # [B, T]
+
+
+def off_route(plan_xy, route, valid=None, threshold: float = 5.0):
+  """Any (valid) planned point more than `threshold` m from the route: [B] bool (DIPP: 5 m)."""
+  far = route_distance(plan_xy, route) > threshold
+  if valid is not None:
+    far = far & valid
+  return far.any(-1)
+
+
+def dynamics(traj, valid, dt: float = 0.1):
+  """Mean absolute dynamics of a trajectory, DIPP's definitions plus the curvature one.
+
+  From positions only (as DIPP's `check_dynamics`): v = diff(xy) / dt; theta = heading at the
+  later step; lon / lat = v in the body frame; acc = diff(lon) / dt; jerk = diff(lon, 2) / dt^2;
+  lat_acc = diff(lat) / dt (DIPP: the derivative of the body-frame lateral velocity, which is
+  ~0 on a circle at constant speed); lat_acc_curv = |v| * yaw rate = v^2 * curvature.
+
+  Args: traj [B, T, >=3] (x, y, heading); valid [B, T].
+  Returns: dict name -> ([B] mean |.| over windows whose steps are all valid, [B] valid).
+  """
+  xy, th = traj[..., :2], traj[..., 2]
+  vel = jnp.diff(xy, axis=1) / dt                                      # [B, T-1, 2]
+  c, s = jnp.cos(th[:, 1:]), jnp.sin(th[:, 1:])
+  lon = vel[..., 0] * c + vel[..., 1] * s
+  lat = vel[..., 1] * c - vel[..., 0] * s
+  v2 = valid[:, 1:] & valid[:, :-1]                                    # [B, T-1]
+  v3 = v2[:, 1:] & v2[:, :-1]
+  v4 = v3[:, 1:] & v3[:, :-1]
+  speed = jnp.linalg.norm(vel, axis=-1)
+  yaw = jnp.diff(jnp.unwrap(th, axis=1), axis=1) / dt
+  vals = {'acc': (jnp.diff(lon, axis=1) / dt, v3),
+          'jerk': (jnp.diff(lon, n=2, axis=1) / dt ** 2, v4),
+          'lat_acc': (jnp.diff(lat, axis=1) / dt, v3),
+          'lat_acc_curv': (speed * yaw, v2)}
+  out = {}
+  for k, (x, ok) in vals.items():
+    w = ok.astype(x.dtype)
+    out[k] = ((jnp.abs(jnp.where(ok, x, 0.0)) * w).sum(-1) / jnp.maximum(w.sum(-1), 1.0),
+              ok.any(-1))
+  return out

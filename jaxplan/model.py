@@ -1,0 +1,85 @@
+"""Predictor + planner: the function the paper trains end to end and evaluates.
+
+    model = PlanningModel.create(config, batch, key) -> (model, params)
+    actions = model.net.sample(params, model.net.encode(params, batch), key)   # [B, M, A, T, 5]
+    result, sa_states = model.plan(params, batch, actions, model.test)
+
+`PlanningModel` is a frozen (hashable) dataclass of static pieces; everything that changes in
+training is in `params`. Swap a piece in a REPL with `dataclasses.replace(model, planner=...)`.
+"""
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from jaxplan import diffusion
+from jaxplan.nn import predictor as predictor_lib
+from jaxplan.planner import PlannerConfig, plan as plan_fn
+
+
+class SolverSettings(NamedTuple):
+  iterations: int
+  step_size: float
+  tol: float
+
+  @classmethod
+  def from_config(cls, c) -> 'SolverSettings':
+    out = cls(int(c.iterations), float(c.step_size), float(c.tol))
+    if out.iterations < 1 or not 0 < out.step_size <= 1 or out.tol < 0:
+      raise ValueError(f'planner config: solver settings need iterations >= 1, 0 < step_size <= 1, '
+                       f'tol >= 0; got {dict(c)}')
+    return out
+
+
+def ev_state(batch):
+  """[B, 4] EV state (x, y, heading, speed) at the current step, EV frame."""
+  cur = batch.agents[:, 0, -1]
+  return jnp.stack([cur[:, 0], cur[:, 1], cur[:, 2], jnp.hypot(cur[:, 3], cur[:, 4])], -1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanningModel:
+  net: predictor_lib.Predictor
+  planner: PlannerConfig
+  train: SolverSettings          # DIPP/paper: 2 iterations, step 0.4
+  test: SolverSettings           # 50 iterations, step 0.2, tol 1e-2
+  fixed_weights: Optional[tuple] = None   # ((name, value), ...): ablation "fixed cost weights"
+
+  @classmethod
+  def create(cls, config, batch, key):
+    """Builds the predictor for batches shaped like `batch`; returns (model, params)."""
+    net, params = predictor_lib.init(key, batch,
+                                     predictor_lib.PredictorConfig.from_config(config.predictor))
+    return cls(net, PlannerConfig.from_config(config.planner),
+               SolverSettings.from_config(config.planner.train),
+               SolverSettings.from_config(config.planner.test)), params
+
+  def weights(self, params) -> dict:
+    """Planner weights for the configured terms (learned unless `fixed_weights` is set)."""
+    w = dict(self.fixed_weights) if self.fixed_weights else self.net.cost_weights(params)
+    return {k: jnp.asarray(v, jnp.float32) for k, v in w.items() if k in self.planner.terms}
+
+  def plan(self, params, batch, actions, settings: SolverSettings, *, u0=None,
+           sample_valid=None):
+    """Plans against M predicted joint futures.
+
+    Args:
+      batch: Batch [B, ...]. actions: [B, M, A, T, 5] predicted actions (physical units), EV at
+        agent 0. settings: solver settings (self.train or self.test).
+      u0: optional [B, T, 2] initial controls; default: the control MLP on sample 0's EV actions.
+      sample_valid: optional [B, M] bool.
+
+    Returns:
+      (PlanResult with states [B, T, 4], predicted states [B, M, A, T, 5]).
+    """
+    cur = batch.agents[:, :, -1]
+    states = diffusion.actions_to_states(cur[:, None], actions)
+    if u0 is None:
+      u0 = self.net.initial_controls(params, actions[:, 0, 0])
+    res = plan_fn(ev_state(batch), u0, states[:, :, 1:, :, :3], batch.agents_size[:, 1:],
+                  batch.agents_valid[:, 1:, -1], batch.route, batch.speed_limit,
+                  self.weights(params), cfg=self.planner, ev_size=batch.agents_size[:, 0],
+                  iterations=settings.iterations, step_size=settings.step_size, tol=settings.tol,
+                  sample_valid=sample_valid)
+    return res, states

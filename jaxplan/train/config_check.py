@@ -1,0 +1,72 @@
+"""Checks a training config before anything compiles; errors name the key."""
+import jax
+
+from jaxplan.model import SolverSettings
+from jaxplan.nn.predictor import PredictorConfig
+from jaxplan.planner import PlannerConfig
+
+LOSS_TERMS = ('prediction', 'cost', 'planning', 'denoise')
+
+
+class ConfigError(ValueError):
+  pass
+
+
+def _need(cond, key, msg, value):
+  if not cond:
+    raise ConfigError(f'config.{key}: {msg}, got {value!r}')
+
+
+def check_config(config, num_devices: int = None):
+  """Raises ConfigError naming the first bad key; returns the config unchanged."""
+  n_dev = jax.device_count() if num_devices is None else num_devices
+  b = config.batch_size
+  _need(isinstance(b, int) and b > 0, 'batch_size', 'must be a positive integer', b)
+  _need(b % n_dev == 0, 'batch_size', f'must be divisible by the {n_dev} devices', b)
+  t = config.train
+  if t.num_steps == -1:
+    _need(t.num_epochs > 0, 'train.num_epochs', 'must be > 0 when train.num_steps is -1',
+          t.num_epochs)
+    _need(0 <= t.pretrain_epochs <= t.num_epochs, 'train.pretrain_epochs',
+          'must be in [0, train.num_epochs]', t.pretrain_epochs)
+  else:
+    _need(t.num_steps > 0, 'train.num_steps', 'must be > 0 (or -1 to use train.num_epochs)',
+          t.num_steps)
+    _need(0 <= t.pretrain_steps <= t.num_steps, 'train.pretrain_steps',
+          'must be in [0, train.num_steps]', t.pretrain_steps)
+  _need(t.learning_rate > 0, 'train.learning_rate', 'must be > 0', t.learning_rate)
+  _need(0 <= t.end_lr_factor <= 1, 'train.end_lr_factor', 'must be in [0, 1]', t.end_lr_factor)
+  _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)
+  _need(t.cost_scale > 0, 'train.cost_scale', 'must be > 0', t.cost_scale)
+  _need(t.clip_norm > 0, 'train.clip_norm', 'must be > 0', t.clip_norm)
+  for k in ('log_every', 'eval_every', 'checkpoint_every', 'keep_checkpoints'):
+    _need(t[k] >= 1, f'train.{k}', 'must be >= 1', t[k])
+  for k, v in t.loss_weights.items():
+    _need(k in LOSS_TERMS, f'train.loss_weights.{k}', f'unknown loss term (known: {LOSS_TERMS})',
+          k)
+    _need(v >= 0, f'train.loss_weights.{k}', 'must be >= 0', v)
+  i = config.input
+  _need(i.source in ('synthetic', 'shards'), 'input.source', 'must be "synthetic" or "shards"',
+        i.source)
+  if i.source == 'synthetic':
+    _need(i.train_scenes > 0, 'input.train_scenes', 'must be > 0', i.train_scenes)
+    _need(i.val_scenes > 0, 'input.val_scenes', 'must be > 0', i.val_scenes)
+    _need(i.val_seed >= i.scene_seed + i.train_scenes or i.val_seed + i.val_scenes <= i.scene_seed,
+          'input.val_seed', 'validation seeds overlap the training seeds', i.val_seed)
+  else:
+    _need(bool(i.train_dir), 'input.train_dir', 'is required when input.source is "shards"',
+          i.train_dir)
+    _need(bool(i.val_dir), 'input.val_dir', 'is required when input.source is "shards"', i.val_dir)
+  e = config.eval
+  _need(e.batch_size > 0, 'eval.batch_size', 'must be > 0', e.batch_size)
+  _need(e.num_samples >= 1, 'eval.num_samples', 'must be >= 1', e.num_samples)
+  _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
+  for name, fn in (('predictor', lambda: PredictorConfig.from_config(config.predictor)),
+                   ('planner', lambda: PlannerConfig.from_config(config.planner)),
+                   ('planner.train', lambda: SolverSettings.from_config(config.planner.train)),
+                   ('planner.test', lambda: SolverSettings.from_config(config.planner.test))):
+    try:
+      fn()
+    except (ValueError, TypeError) as err:
+      raise ConfigError(f'config.{name}: {err}') from None
+  return config

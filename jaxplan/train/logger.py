@@ -1,0 +1,72 @@
+"""Metric logging: a CSV of every logged value (long format: step, split, name, value),
+TensorBoard event files (tensorboardX, no TensorFlow), and a PNG of the curves."""
+import csv
+import os
+
+import numpy as np
+
+
+class MetricLogger:
+  def __init__(self, workdir: str, tensorboard: bool = True, enabled: bool = True):
+    self.enabled = enabled
+    self.path = os.path.join(workdir, 'metrics.csv')
+    self.writer = None
+    if not enabled:
+      return
+    os.makedirs(workdir, exist_ok=True)
+    new = not os.path.exists(self.path)
+    self._f = open(self.path, 'a', newline='')
+    self._csv = csv.writer(self._f)
+    if new:
+      self._csv.writerow(['step', 'split', 'name', 'value'])
+    if tensorboard:
+      from tensorboardX import SummaryWriter
+      self.writer = SummaryWriter(os.path.join(workdir, 'tensorboard'))
+
+  def write(self, step: int, split: str, metrics: dict):
+    if not self.enabled:
+      return
+    for k, v in metrics.items():
+      v = float(v)
+      self._csv.writerow([int(step), split, k, repr(v)])
+      if self.writer is not None:
+        self.writer.add_scalar(f'{split}/{k}', v, int(step))
+    self._f.flush()
+
+  def close(self):
+    if self.enabled:
+      self._f.close()
+      if self.writer is not None:
+        self.writer.close()
+
+
+def read_metrics(path: str) -> dict:
+  """{(split, name): (steps [n], values [n])} from a metrics.csv (later rows win on resume)."""
+  rows = {}
+  with open(path) as f:
+    for r in csv.DictReader(f):
+      rows.setdefault((r['split'], r['name']), {})[int(r['step'])] = float(r['value'])
+  return {k: (np.array(sorted(v)), np.array([v[s] for s in sorted(v)])) for k, v in rows.items()}
+
+
+def plot_curves(csv_path: str, out_png: str,
+                panels=(('train', 'loss'), ('val', 'min_ade'), ('val', 'plan_l2_mean'),
+                        ('val', 'val_loss'))):
+  import matplotlib
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+  m = read_metrics(csv_path)
+  panels = [p for p in panels if p in m]
+  if not panels:
+    return None
+  fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5), squeeze=False)
+  for ax, key in zip(axes[0], panels):
+    s, v = m[key]
+    ax.plot(s, v, '-o' if len(s) < 30 else '-', ms=3)
+    ax.set_title(f'{key[0]} {key[1]}')
+    ax.set_xlabel('step')
+    ax.grid(alpha=0.3)
+  fig.tight_layout()
+  fig.savefig(out_png, dpi=90)
+  plt.close(fig)
+  return out_png

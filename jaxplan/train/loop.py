@@ -1,0 +1,125 @@
+"""`train_and_evaluate(config, workdir)`: the whole training run (Flax-examples style).
+
+Stage 1 pre-trains the diffusion predictor alone for `train.pretrain_steps`; stage 2 trains
+predictor, control initialiser and cost weights jointly through the planner. Validation (minADE /
+minFDE over M DDIM samples, planning L2 of the test-setting planner) runs at step 0, every
+`train.eval_every` steps and at the end; checkpoints every `train.checkpoint_every` steps and at
+the end. A workdir with a checkpoint resumes from it exactly (train state, RNG, data iterator).
+"""
+import json
+import os
+import time
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from jaxplan.data import pipeline
+from jaxplan.eval import open_loop
+from jaxplan.model import PlanningModel
+from jaxplan.train import sharding, state as state_lib
+from jaxplan.train.checkpoint import Checkpoints
+from jaxplan.train.config_check import check_config
+from jaxplan.train.logger import MetricLogger, plot_curves
+from jaxplan.train.step import make_train_step
+
+
+def resolve_steps(config, train_size: int):
+  """(num_steps, pretrain_steps), from steps or from epochs over `train_size` samples."""
+  t = config.train
+  if t.num_steps != -1:
+    return int(t.num_steps), int(t.pretrain_steps)
+  per_epoch = max(1, train_size // config.batch_size)
+  return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
+
+
+def validate(eval_fn, params, source, config, mesh, key):
+  """Mean validation metrics over the whole val split (or eval.max_batches batches)."""
+  outs = []
+  for i, (arrays, valid) in enumerate(pipeline.eval_batches(source, config.eval.batch_size,
+                                                            config.eval.max_batches)):
+    batch = pipeline.to_batch(arrays)
+    o = jax.device_get(eval_fn(params, batch, jax.random.fold_in(key, i)))
+    outs.append({**o, 'row_valid': valid})
+  return open_loop.aggregate(outs)
+
+
+def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: int = None):
+  """Trains per `config` in `workdir`; returns the final validation metrics (dict).
+
+  stop_after: optional step at which to return early (tests of resume); the run is otherwise
+  unchanged, so resuming it later ends where an uninterrupted run would.
+  """
+  check_config(config)
+  lead = jax.process_index() == 0
+  os.makedirs(workdir, exist_ok=True)
+  if lead:
+    with open(os.path.join(workdir, 'config.json'), 'w') as f:
+      f.write(config.to_json(indent=1))
+  mesh = sharding.make_mesh()
+  train_src = pipeline.make_source(config, 'train', progress=progress and lead)
+  val_src = pipeline.make_source(config, 'val', progress=progress and lead)
+  num_steps, pretrain_steps = resolve_steps(config, len(train_src))
+
+  example = pipeline.to_batch(pipeline._stack([train_src[0]]))
+  model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
+  tx = state_lib.make_optimizer(config.train, num_steps)
+  state = state_lib.create(params, tx, config.seed)
+  it = pipeline.train_iterator(train_src, config)
+
+  ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints,
+                     config.train.async_checkpoints)
+  start = 0
+  if ckpt.latest_step() is not None:
+    state, data_state = ckpt.restore(state)
+    it.set_state(data_state)
+    start = int(state.step)
+    if lead and progress:
+      print(f'resumed from {workdir} at step {start}')
+  state = sharding.replicate(state, mesh)
+
+  steps = {s: jax.jit(make_train_step(model, tx, s, dict(config.train.loss_weights),
+                                      config.train.cost_scale),
+                      donate_argnums=0) for s in ('pretrain', 'joint')}
+  eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps)
+  eval_key = jax.random.key(config.seed + 1)
+  log = MetricLogger(workdir, enabled=lead)
+  val = {}
+  if start == 0:
+    val = validate(eval_fn, state.params, val_src, config, mesh, eval_key)
+    log.write(0, 'val', val)
+  bar = tqdm(total=num_steps, initial=start, desc='train', disable=not (progress and lead),
+             unit='step')
+  t_last, n_last = time.perf_counter(), start
+  step = start
+  while step < num_steps:
+    stage = 'pretrain' if step < pretrain_steps else 'joint'
+    batch = sharding.shard_batch(next(it), mesh)
+    state, metrics = steps[stage](state, batch)
+    step += 1
+    bar.update()
+    if step % config.train.log_every == 0 or step == num_steps:
+      m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+      now = time.perf_counter()
+      m['steps_per_s'] = (step - n_last) / max(now - t_last, 1e-9)
+      m['joint'] = float(stage == 'joint')
+      t_last, n_last = now, step
+      log.write(step, 'train', m)
+      bar.set_postfix(stage=stage, loss=f"{m['loss']:.3f}", sps=f"{m['steps_per_s']:.1f}")
+    if step % config.train.eval_every == 0 or step == num_steps:
+      val = validate(eval_fn, state.params, val_src, config, mesh, eval_key)
+      log.write(step, 'val', val)
+      bar.write(f'step {step}: ' + ', '.join(f'{k} {v:.3f}' for k, v in val.items()))
+    if step % config.train.checkpoint_every == 0 or step == num_steps:
+      ckpt.save(step, state, it.get_state(), val.get('val_loss', float('inf')))
+    if stop_after is not None and step >= stop_after:
+      break
+  bar.close()
+  ckpt.wait()
+  ckpt.close()
+  log.close()
+  if lead and step == num_steps:
+    plot_curves(os.path.join(workdir, 'metrics.csv'), os.path.join(workdir, 'curves.png'))
+    with open(os.path.join(workdir, 'final_metrics.json'), 'w') as f:
+      json.dump({'step': step, **val}, f, indent=1)
+  return {'step': step, **val}, (model, state)

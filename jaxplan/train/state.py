@@ -1,0 +1,37 @@
+"""Train state (a pytree: step, params, optimiser state, base RNG key) and the optimiser."""
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array         # [] int32, optimiser steps taken
+  params: object          # nnx.State of the predictor (and control / weight MLPs)
+  opt_state: object       # optax state
+  key: jax.Array          # [2] uint32 raw base key; step k uses fold_in(key, k)
+
+
+def learning_rate_schedule(cfg, num_steps: int):
+  """Linear warm-up to cfg.learning_rate, then cosine decay to end_lr_factor * peak."""
+  warm = max(int(cfg.warmup_steps), 0)
+  return optax.warmup_cosine_decay_schedule(
+      init_value=0.0, peak_value=cfg.learning_rate, warmup_steps=warm,
+      decay_steps=max(num_steps, warm + 1), end_value=cfg.learning_rate * cfg.end_lr_factor)
+
+
+def make_optimizer(cfg, num_steps: int) -> optax.GradientTransformation:
+  """Clip by global norm, then Adam on the warm-up + cosine schedule (paper: clip 5, lr 5e-4)."""
+  return optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
+                     optax.adam(learning_rate_schedule(cfg, num_steps)))
+
+
+def create(params, tx: optax.GradientTransformation, seed: int) -> TrainState:
+  return TrainState(step=jnp.int32(0), params=params, opt_state=tx.init(params),
+                    key=jax.random.key_data(jax.random.key(seed)))
+
+
+def step_key(state: TrainState):
+  """The RNG key of the current step: a pure function of (base key, step), so resume is exact."""
+  return jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)

@@ -1,0 +1,74 @@
+"""Loss functions of the two training stages and the jitted-able pure train step.
+
+Stage 'pretrain': the DDPM x0 loss alone. Stage 'joint' (paper): one predicted joint future by a
+single denoising step from pure noise; its EV actions give the initial controls; the planner runs
+the training setting (2 GN iterations, step 0.4) against the predicted surrounding agents; the
+losses are l1 L_pred + l2 L_cost + l3 L_plan (+ an optional DDPM term), and gradients flow through
+the planner's unrolled iterations into the predictor, the control MLP and the cost weights.
+"""
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxplan import diffusion
+from jaxplan.model import PlanningModel
+from jaxplan.train import losses
+from jaxplan.train.state import TrainState, step_key
+
+STAGES = ('pretrain', 'joint')
+
+
+def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, cost_scale=None):
+  loss, metrics = model.net.loss(params, batch, key)
+  return loss, {'loss': loss, **metrics}
+
+
+def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0):
+  """Returns (total, metrics) for one batch. loss_weights: mapping with prediction, cost,
+  planning, denoise; L_cost = cost_scale * mean final planner cost."""
+  k_sample, k_denoise = jax.random.split(key)
+  net = model.net
+  enc = net.encode(params, batch)
+  actions = net.sample(params, enc, k_sample, num_samples=1, single_step=True)   # [B,1,A,T,5]
+  res, states = model.plan(params, batch, actions, model.train)
+  terms = {
+      'prediction': losses.prediction_loss(states[:, 0], batch.future, batch.future_valid,
+                                           batch.agents_valid),
+      'cost': cost_scale * jnp.mean(res.cost),
+      'planning': losses.planning_loss(res.states, batch.future[:, 0], batch.future_valid[:, 0]),
+  }
+  if loss_weights.get('denoise', 0.0):
+    x0, mask = net.targets(batch)
+    terms['denoise'], _ = diffusion.ddpm_loss(lambda x, k: net.denoise(params, enc, x, k),
+                                              net.schedule, x0, mask[..., None], k_denoise)
+  total = losses.total_loss(terms, loss_weights)
+  return total, {'loss': total, **{f'{k}_loss': v for k, v in terms.items()}}
+
+
+LOSSES = {'pretrain': pretrain_loss, 'joint': joint_loss}
+
+
+def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stage: str,
+                    loss_weights=None, cost_scale: float = 1.0) -> Callable:
+  """Returns train_step(state, batch) -> (state, metrics): pure, jit it (sharding-agnostic).
+
+  The step's key is fold_in(state.key, state.step), so the same (state, batch) always gives the
+  same result and a resumed run continues bit for bit.
+  """
+  if stage not in LOSSES:
+    raise ValueError(f'train stage must be one of {STAGES}, got {stage!r}')
+  loss_fn = LOSSES[stage]
+  lw = dict(loss_weights or {})
+
+  def train_step(state: TrainState, batch):
+    grad_fn = jax.value_and_grad(lambda p: loss_fn(model, p, batch, step_key(state), lw, cost_scale),
+                                 has_aux=True)
+    (_, metrics), grads = grad_fn(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {**metrics, 'grad_norm': optax.tree.norm(grads)}
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return train_step

@@ -1,0 +1,121 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxplan.eval import metrics as M
+
+
+def _one_step(ev, ag, ev_size=(4.0, 2.0), ag_size=(4.0, 2.0), method='box'):
+  plan = jnp.asarray([[ev]], jnp.float32)                      # [1, 1, 3]
+  agents = jnp.asarray([[[ag]]], jnp.float32)                  # [1, 1, 1, 3]
+  hit, first = M.collision(plan, jnp.asarray([ev_size]), agents, jnp.asarray([[ag_size]]),
+                           jnp.ones((1, 1, 1), bool), method)
+  return bool(hit[0]), int(first[0])
+
+
+def test_boxes_that_just_touch_or_just_miss_rotated():
+  # both 4 x 2 boxes rotated by 30 degrees, side by side along their own lateral axis:
+  # centres 2.0 m apart laterally touch (widths 1 + 1); 2.02 m apart miss.
+  th = np.pi / 6
+  lat = np.array([-np.sin(th), np.cos(th)])
+  for gap, expect in ((1.99, True), (2.02, False)):
+    p = lat * gap
+    assert _one_step((0, 0, th), (p[0], p[1], th))[0] is expect, gap
+  # a box rotated by 45 degrees whose corner reaches a box at the origin: corner at
+  # distance sqrt(2) * 1 = 1.414 from its centre; touching the front face x = 2 of the other.
+  for cx, expect in ((2 + np.sqrt(2) - 0.01, True), (2 + np.sqrt(2) + 0.01, False)):
+    assert _one_step((0, 0, 0), (cx, 0, np.pi / 4), ag_size=(2.0, 2.0))[0] is expect, cx
+
+
+def test_collision_masks_invalid_agents_and_reports_the_first_step():
+  t = 6
+  plan = jnp.stack([jnp.arange(t) * 2.0, jnp.zeros(t), jnp.zeros(t)], -1)[None]
+  agents = jnp.zeros((1, 2, t, 3)).at[0, 0, :, 0].set(8.0)         # parked at x = 8
+  agents = agents.at[0, 1, :, 0].set(plan[0, :, 0])                # on top of the EV, invalid
+  valid = jnp.ones((1, 2, t), bool).at[0, 1].set(False)
+  size = jnp.full((1, 2, 2), 2.0).at[..., 0].set(4.0)
+  hit, first = M.collision(plan, jnp.asarray([[4.0, 2.0]]), agents, size, valid)
+  assert bool(hit[0]) and int(first[0]) == 2                        # x = 4: fronts touch at 6
+  valid = valid.at[0, 0].set(False)
+  hit, first = M.collision(plan, jnp.asarray([[4.0, 2.0]]), agents, size, valid)
+  assert not bool(hit[0]) and int(first[0]) == t
+
+
+def test_dipp_circle_collision_threshold():
+  # two 4 x 2 cars head to head: 3 centres each at 0, +-1; threshold (2 + 2) / sqrt(3.8) = 2.052
+  thr = 4 / np.sqrt(3.8)
+  for d, expect in ((2 + thr - 0.01, True), (2 + thr + 0.01, False)):
+    assert _one_step((0, 0, 0), (d, 0, 0), method='circle')[0] is expect
+  c, use = M.circle_centers(jnp.zeros((1, 1, 3)), jnp.asarray([[9.0, 2.0]]))
+  assert use.tolist() == [[True, True, True, True, True]]
+  np.testing.assert_allclose(sorted(np.asarray(c[0, 0, :, 0])), [-3.5, -1.75, 0, 1.75, 3.5])
+  _, use = M.circle_centers(jnp.zeros((1, 1, 3)), jnp.asarray([[3.0, 2.0]]))
+  assert use.tolist() == [[False, True, True, False, False]]
+
+
+def test_off_route_at_4p9_and_5p1_m():
+  route = jnp.stack([jnp.linspace(-30, 170, 200), jnp.zeros(200), jnp.zeros(200)], -1)[None]
+  for y, expect in ((4.9, False), (5.1, True)):
+    plan = jnp.stack([jnp.linspace(0, 50, 50), jnp.zeros(50).at[30].set(y)], -1)[None]
+    assert bool(M.off_route(plan, route)[0]) is expect
+  # between two route vertices the distance is to the segment, not the nearest vertex
+  np.testing.assert_allclose(M.route_distance(jnp.asarray([[[0.5, 4.9]]]), route)[0, 0], 4.9,
+                             rtol=1e-6)
+  plan = jnp.asarray([[[0.0, 9.0], [1.0, 0.0]]])
+  assert not bool(M.off_route(plan, route, valid=jnp.asarray([[False, True]]))[0])
+
+
+def test_constant_acceleration_gives_exact_acc_and_zero_jerk():
+  t = np.arange(51) * 0.1
+  x = 2.0 * t + 0.5 * 1.5 * t ** 2
+  traj = jnp.asarray(np.stack([x, np.zeros_like(x), np.zeros_like(x)], -1)[None], jnp.float32)
+  d = M.dynamics(traj, jnp.ones((1, 51), bool))
+  np.testing.assert_allclose(float(d['acc'][0][0]), 1.5, rtol=1e-3)
+  assert float(d['jerk'][0][0]) < 1e-2 and float(d['lat_acc'][0][0]) < 1e-4
+
+
+def test_circle_at_constant_speed_lateral_acceleration_definitions():
+  v, r = 10.0, 25.0
+  t = np.arange(51) * 0.1
+  ang = v * t / r
+  traj = np.stack([r * np.sin(ang), r * (1 - np.cos(ang)), ang], -1)[None]
+  d = M.dynamics(jnp.asarray(traj, jnp.float32), jnp.ones((1, 51), bool))
+  np.testing.assert_allclose(float(d['lat_acc_curv'][0][0]), v ** 2 / r, rtol=1e-3)
+  # DIPP's definition differentiates the body-frame lateral velocity: ~0 on a circle
+  assert float(d['lat_acc'][0][0]) < 0.05 and float(d['acc'][0][0]) < 0.05
+
+
+def test_dynamics_respects_validity():
+  t = np.arange(20) * 0.1
+  x = np.where(t < 1.0, 3.0 * t, 1e3)                                  # garbage after step 9
+  traj = jnp.asarray(np.stack([x, 0 * x, 0 * x], -1)[None], jnp.float32)
+  d = M.dynamics(traj, jnp.asarray(t < 1.0)[None])
+  assert float(d['acc'][0][0]) < 1e-3 and bool(d['acc'][1][0])
+
+
+def test_min_ade_fde_on_a_toy_set():
+  gt = jnp.zeros((1, 2, 4, 2))
+  s = jnp.zeros((1, 3, 2, 4, 2))
+  s = s.at[0, 0, :, :, 0].set(1.0)                 # sample 0: every point 1 m off
+  s = s.at[0, 1, 0, :, 0].set(jnp.asarray([0.0, 0.0, 0.0, 4.0]))   # agent 0 off at the end
+  s = s.at[0, 2, 1, :, 1].set(2.0)                 # sample 2: agent 1 2 m off everywhere
+  valid = jnp.ones((1, 2, 4), bool)
+  ade, fde, ok = M.min_ade_fde(s, gt, valid)
+  # ADE: [1, 4/8 = 0.5, 8/8 = 1]; FDE: [1, 2, 1]
+  np.testing.assert_allclose([float(ade[0]), float(fde[0])], [0.5, 1.0])
+  valid = valid.at[0, 0].set(False)                # only agent 1 counts: ADE [1, 0, 2]
+  ade, fde, ok = M.min_ade_fde(s, gt, valid)
+  np.testing.assert_allclose([float(ade[0]), float(fde[0])], [0.0, 0.0])
+  assert bool(ok[0])
+
+
+def test_planning_l2_horizons():
+  plan = jnp.zeros((1, 50, 2)).at[0, :, 0].set(jnp.arange(50) * 0.1)
+  out = M.planning_l2(plan, jnp.zeros((1, 50, 2)), jnp.ones((1, 50), bool))
+  np.testing.assert_allclose([float(out[k][0][0]) for k in ('1s', '3s', '5s')], [0.9, 2.9, 4.9],
+                             rtol=1e-6)
+
+
+def test_bad_collision_method():
+  with pytest.raises(ValueError, match='circle'):
+    _one_step((0, 0, 0), (9, 0, 0), method='disc')

@@ -1,0 +1,51 @@
+"""Run with XLA_FLAGS=--xla_force_host_platform_device_count=4: compares a data-parallel train
+step (batch sharded over 4 devices, state replicated) with the single-device step on the same
+global batch. Prints one JSON line: max differences per stage."""
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxplan.data import pipeline
+from jaxplan.model import PlanningModel
+from jaxplan.train import sharding, state as state_lib
+from jaxplan.train.step import make_train_step
+from tests.train import tiny_config
+
+
+def main(cache_dir):
+  assert jax.device_count() == 4, jax.devices()
+  cfg = tiny_config.get_config()
+  cfg.input.cache_dir = cache_dir
+  cfg.batch_size = 4
+  src = pipeline.make_source(cfg, 'train', progress=False)
+  arrays = pipeline._stack([src[i % len(src)] for i in range(4)])
+  batch1 = jax.tree.map(jnp.asarray, pipeline.to_batch(arrays))
+  model, params = PlanningModel.create(cfg, batch1, jax.random.key(0))
+  # Plain SGD: Adam's first step is lr * sign(g), which turns rounding in near-zero gradients
+  # into full-size differences; SGD shows the gradient all-reduce itself.
+  import optax
+  tx = optax.sgd(1e-2)
+  state = state_lib.create(params, tx, 0)
+  mesh = sharding.make_mesh()
+  out = {}
+  for stage in ('pretrain', 'joint'):
+    step = jax.jit(make_train_step(model, tx, stage, dict(cfg.train.loss_weights),
+                                   cfg.train.cost_scale))
+    s1, m1 = step(jax.device_put(state, jax.devices()[0]), batch1)
+    sb = sharding.shard_batch(arrays, mesh)
+    s4, m4 = step(sharding.replicate(state, mesh), sb)
+    shards = len(sb.agents.sharding.device_set)
+    dp = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
+             for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params)))
+    moved = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
+                for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(state.params)))
+    out[stage] = {'loss_1': float(m1['loss']), 'loss_4': float(m4['loss']),
+                  'max_param_diff': dp, 'max_param_update': moved, 'batch_shards': shards}
+  print(json.dumps(out))
+
+
+if __name__ == '__main__':
+  main(sys.argv[1])

@@ -1,0 +1,120 @@
+import numpy as np
+import pytest
+
+from jaxplan.batch import FIELDS
+from jaxplan.data import pipeline
+from jaxplan.data.shards import read_shard, write_shard
+from jaxplan.train.checkpoint import Checkpoints
+
+
+def _fake_samples(n, offset=0):
+  """Minimal dict samples (the pipeline only stacks FIELDS): speed_limit carries the index."""
+  return [{f: np.full((2,), offset + i, np.float32) for f in FIELDS} for i in range(n)]
+
+
+class _Src:
+  def __init__(self, n):
+    self.items = _fake_samples(n)
+
+  def __len__(self):
+    return len(self.items)
+
+  def __getitem__(self, i):
+    return self.items[i]
+
+
+def _cfg(tiny, batch_size=4, seed=0):
+  c = tiny['cfg'].copy_and_resolve_references()
+  c.batch_size = batch_size
+  c.input.shuffle_seed = seed
+  return c
+
+
+def _ids(batch):
+  return batch['speed_limit'][:, 0].astype(int).tolist()
+
+
+def test_shard_source_indexes_across_shards(tiny, tmp_path):
+  src = tiny['train_src']
+  assert len(src) >= 3
+  full = read_shard(src.paths[0])
+  for i in (0, len(full.speed_limit) - 1):
+    for f in FIELDS:
+      np.testing.assert_array_equal(src[i][f], getattr(full, f)[i])
+  # two shards of the same samples: indices continue across the boundary
+  rows = [{f: getattr(full, f)[i] for f in FIELDS} for i in range(len(full.speed_limit))]
+  import types
+  as_sample = lambda r: types.SimpleNamespace(**r)
+  write_shard(tmp_path / 'a.npz', [as_sample(r) for r in rows[:2]])
+  write_shard(tmp_path / 'b.npz', [as_sample(r) for r in rows[2:3]])
+  two = pipeline.ShardSource(str(tmp_path))
+  assert len(two) == 3
+  np.testing.assert_array_equal(two[2]['agents'], rows[2]['agents'])
+  with pytest.raises(IndexError, match='out of range'):
+    two[3]
+
+
+def test_missing_or_empty_data_dir_is_a_clear_error(tmp_path):
+  with pytest.raises(FileNotFoundError, match='does not exist'):
+    pipeline.ShardSource(str(tmp_path / 'nope'))
+  with pytest.raises(FileNotFoundError, match='no .npz sample shards'):
+    pipeline.ShardSource(str(tmp_path))
+  np.savez(tmp_path / 'bad.npz', x=np.zeros(3))
+  with pytest.raises(ValueError, match='bad.npz: not a sample shard'):
+    pipeline.ShardSource(str(tmp_path))
+
+
+def test_train_iterator_shuffles_by_seed_covers_epochs_and_resumes(tiny):
+  src = _Src(10)
+  it = pipeline.train_iterator(src, _cfg(tiny, 5, seed=0))
+  epoch1 = _ids(next(it)) + _ids(next(it))
+  epoch2 = _ids(next(it)) + _ids(next(it))
+  assert sorted(epoch1) == list(range(10)) and sorted(epoch2) == list(range(10))
+  assert epoch1 != epoch2                                    # reshuffled every epoch
+  again = pipeline.train_iterator(src, _cfg(tiny, 5, seed=0))
+  assert _ids(next(again)) == epoch1[:5]                     # deterministic by seed
+  other = pipeline.train_iterator(src, _cfg(tiny, 5, seed=1))
+  assert _ids(next(other)) + _ids(next(other)) != epoch1
+  # state after 3 batches -> a fresh iterator continues identically
+  it = pipeline.train_iterator(src, _cfg(tiny, 5))
+  for _ in range(3):
+    next(it)
+  state = it.get_state()
+  expect = [_ids(next(it)) for _ in range(3)]
+  resumed = pipeline.train_iterator(src, _cfg(tiny, 5))
+  resumed.set_state(state)
+  assert [_ids(next(resumed)) for _ in range(3)] == expect
+
+
+def test_processes_read_disjoint_parts_of_the_same_global_batch(tiny):
+  src = _Src(12)
+  whole = pipeline.train_iterator(src, _cfg(tiny, 4), process_index=0, process_count=1)
+  parts = [pipeline.train_iterator(src, _cfg(tiny, 4), process_index=i, process_count=2)
+           for i in range(2)]
+  for _ in range(4):
+    g = _ids(next(whole))
+    p0, p1 = (_ids(next(p)) for p in parts)
+    assert len(p0) == len(p1) == 2 and p0 + p1 == g
+
+
+def test_eval_batches_cover_the_split_once_with_a_mask():
+  src = _Src(7)
+  got, masks = [], []
+  for arrays, valid in pipeline.eval_batches(src, 3):
+    got += [i for i, v in zip(_ids(arrays), valid) if v]
+    masks.append(valid)
+  assert got == list(range(7)) and [m.sum() for m in masks] == [3, 3, 1]
+
+
+def test_checkpoints_keep_latest_and_best(tmp_path):
+  ck = Checkpoints(str(tmp_path / 'ck'), keep=2, async_save=False)
+  state = {'w': np.arange(3.0)}
+  for step, loss in ((1, 5.0), (2, 1.0), (3, 4.0), (4, 3.0), (5, 6.0)):
+    ck.save(step, {'w': state['w'] + step}, {'next_index': step}, loss)
+  ck.wait()
+  assert sorted(ck.manager.all_steps()) == [2, 4, 5]        # best (loss 1.0) + latest 2
+  assert ck.best_step() == 2
+  restored, data = ck.restore(state, step=4)
+  np.testing.assert_array_equal(restored['w'], state['w'] + 4)
+  assert data == {'next_index': 4}
+  ck.close()

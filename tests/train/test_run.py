@@ -1,0 +1,124 @@
+"""End-to-end runs of train.py in subprocesses: exact resume after SIGKILL, multi-device
+equivalence, clear errors for bad configs and missing data."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _train_cmd(workdir, cache, *extra):
+  return [sys.executable, 'train.py', '--config', 'tests/train/tiny_config.py',
+          '--workdir', str(workdir), f'--config.input.cache_dir={cache}', *extra]
+
+
+def _env(**kw):
+  env = dict(os.environ, PYTHONPATH=ROOT, **kw)
+  env.pop('XLA_FLAGS', None) if 'XLA_FLAGS' not in kw else None
+  return env
+
+
+def _params(workdir, step):
+  tree = ocp.StandardCheckpointer().restore(os.path.join(workdir, 'checkpoints', str(step),
+                                                         'state'))
+  return tree
+
+
+def _leaves(tree):
+  import jax
+  return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
+  full, cut = tmp_path / 'full', tmp_path / 'cut'
+  p_full = subprocess.Popen(_train_cmd(full, tiny_cache), cwd=ROOT, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  p_cut = subprocess.Popen(_train_cmd(cut, tiny_cache), cwd=ROOT, env=_env(),
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  first = cut / 'checkpoints' / '4'
+  deadline = time.time() + 300
+  while not first.is_dir() and p_cut.poll() is None and time.time() < deadline:
+    time.sleep(0.05)
+  assert first.is_dir(), 'no checkpoint at step 4 appeared'
+  p_cut.send_signal(signal.SIGKILL)
+  assert p_cut.wait() == -signal.SIGKILL
+  assert not (cut / 'final_metrics.json').exists()            # it really was cut short
+  r = subprocess.run(_train_cmd(cut, tiny_cache), cwd=ROOT, env=_env(), capture_output=True,
+                     text=True, timeout=600)
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert 'resumed from' in r.stdout + r.stderr
+  _, err = p_full.communicate(timeout=600)
+  assert p_full.returncode == 0, err[-3000:]
+  a, b = _leaves(_params(full, 12)), _leaves(_params(cut, 12))
+  assert len(a) == len(b) > 10
+  for x, y in zip(a, b):
+    np.testing.assert_array_equal(x, y)
+  fa = json.load(open(full / 'final_metrics.json'))
+  fb = json.load(open(cut / 'final_metrics.json'))
+  assert fa == fb
+  assert (full / 'curves.png').stat().st_size > 1000 and (full / 'metrics.csv').exists()
+  assert any(p.name.startswith('events') for p in (full / 'tensorboard').iterdir())
+
+
+@pytest.mark.slow
+def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
+  r = subprocess.run([sys.executable, 'tests/train/multidevice_check.py', tiny_cache], cwd=ROOT,
+                     env=_env(XLA_FLAGS='--xla_force_host_platform_device_count=4'),
+                     capture_output=True, text=True, timeout=600)
+  assert r.returncode == 0, r.stderr[-3000:]
+  out = json.loads(r.stdout.strip().splitlines()[-1])
+  for stage, o in out.items():
+    assert o['batch_shards'] == 4
+    np.testing.assert_allclose(o['loss_4'], o['loss_1'], rtol=1e-5, err_msg=stage)
+    assert o['max_param_update'] > 1e-6                          # the step did something
+    # float32 reduction order differs across devices; the planner's Cholesky amplifies it a bit
+    rel = 1e-3 if stage == 'pretrain' else 1e-2
+    assert o['max_param_diff'] <= rel * o['max_param_update'], (stage, o)
+
+
+def test_bad_config_and_missing_data_are_clear_errors(tiny_cache, tmp_path):
+  r = subprocess.run(_train_cmd(tmp_path / 'w', tiny_cache, '--config.train.learning_rate=-1'),
+                     cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+  assert r.returncode == 2 and 'config.train.learning_rate: must be > 0' in r.stderr
+  assert 'Traceback' not in r.stderr
+  r = subprocess.run(_train_cmd(tmp_path / 'w', tiny_cache, '--config.input.source=shards',
+                                f'--config.input.train_dir={tmp_path}/missing',
+                                f'--config.input.val_dir={tmp_path}/missing'),
+                     cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+  assert r.returncode == 2 and 'missing' in r.stderr and 'does not exist' in r.stderr
+  assert 'Traceback' not in r.stderr
+
+
+def test_config_errors_name_the_key(tiny):
+  from configs import default
+  from jaxplan.train.config_check import ConfigError, check_config
+  c = default.get_config()
+  with pytest.raises(AttributeError, match='lerning_rate'):
+    c.train.lerning_rate = 1e-3                                  # locked: typos cannot pass
+  for key, value, msg in (('batch_size', 0, 'batch_size'),
+                          ('train.pretrain_steps', 10**6, 'train.pretrain_steps'),
+                          ('train.clip_norm', 0.0, 'train.clip_norm'),
+                          ('input.source', 'tfds', 'input.source'),
+                          ('planner.cvar_delta', 2.0, 'cvar_delta'),
+                          ('planner.test.step_size', 0.0, 'planner.test'),
+                          ('predictor.encoder', 'cnn', 'encoder')):
+    c = default.get_config()
+    node, leaf = c, key.split('.')
+    for k in leaf[:-1]:
+      node = node[k]
+    node[leaf[-1]] = value
+    with pytest.raises(ConfigError, match=msg):
+      check_config(c, num_devices=1)
+  c = default.get_config()
+  c.batch_size = 6
+  with pytest.raises(ConfigError, match='divisible by the 4 devices'):
+    check_config(c, num_devices=4)
+  check_config(default.get_config(), num_devices=1)

@@ -1,0 +1,84 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jaxplan.train import state as state_lib
+from jaxplan.train.step import joint_loss, make_train_step, pretrain_loss
+
+GROUPS = ('encoder', 'denoiser', 'controls', 'weights')
+LW = {'prediction': 1.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 1.0}
+
+
+def _group_norms(grads):
+  return {g: float(optax.tree.norm(grads[g])) for g in GROUPS}
+
+
+@pytest.fixture(scope='module')
+def joint_step(tiny):
+  return jax.jit(make_train_step(tiny['model'], tiny['tx'], 'joint', LW, 1e-3))
+
+
+def test_joint_gradients_reach_every_parameter_group(tiny):
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  (loss, metrics), g = jax.jit(jax.value_and_grad(
+      lambda p: joint_loss(m, p, b, jax.random.key(1), LW, 1e-3), has_aux=True))(p)
+  assert np.isfinite(float(loss))
+  assert set(metrics) >= {'prediction_loss', 'cost_loss', 'planning_loss', 'denoise_loss'}
+  norms = _group_norms(g)
+  assert all(np.isfinite(v) and v > 0 for v in norms.values()), norms
+  # without the DDPM term the denoiser still learns, through the planner and the sample
+  g2 = jax.grad(lambda p: joint_loss(m, p, b, jax.random.key(1), {**LW, 'denoise': 0.0},
+                                     1e-3)[0])(p)
+  assert _group_norms(g2)['denoiser'] > 0
+
+
+def test_pretrain_gradients_only_reach_the_predictor(tiny):
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  g = jax.grad(lambda p: pretrain_loss(m, p, b, jax.random.key(1))[0])(p)
+  norms = _group_norms(g)
+  assert norms['encoder'] > 0 and norms['denoiser'] > 0
+  assert norms['controls'] == 0 and norms['weights'] == 0
+
+
+def test_joint_steps_change_cost_weights_and_are_deterministic(tiny, joint_step):
+  m = tiny['model']
+  s0 = state_lib.create(tiny['params'], tiny['tx'], seed=3)
+  w0 = {k: float(v) for k, v in m.weights(s0.params).items()}
+  s = s0
+  for _ in range(3):
+    s, metrics = joint_step(s, tiny['batch'])
+    assert np.isfinite(float(metrics['loss']))
+  assert int(s.step) == 3
+  w1 = {k: float(v) for k, v in m.weights(s.params).items()}
+  assert any(abs(w1[k] - w0[k]) > 1e-6 for k in w0 if k not in ('safety', 'red_light'))
+  assert w1['safety'] == w0['safety'] == 10.0                 # the collision weight is fixed
+  # learned weights stay a softmax share of their scales: sum_i w_i / scale_i == 7
+  scale = dict(m.net.cfg.weight_scale)
+  np.testing.assert_allclose(sum(w1[k] / scale[k] for k in scale), 7.0, rtol=1e-5)
+  # same state and batch -> bit-identical step (what exact resume rests on)
+  a, _ = joint_step(s0, tiny['batch'])
+  b, _ = joint_step(s0, tiny['batch'])
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_learning_rate_schedule_warmup_and_cosine(tiny):
+  cfg = tiny['cfg'].train
+  f = state_lib.learning_rate_schedule(cfg, 100)
+  peak = cfg.learning_rate
+  np.testing.assert_allclose(float(f(0)), 0.0, atol=1e-12)
+  np.testing.assert_allclose(float(f(cfg.warmup_steps)), peak, rtol=1e-6)
+  np.testing.assert_allclose(float(f(100)), peak * cfg.end_lr_factor, rtol=1e-5)
+  mid = cfg.warmup_steps + (100 - cfg.warmup_steps) / 2
+  np.testing.assert_allclose(float(f(int(mid))), peak * (1 + cfg.end_lr_factor) / 2, rtol=2e-2)
+
+
+def test_step_key_depends_on_step_only():
+  s = state_lib.TrainState(step=jnp.int32(5), params={}, opt_state=(), key=jax.random.key_data(
+      jax.random.key(1)))
+  k1 = jax.random.key_data(state_lib.step_key(s))
+  k2 = jax.random.key_data(state_lib.step_key(s.replace(step=jnp.int32(6))))
+  k3 = jax.random.key_data(state_lib.step_key(s))
+  assert not np.array_equal(k1, k2) and np.array_equal(k1, k3)
