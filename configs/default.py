@@ -132,6 +132,12 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.num_samples = 10          # M
   e.ddim_steps = 20
   e.max_batches = -1          # -1: the whole split
+  # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS)
+  e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights')
+  # closed loop on held-out synthetic scenes, generated longer than the training windows
+  e.closed_loop = ml_collections.ConfigDict(dict(
+      num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0))
+  e.figures = 6               # scenario plots in the Fig. 5 grid
   return e
 
 

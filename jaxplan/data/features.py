@@ -144,10 +144,16 @@ def _local_lanes(scene, prep, frame, positions, headings, valid, cfg):
   return out, ok
 
 
-def make_sample(scene, t, cfg: FeatureConfig, prep: Prepared = None, local_map: bool = True):
-  """The Sample for current step t (numpy Batch without the leading axis)."""
+def make_sample(scene, t, cfg: FeatureConfig, prep: Prepared = None, local_map: bool = True,
+                partial_future: bool = False):
+  """The Sample for current step t (numpy Batch without the leading axis).
+
+  partial_future: allow t closer than T steps to the end of the log (the missing future steps
+  are marked invalid): closed-loop simulation re-observes at every step up to the log's end.
+  """
   prep = prep or prepare(scene, cfg)
-  if not cfg.history - 1 <= t <= scene.num_steps - 1 - cfg.future:
+  last = scene.num_steps - 1 if partial_future else scene.num_steps - 1 - cfg.future
+  if not cfg.history - 1 <= t <= last:
     raise ValueError(f'Scene {scene.scenario_id!r}: step {t} leaves no room for H={cfg.history} '
                      f'past and T={cfg.future} future steps in {scene.num_steps}')
   tr, valid = scene.tracks, scene.valid
@@ -159,7 +165,9 @@ def make_sample(scene, t, cfg: FeatureConfig, prep: Prepared = None, local_map: 
   rows = np.r_[scene.sdc_index, select_agents(scene, t, cfg.num_agents)]
   a = cfg.num_agents + 1
   hist_steps = np.arange(t - cfg.history + 1, t + 1)
-  fut_steps = np.arange(t + 1, t + cfg.future + 1)
+  fut_all = np.arange(t + 1, t + cfg.future + 1)
+  fut_in = fut_all < scene.num_steps
+  fut_steps = np.minimum(fut_all, scene.num_steps - 1)
   agents = np.zeros((a, cfg.history, 5))
   agents_valid = np.zeros((a, cfg.history), bool)
   future = np.zeros((a, cfg.future, 5))
@@ -168,7 +176,7 @@ def make_sample(scene, t, cfg: FeatureConfig, prep: Prepared = None, local_map: 
   agents_size = np.zeros((a, 2))
   for slot, r in enumerate(rows):
     hv = valid[r, hist_steps]
-    fv = valid[r, fut_steps]
+    fv = valid[r, fut_steps] & fut_in
     agents[slot] = np.where(hv[:, None], _states(frame, np.nan_to_num(tr[r, hist_steps])), 0.0)
     future[slot] = np.where(fv[:, None], _states(frame, np.nan_to_num(tr[r, fut_steps])), 0.0)
     agents_valid[slot], future_valid[slot] = hv, fv

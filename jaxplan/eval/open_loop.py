@@ -1,47 +1,146 @@
-"""Open-loop evaluation: M predicted joint futures (DDIM), the planner in its test setting, metrics
-per sample. `evaluate_batch` is jitted once per model and reused for every batch of a split.
+"""Open-loop evaluation: a planning method (jaxplan.eval.baselines) on every sample of a split,
+the paper's metrics per sample, means with 95% confidence intervals, a CSV (one row per sample)
+and a markdown table shaped like the paper's Table III.
+
+`evaluate_batch` is jitted once per (model, method) and reused for every batch of the split.
 """
+import csv
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
-from jaxplan.eval import metrics as M
+from jaxplan.data import pipeline
+from jaxplan.eval import baselines, metrics as M
 from jaxplan.model import PlanningModel
+
+# Table III of the paper, in its order: (column title, metric key, scale)
+TABLE3 = (('Collision %', 'collision', 100.0), ('Off-route %', 'off_route', 100.0),
+          ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
+          ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@1s m', 'plan_l2_1s', 1.0), ('L2@3s m', 'plan_l2_3s', 1.0),
+          ('L2@5s m', 'plan_l2_5s', 1.0), ('minADE m', 'min_ade', 1.0),
+          ('minFDE m', 'min_fde', 1.0))
 
 
 def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int,
-                   ddim_steps: int):
-  """Per-sample metrics of one batch: dict name -> [B] (floats), plus '<name>_valid' masks."""
-  net = model.net
-  enc = net.encode(params, batch)
-  actions = net.sample(params, enc, key, num_samples=num_samples, num_steps=ddim_steps)
-  res, states = model.plan(params, batch, actions, model.test)
+                   ddim_steps: int, method: str = 'ours'):
+  """Per-sample metrics of one batch: dict name -> [B], each with a '<name>_valid' mask."""
+  out = baselines.METHODS[method](model, params, batch, key, num_samples, ddim_steps)
+  plan = out.plan
+  ev_gt, ev_ok = batch.future[:, 0], batch.future_valid[:, 0]
   sa_valid = batch.future_valid[:, 1:] & batch.agents_valid[:, 1:, -1:]
-  ade, fde, pv = M.min_ade_fde(states[:, :, 1:, :, :2], batch.future[:, 1:, :, :2], sa_valid)
-  out = {'min_ade': ade, 'min_ade_valid': pv, 'min_fde': fde, 'min_fde_valid': pv}
-  for k, (v, ok) in M.planning_l2(res.states[..., :2], batch.future[:, 0, :, :2],
-                                  batch.future_valid[:, 0]).items():
-    out[f'plan_l2_{k}'] = v
-    out[f'plan_l2_{k}_valid'] = ok
-  out['val_loss'] = out['min_ade'] + out['plan_l2_mean']
-  out['val_loss_valid'] = pv & out['plan_l2_mean_valid']
-  out['converged'] = res.converged.astype(jnp.float32)
-  out['converged_valid'] = jnp.ones_like(pv)
-  return out
+  res = {}
+
+  def put(name, value, valid):
+    res[name], res[name + '_valid'] = value.astype(jnp.float32), valid
+
+  every = jnp.ones(plan.shape[0], bool)
+  hit, first = M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
+                           batch.agents_size[:, 1:], sa_valid, 'box')
+  put('collision', hit, every)
+  put('collision_step', first, every)
+  put('collision_circle', M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
+                                      batch.agents_size[:, 1:], sa_valid, 'circle')[0], every)
+  put('off_route', M.off_route(plan[..., :2], batch.route), every)
+  for k, (v, ok) in M.dynamics(plan, jnp.ones_like(ev_ok), model.planner.dt).items():
+    put(k, v, ok)
+  for k, (v, ok) in M.dynamics(ev_gt, ev_ok, model.planner.dt).items():
+    put('human_' + k, v, ok)
+  for k, (v, ok) in M.planning_l2(plan[..., :2], ev_gt[..., :2], ev_ok).items():
+    put(f'plan_l2_{k}', v, ok)
+  if out.predictions is not None:
+    ade, fde, ok = M.min_ade_fde(out.predictions[:, :, 1:, :, :2], batch.future[:, 1:, :, :2],
+                                 sa_valid)
+    put('min_ade', ade, ok)
+    put('min_fde', fde, ok)
+    put('val_loss', ade + res['plan_l2_mean'], ok & res['plan_l2_mean_valid'])
+  put('converged', out.converged, every)
+  return res
 
 
-def make_evaluate_fn(model: PlanningModel, num_samples: int, ddim_steps: int):
+def make_evaluate_fn(model: PlanningModel, num_samples: int, ddim_steps: int,
+                     method: str = 'ours'):
+  if method not in baselines.METHODS:
+    raise ValueError(f'unknown method {method!r}; known: {sorted(baselines.METHODS)}')
   return jax.jit(lambda params, batch, key: evaluate_batch(
-      model, params, batch, key, num_samples=num_samples, ddim_steps=ddim_steps))
+      model, params, batch, key, num_samples=num_samples, ddim_steps=ddim_steps, method=method))
+
+
+def run_split(eval_fn, params, source, batch_size: int, key, max_batches: int = -1,
+              progress: bool = False, desc: str = 'open loop'):
+  """Per-sample metrics over a split: list of per-batch dicts (numpy) with 'row_valid'."""
+  outs = []
+  nb = -(-len(source) // batch_size)
+  nb = min(nb, max_batches) if max_batches > 0 else nb
+  for i, (arrays, valid) in enumerate(tqdm(pipeline.eval_batches(source, batch_size, max_batches),
+                                           total=nb, desc=desc, disable=not progress)):
+    o = jax.device_get(eval_fn(params, pipeline.to_batch(arrays), jax.random.fold_in(key, i)))
+    outs.append({**o, 'row_valid': valid})
+  return outs
+
+
+def _names(per_sample):
+  return [k for k in per_sample[0] if not k.endswith('_valid')]
+
+
+def _column(per_sample, k):
+  v = np.concatenate([np.asarray(p[k]) for p in per_sample])
+  ok = np.concatenate([np.asarray(p[k + '_valid']) & np.asarray(p['row_valid'])
+                       for p in per_sample])
+  return v[ok]
 
 
 def aggregate(per_sample: list) -> dict:
   """Means over valid samples of a list of per-batch outputs (each with a 'row_valid' mask)."""
-  names = [k for k in per_sample[0] if not k.endswith('_valid') and k != 'row']
   out = {}
-  for k in names:
-    v = np.concatenate([np.asarray(p[k]) for p in per_sample])
-    ok = np.concatenate([np.asarray(p[k + '_valid']) & np.asarray(p['row_valid'])
-                         for p in per_sample])
-    out[k] = float(v[ok].mean()) if ok.any() else float('nan')
+  for k in _names(per_sample):
+    v = _column(per_sample, k)
+    out[k] = float(v.mean()) if v.size else float('nan')
   return out
+
+
+def confidence(per_sample: list) -> dict:
+  """name -> (mean, 95% half-width, n): normal approximation, 1.96 * sd / sqrt(n)."""
+  out = {}
+  for k in _names(per_sample):
+    v = _column(per_sample, k).astype(np.float64)
+    n = v.size
+    sd = v.std(ddof=1) if n > 1 else float('nan')
+    out[k] = (float(v.mean()) if n else float('nan'), 1.96 * sd / np.sqrt(max(n, 1)), n)
+  return out
+
+
+def write_csv(per_sample: list, path: str):
+  """One row per sample (padding rows dropped), NaN where a metric is not defined."""
+  names = _names(per_sample)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, 'w', newline='') as f:
+    w = csv.writer(f)
+    w.writerow(['sample'] + names)
+    idx = 0
+    for p in per_sample:
+      for r in np.where(p['row_valid'])[0]:
+        w.writerow([idx] + [repr(float(p[k][r])) if p[k + '_valid'][r] else 'nan'
+                            for k in names])
+        idx += 1
+
+
+def table3(results: dict, columns=TABLE3) -> str:
+  """Markdown table: one row per method, 'mean ± 95% CI' per column. results: method ->
+  confidence() dict."""
+  head = '| Method | ' + ' | '.join(c[0] for c in columns) + ' | n |\n'
+  head += '|---' * (len(columns) + 2) + '|\n'
+  rows = ''
+  for name, ci in results.items():
+    cells = []
+    for _, key, scale in columns:
+      if key in ci and ci[key][2]:
+        m, h, _ = ci[key]
+        cells.append(f'{m * scale:.2f} ± {h * scale:.2f}')
+      else:
+        cells.append('–')
+    n = max((ci[k][2] for k in ci), default=0)
+    rows += f'| {name} | ' + ' | '.join(cells) + f' | {n} |\n'
+  return head + rows

@@ -11,7 +11,6 @@ import os
 import time
 
 import jax
-import numpy as np
 from tqdm import tqdm
 
 from jaxplan.data import pipeline
@@ -33,15 +32,35 @@ def resolve_steps(config, train_size: int):
   return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
 
 
-def validate(eval_fn, params, source, config, mesh, key):
+def validate(eval_fn, params, source, config, key):
   """Mean validation metrics over the whole val split (or eval.max_batches batches)."""
-  outs = []
-  for i, (arrays, valid) in enumerate(pipeline.eval_batches(source, config.eval.batch_size,
-                                                            config.eval.max_batches)):
-    batch = pipeline.to_batch(arrays)
-    o = jax.device_get(eval_fn(params, batch, jax.random.fold_in(key, i)))
-    outs.append({**o, 'row_valid': valid})
-  return open_loop.aggregate(outs)
+  return open_loop.aggregate(open_loop.run_split(eval_fn, params, source, config.eval.batch_size,
+                                                 key, config.eval.max_batches))
+
+
+def build(config, source):
+  """(model, fresh TrainState, optimiser, num_steps, pretrain_steps) for `config` and the
+  training `source` (its first sample fixes the shapes)."""
+  num_steps, pretrain_steps = resolve_steps(config, len(source))
+  example = pipeline.to_batch(pipeline._stack([source[0]]))
+  model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
+  tx = state_lib.make_optimizer(config.train, num_steps)
+  return model, state_lib.create(params, tx, config.seed), tx, num_steps, pretrain_steps
+
+
+def load_trained(config, workdir: str, source, which: str = 'best'):
+  """(model, params, step) of a trained run: its best checkpoint (by validation loss) or the
+  latest ('latest')."""
+  model, state, _, _, _ = build(config, source)
+  ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
+  step = ckpt.best_step() if which == 'best' else None
+  step = ckpt.latest_step() if step is None else step      # runs saved without metrics
+  if step is None:
+    raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '
+                            f'--config ... --workdir {workdir})')
+  state, _ = ckpt.restore(state, step)
+  ckpt.close()
+  return model, state.params, step
 
 
 def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: int = None):
@@ -59,12 +78,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   mesh = sharding.make_mesh()
   train_src = pipeline.make_source(config, 'train', progress=progress and lead)
   val_src = pipeline.make_source(config, 'val', progress=progress and lead)
-  num_steps, pretrain_steps = resolve_steps(config, len(train_src))
-
-  example = pipeline.to_batch(pipeline._stack([train_src[0]]))
-  model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
-  tx = state_lib.make_optimizer(config.train, num_steps)
-  state = state_lib.create(params, tx, config.seed)
+  model, state, tx, num_steps, pretrain_steps = build(config, train_src)
   it = pipeline.train_iterator(train_src, config)
 
   ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints,
@@ -86,7 +100,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   log = MetricLogger(workdir, enabled=lead)
   val = {}
   if start == 0:
-    val = validate(eval_fn, state.params, val_src, config, mesh, eval_key)
+    val = validate(eval_fn, state.params, val_src, config, eval_key)
     log.write(0, 'val', val)
   bar = tqdm(total=num_steps, initial=start, desc='train', disable=not (progress and lead),
              unit='step')
@@ -107,7 +121,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
       log.write(step, 'train', m)
       bar.set_postfix(stage=stage, loss=f"{m['loss']:.3f}", sps=f"{m['steps_per_s']:.1f}")
     if step % config.train.eval_every == 0 or step == num_steps:
-      val = validate(eval_fn, state.params, val_src, config, mesh, eval_key)
+      val = validate(eval_fn, state.params, val_src, config, eval_key)
       log.write(step, 'val', val)
       bar.write(f'step {step}: ' + ', '.join(f'{k} {v:.3f}' for k, v in val.items()))
     if step % config.train.checkpoint_every == 0 or step == num_steps:

@@ -31,17 +31,23 @@ def trajectory_loss(pred, target, valid):
   return all_steps + final
 
 
-def prediction_loss(pred_states, future, future_valid, agents_valid):
-  """Surrounding agents' predicted positions against the log.
+def prediction_loss(pred_states, future, future_valid, agents_valid, include_ev: bool = True):
+  """Predicted positions of the agents against the log.
+
+  The EV (agent 0) is scored too by default: in joint training its predicted actions also feed
+  the control MLP, and without this term the planning gradient turns them into a free latent
+  code (measured: EV predictions 20+ m off after 300 joint steps), which breaks the IL baselines
+  that read the EV's predicted trajectory. include_ev=False scores the surrounding agents only.
 
   Args:
-    pred_states: [B, A, T, >=2] predicted states (EV at index 0, not scored here).
+    pred_states: [B, A, T, >=2] predicted states (EV at index 0).
     future: [B, A, T, 5] ground truth; future_valid: [B, A, T]; agents_valid: [B, A, H].
 
   Returns a scalar.
   """
-  valid = future_valid[:, 1:] & agents_valid[:, 1:, -1:]
-  return trajectory_loss(pred_states[:, 1:, :, :2], future[:, 1:, :, :2], valid)
+  first = 0 if include_ev else 1
+  valid = future_valid[:, first:] & agents_valid[:, first:, -1:]
+  return trajectory_loss(pred_states[:, first:, :, :2], future[:, first:, :, :2], valid)
 
 
 def planning_loss(plan_states, ev_future, ev_future_valid):

@@ -28,7 +28,7 @@ def test_trajectory_loss_hand_case_with_mask_and_nan_padding():
                                       jnp.zeros_like(valid))) == 0.0
 
 
-def test_prediction_loss_skips_ev_and_invalid_agents():
+def test_prediction_loss_skips_invalid_agents_and_optionally_the_ev():
   rng = np.random.default_rng(0)
   b, a, t = 2, 4, 5
   future = rng.normal(size=(b, a, t, 5)).astype(np.float32)
@@ -36,12 +36,15 @@ def test_prediction_loss_skips_ev_and_invalid_agents():
   fv = np.ones((b, a, t), bool)
   av = np.ones((b, a, 3), bool)
   assert float(losses.prediction_loss(pred, future, fv, av)) == 0.0
-  pred[:, 0] += 10.0                     # the EV is not scored by the prediction loss
   av[:, 2, -1] = False                   # agent 2 invalid at the current step
   pred[:, 2] += 10.0
   assert float(losses.prediction_loss(pred, future, fv, av)) == 0.0
-  pred[1, 3, 2, 0] += 0.5                # one valid error of 0.5 -> 0.125 over 2*2*5 steps
+  pred[1, 3, 2, 0] += 0.5                # one valid error of 0.5 -> 0.125 over 2*3*5 steps
   np.testing.assert_allclose(float(losses.prediction_loss(pred, future, fv, av)),
+                             0.125 / 30, rtol=1e-5)
+  pred[:, 0] += 10.0                     # the EV counts unless excluded
+  assert float(losses.prediction_loss(pred, future, fv, av)) > 1.0
+  np.testing.assert_allclose(float(losses.prediction_loss(pred, future, fv, av, False)),
                              0.125 / 20, rtol=1e-5)
 
 

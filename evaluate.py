@@ -1,0 +1,40 @@
+"""Evaluates a trained run open loop (Table III) and closed loop (Table IV), with ablations:
+
+  python evaluate.py --config configs/default.py --workdir runs/default
+  python evaluate.py --config configs/default.py --workdir runs/default --ablation dipp,ctrv,m20
+  python evaluate.py ... --no_closed_loop
+
+Writes workdir/eval/: per-sample CSVs, open_loop.md, closed_loop.md, results.json and figures.
+Known ablations: ours, dipp, il, il_prediction, ctrv, no_init, fixed_weights, m5, m10, m20 (the
+vectorized-map ablation is a separately trained run: --config.predictor.encoder vector).
+"""
+import sys
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+FLAGS = flags.FLAGS
+config_flags.DEFINE_config_file('config', None, 'config file (configs/*.py)', lock_config=True)
+flags.DEFINE_string('workdir', None, 'the training run to evaluate')
+flags.DEFINE_string('ablation', '', 'comma-separated ablations (default: config.eval.ablations)')
+flags.DEFINE_bool('closed_loop', True, 'also run the closed-loop simulation')
+flags.DEFINE_string('out', None, 'output folder (default: workdir/eval)')
+flags.mark_flags_as_required(['config', 'workdir'])
+
+
+def main(argv):
+  del argv
+  logging.set_verbosity(logging.WARNING)
+  from jaxplan.eval.run import evaluate
+  from jaxplan.train.config_check import ConfigError, check_config
+  try:
+    check_config(FLAGS.config)
+    abl = [a for a in FLAGS.ablation.split(',') if a] or None
+    evaluate(FLAGS.config, FLAGS.workdir, abl, FLAGS.closed_loop, FLAGS.out)
+  except (ConfigError, FileNotFoundError, ValueError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == '__main__':
+  app.run(main)

@@ -1,0 +1,131 @@
+"""Planning methods compared in the paper's tables, each a pure function
+
+    method(model, params, batch, key, num_samples, ddim_steps) -> Outcome
+
+with the EV plan [B, T, >=3] (EV frame), the predicted joint futures used for minADE / minFDE
+([B, M, A, T, 5] states, or None) and the planner's convergence flags. All share one predictor,
+one planner and one metric implementation; `METHODS` maps the names used by configs and tables.
+
+- ours: M DDIM samples, the planner against all M with the CVaR safety term.
+- dipp: the same samples, one prediction (the medoid: the sample closest to all others) fed to
+  the same planner with the same cost (DIPP-style single-prediction planning).
+- il: imitation: the EV trajectory of one predicted joint sample (no planner).
+- il_prediction: the EV trajectory of the sample with the smallest prediction error on the
+  surrounding agents. This choice uses the ground truth (as the paper defines the baseline).
+- ctrv: no learned prediction: constant turn rate and velocity futures for all agents (the EV's
+  feeds the control MLP), planner with M = 1.
+- no_init: ours with zero initial controls instead of the control MLP.
+- fixed_weights: ours with the planner's default weights instead of the learned ones (the model
+  must be built with `fixed_weights`; see `with_fixed_weights`).
+"""
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from jaxplan import diffusion
+from jaxplan.model import PlanningModel
+from jaxplan.planner import wrap_angle
+
+
+class Outcome(NamedTuple):
+  plan: jax.Array                    # [B, T, >=3] EV (x, y, heading, ...)
+  predictions: Optional[jax.Array]   # [B, M, A, T, 5] predicted states or None
+  converged: jax.Array               # [B] float (1 where the planner converged; 1 without one)
+
+
+def _samples(model, params, batch, key, num_samples, ddim_steps):
+  net = model.net
+  enc = net.encode(params, batch)
+  actions = net.sample(params, enc, key, num_samples=num_samples, num_steps=ddim_steps)
+  return actions, diffusion.actions_to_states(enc.current[:, None], actions)
+
+
+def medoid(states, valid):
+  """Index [B] of the sample with the smallest summed distance to the other samples.
+  states [B, M, N, T, >=2], valid [B, N, T]."""
+  xy = states[..., :2]
+  d = jnp.linalg.norm(xy[:, :, None] - xy[:, None], axis=-1)           # [B, M, M, N, T]
+  d = (d * valid[:, None, None]).sum((-1, -2))
+  return jnp.argmin(d.sum(-1), -1)
+
+
+def ctrv(batch, horizon: int, dt: float = 0.1):
+  """Constant turn rate and velocity futures of all agents from their last two history steps:
+  [B, A, T, 5] states (x, y, heading, vx, vy); yaw rate 0 where the previous step is invalid."""
+  cur, prev = batch.agents[:, :, -1], batch.agents[:, :, -2]
+  ok = batch.agents_valid[:, :, -1] & batch.agents_valid[:, :, -2]
+  speed = jnp.hypot(cur[..., 3], cur[..., 4])
+  yaw = jnp.where(ok, wrap_angle(cur[..., 2] - prev[..., 2]) / dt, 0.0)
+  vel_dir = jnp.arctan2(cur[..., 4], cur[..., 3])
+  direction = jnp.where(speed > 0.1, vel_dir, cur[..., 2])
+  k = jnp.arange(1, horizon + 1) * dt                                  # [T]
+  th = direction[..., None] + yaw[..., None] * k                       # [B, A, T]
+  # integrate with the midpoint heading of every step
+  mid = th - 0.5 * yaw[..., None] * dt
+  x = cur[..., None, 0] + jnp.cumsum(speed[..., None] * jnp.cos(mid) * dt, -1)
+  y = cur[..., None, 1] + jnp.cumsum(speed[..., None] * jnp.sin(mid) * dt, -1)
+  head = cur[..., None, 2] + yaw[..., None] * k
+  return jnp.stack([x, y, head, speed[..., None] * jnp.cos(th), speed[..., None] * jnp.sin(th)],
+                   -1)
+
+
+def _plan_states(model, params, batch, states, u0=None):
+  actions = diffusion.states_to_actions(batch.agents[:, None, :, -1], states)
+  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
+  return res
+
+
+def ours(model, params, batch, key, num_samples, ddim_steps):
+  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  res, _ = model.plan(params, batch, actions, model.test)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+
+
+def no_init(model, params, batch, key, num_samples, ddim_steps):
+  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  b, _, _, t, _ = actions.shape
+  res, _ = model.plan(params, batch, actions, model.test, u0=jnp.zeros((b, t, 2)))
+  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+
+
+def dipp(model, params, batch, key, num_samples, ddim_steps):
+  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  valid = batch.agents_valid[:, :, -1:] & jnp.ones_like(batch.future_valid)
+  pick = medoid(states, valid)
+  one = jnp.take_along_axis(actions, pick[:, None, None, None, None], 1)  # [B, 1, A, T, 5]
+  u0 = model.net.initial_controls(params, one[:, 0, 0])
+  res, _ = model.plan(params, batch, one, model.test, u0=u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+
+
+def il(model, params, batch, key, num_samples, ddim_steps):
+  _, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  return Outcome(states[:, 0, 0], states, jnp.ones(states.shape[0]))
+
+
+def il_prediction(model, params, batch, key, num_samples, ddim_steps):
+  _, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  valid = batch.future_valid[:, 1:] & batch.agents_valid[:, 1:, -1:]
+  err = jnp.linalg.norm(states[:, :, 1:, :, :2] - batch.future[:, None, 1:, :, :2], axis=-1)
+  err = (err * valid[:, None]).sum((-1, -2))                           # [B, M]
+  best = jnp.argmin(err, -1)                                           # uses the ground truth
+  ev = jnp.take_along_axis(states[:, :, 0], best[:, None, None, None], 1)[:, 0]
+  return Outcome(ev, states, jnp.ones(states.shape[0]))
+
+
+def ctrv_planner(model, params, batch, key, num_samples, ddim_steps):
+  t = batch.future.shape[2]
+  pred = ctrv(batch, t, model.planner.dt)[:, None]                     # [B, 1, A, T, 5]
+  res = _plan_states(model, params, batch, pred)        # u0 from the control MLP on CTRV EV
+  return Outcome(res.states, pred, res.converged.astype(jnp.float32))
+
+
+def with_fixed_weights(model: PlanningModel, weights: dict) -> PlanningModel:
+  """The same model planning with fixed weights (ablation: no learned cost weights)."""
+  return dataclasses.replace(model, fixed_weights=tuple(sorted(weights.items())))
+
+
+METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,
+           'ctrv': ctrv_planner, 'no_init': no_init, 'fixed_weights': ours}

@@ -1,0 +1,164 @@
+"""Closed-loop simulation (the paper's Table IV): every 0.1 s the model re-observes the scene from
+the simulated EV, re-plans, and the EV executes the first step of the plan (the first state of the
+planner's bicycle-model rollout). Surrounding agents replay the log (non-reactive, as the paper).
+An episode stops at the first collision (oriented boxes against every valid logged agent),
+off-route (EV centre more than 5 m from the route), or at the horizon / end of the log.
+
+Why a jitted step inside a Python loop rather than one `lax.scan`: re-observation builds the
+features (nearest agents, lane-graph nodes, crosswalks, route crop, local lanes) with the same
+numpy code as the dataset, so closed-loop inputs are exactly the training inputs; all scenarios
+advance together, so each simulated step is one jitted batched call of the model and planner,
+which is where the time goes.
+
+    results = simulate(plan_fn, scenes, fcfg, ClosedLoopConfig())
+    plan_fn(batch) -> [B, T, >=3] EV-frame plan (numpy or jax); `model_plan_fn` makes one.
+"""
+import dataclasses
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from jaxplan.batch import collate
+from jaxplan.data.features import Frame, make_sample, prepare
+from jaxplan.data.geometry import box_corners, boxes_overlap
+from jaxplan.eval import metrics as M
+from jaxplan.scene import HEADING, LENGTH, VALID, VX, VY, WIDTH, X, Y, wrap_angle
+
+L2_STEPS = {'3s': 29, '5s': 49, '10s': 99}
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopConfig:
+  horizon: float = 15.0          # s simulated at most (or until the log ends)
+  off_route: float = 5.0         # m from the route
+  local_map: bool = False        # build per-agent local lanes (vectorized-map encoder only)
+
+
+def _route_distance(xy, line):
+  a, b = line[:-1, :2], line[1:, :2]
+  ab = b - a
+  t = np.clip(((xy - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
+  return float(np.min(np.linalg.norm(a + t[:, None] * ab - xy, axis=-1)))
+
+
+def _collides(tracks, ev, t):
+  """EV (row ev) at step t overlaps any other valid agent at step t."""
+  ok = tracks[:, t, VALID] > 0.5
+  ok[ev] = False
+  if not ok.any():
+    return False
+  r = tracks[ok, t]
+  e = tracks[ev, t]
+  eb = box_corners(e[X], e[Y], e[HEADING], e[LENGTH], e[WIDTH])
+  ob = box_corners(r[:, X], r[:, Y], r[:, HEADING], r[:, LENGTH], r[:, WIDTH])
+  return bool(np.any(boxes_overlap(eb[None], ob)))
+
+
+def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
+             progress: bool = False):
+  """Runs every scene in closed loop; returns a list of per-scenario dicts (metrics and the
+  simulated / logged EV trajectories)."""
+  preps = [prepare(s, fcfg) for s in scenes]
+  sims = [dataclasses.replace(s, tracks=s.tracks.copy()) for s in scenes]
+  t0s = [s.current_index for s in scenes]
+  ends = [min(s.num_steps - 1, t0 + int(round(cfg.horizon / s.dt))) for s, t0 in zip(scenes, t0s)]
+  status = ['running'] * len(scenes)
+  stop_step = list(t0s)
+  steps = max(e - t0 for e, t0 in zip(ends, t0s))
+  last = [None] * len(scenes)
+  for k in tqdm(range(steps), desc='closed loop', disable=not progress):
+    active = [i for i, st in enumerate(status) if st == 'running']
+    if not active:
+      break
+    samples = []
+    for i, sim in enumerate(sims):
+      if status[i] == 'running':
+        last[i] = make_sample(sim, t0s[i] + k, fcfg, preps[i], local_map=cfg.local_map,
+                              partial_future=True)
+      samples.append(last[i])
+    plan = np.asarray(jax.device_get(plan_fn(collate(samples))))
+    for i in active:
+      sim, t = sims[i], t0s[i] + k
+      ev = sim.sdc_index
+      row = sim.tracks[ev, t]
+      frame = Frame(row[X], row[Y], row[HEADING])
+      p = plan[i, 0]
+      xy = frame.to_world(p[None, :2])[0]
+      heading = wrap_angle(row[HEADING] + p[2])
+      if plan.shape[-1] == 4:                    # planner states (x, y, heading, speed)
+        speed = float(p[3])
+      elif plan.shape[-1] >= 5:                  # predicted states (x, y, heading, vx, vy)
+        speed = float(np.hypot(p[3], p[4]))
+      else:
+        speed = float(np.linalg.norm(xy - row[[X, Y]]) / sim.dt)
+      nxt = sim.tracks[ev, t + 1]
+      nxt[[X, Y]] = xy
+      nxt[HEADING] = heading
+      nxt[VX], nxt[VY] = speed * np.cos(heading), speed * np.sin(heading)
+      nxt[LENGTH], nxt[WIDTH] = row[LENGTH], row[WIDTH]
+      nxt[VALID] = 1.0
+      stop_step[i] = t + 1
+      if _collides(sim.tracks, ev, t + 1):
+        status[i] = 'collision'
+      elif _route_distance(xy, preps[i].route_line) > cfg.off_route:
+        status[i] = 'off_route'
+      elif t + 1 >= ends[i]:
+        status[i] = 'horizon'
+  return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i]) for i in range(len(scenes))]
+
+
+def _episode(log, sim, t0, stop, status):
+  ev = log.sdc_index
+  traj = sim.tracks[ev, t0:stop + 1][:, [X, Y, HEADING]]                # includes the start
+  logged = log.tracks[ev, t0:stop + 1]
+  log_ok = logged[:, VALID] > 0.5
+  steps = np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=-1)
+  out = {'scenario': log.scenario_id, 'status': status,
+         'success': float(status not in ('collision', 'off_route')),
+         'collision': float(status == 'collision'), 'off_route': float(status == 'off_route'),
+         'steps': stop - t0, 'progress': float(steps.sum())}
+  dyn = M.dynamics(traj[None, 1:].astype(np.float32), np.ones((1, stop - t0), bool), log.dt)
+  hum = M.dynamics(logged[None, 1:, :3].astype(np.float32), log_ok[None, 1:], log.dt)
+  for k in ('acc', 'jerk', 'lat_acc', 'lat_acc_curv'):
+    out[k] = float(dyn[k][0][0]) if bool(dyn[k][1][0]) else float('nan')
+    out['human_' + k] = float(hum[k][0][0]) if bool(hum[k][1][0]) else float('nan')
+  # L2 to the log at 3 / 5 / 10 s after the start; a shorter episode is padded with its last
+  # point (DIPP); NaN where the log itself has no valid state there.
+  for name, idx in L2_STEPS.items():
+    j = idx + 1
+    p = traj[min(j, len(traj) - 1), :2]
+    tl = t0 + j
+    if tl < log.num_steps and log.tracks[ev, tl, VALID] > 0.5:
+      out['l2_' + name] = float(np.linalg.norm(p - log.tracks[ev, tl, [X, Y]]))
+    else:
+      out['l2_' + name] = float('nan')
+  out['traj'] = traj
+  out['log'] = np.where(log_ok[:, None], logged[:, [X, Y, HEADING]], np.nan)
+  return out
+
+
+TABLE4 = (('Success %', 'success', 100.0), ('Collision %', 'collision', 100.0),
+          ('Off-route %', 'off_route', 100.0), ('Progress m', 'progress', 1.0),
+          ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
+          ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@3s m', 'l2_3s', 1.0), ('L2@5s m', 'l2_5s', 1.0), ('L2@10s m', 'l2_10s', 1.0))
+
+
+def confidence(episodes) -> dict:
+  """name -> (mean, 95% half-width, n) over episodes (NaNs skipped)."""
+  out = {}
+  for _, k, _ in TABLE4:
+    v = np.array([e[k] for e in episodes], np.float64)
+    v = v[np.isfinite(v)]
+    n = v.size
+    out[k] = (float(v.mean()) if n else float('nan'),
+              1.96 * v.std(ddof=1) / np.sqrt(n) if n > 1 else float('nan'), n)
+  return out
+
+
+def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
+  """A jitted plan_fn for `simulate`: batch -> EV plan [B, T, >=3] of a jaxplan.eval.baselines
+  method (a fixed key: the same observation gives the same plan)."""
+  import jax.numpy as jnp
+  f = jax.jit(lambda p, b: method_fn(model, p, b, key, num_samples, ddim_steps).plan)
+  return lambda batch: f(params, jax.tree.map(jnp.asarray, batch))

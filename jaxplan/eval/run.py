@@ -1,0 +1,139 @@
+"""Evaluation driver behind evaluate.py and the main job: open loop (Table III), closed loop
+(Table IV) and figures for a trained run, each ablation one override.
+
+    results = evaluate(config, workdir, ablations=('ours', 'dipp'), closed_loop=True)
+"""
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from jaxplan.data import pipeline
+from jaxplan.data.features import FeatureConfig
+from jaxplan.eval import baselines, closed_loop as cl, open_loop as ol
+from jaxplan.model import PlanningModel
+
+# name -> (method in baselines.METHODS, M override or None, planner weights fixed?)
+ABLATIONS = {
+    'ours': ('ours', None, False),
+    'dipp': ('dipp', None, False),
+    'il': ('il', None, False),
+    'il_prediction': ('il_prediction', None, False),
+    'ctrv': ('ctrv', None, False),
+    'no_init': ('no_init', None, False),
+    'fixed_weights': ('ours', None, True),
+    'm5': ('ours', 5, False),
+    'm10': ('ours', 10, False),
+    'm20': ('ours', 20, False),
+}
+
+
+def resolve(config, model: PlanningModel, name: str):
+  """(model, method name, M) for an ablation name."""
+  if name not in ABLATIONS:
+    raise ValueError(f'unknown ablation {name!r}; known: {sorted(ABLATIONS)}')
+  method, m, fixed = ABLATIONS[name]
+  if fixed:
+    weights = {**dict(config.planner.default_weights), **dict(config.planner.fixed_weights)}
+    model = baselines.with_fixed_weights(model, weights)
+  return model, method, m or config.eval.num_samples
+
+
+def closed_loop_scenes(config):
+  from jaxplan.data.synthetic import generate_scene
+  c = config.eval.closed_loop
+  kw = dict(config.data.synthetic)
+  kw['duration'] = c.duration
+  return [generate_scene(c.seed + i, **kw) for i in range(c.num_scenes)]
+
+
+def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out: str = None,
+             progress: bool = True, model_params=None):
+  """Runs the ablations; writes CSVs, tables (markdown) and figures to `out`
+  (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci}, ...}."""
+  from jaxplan.train.loop import load_trained
+  ablations = tuple(ablations or config.eval.ablations)
+  for a in ablations:
+    if a not in ABLATIONS:
+      raise ValueError(f'unknown ablation {a!r}; known: {sorted(ABLATIONS)}')
+  out = out or os.path.join(workdir, 'eval')
+  os.makedirs(out, exist_ok=True)
+  src = pipeline.make_source(config, 'val', progress=progress)
+  if model_params is None:
+    model, params, step = load_trained(config, workdir, src)
+  else:
+    (model, params), step = model_params, -1
+  key = jax.random.key(config.seed + 7)
+  res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'speed': {}}
+  per_sample = {}
+  for name in ablations:
+    m_model, method, m = resolve(config, model, name)
+    fn = ol.make_evaluate_fn(m_model, m, config.eval.ddim_steps, method)
+    t0 = time.perf_counter()
+    rows = ol.run_split(fn, params, src, config.eval.batch_size, key, config.eval.max_batches,
+                        progress=progress, desc=f'open loop {name}')
+    dt = time.perf_counter() - t0
+    n = int(sum(r['row_valid'].sum() for r in rows))
+    res['speed'][f'open_loop/{name}'] = n / dt
+    per_sample[name] = rows
+    ol.write_csv(rows, os.path.join(out, f'open_loop_{name}.csv'))
+    res['open_loop'][name] = ol.confidence(rows)
+  table3 = ol.table3(res['open_loop'])
+  with open(os.path.join(out, 'open_loop.md'), 'w') as f:
+    f.write(f'# Open loop ({len(src)} held-out samples, checkpoint step {step})\n\n' + table3)
+  if progress:
+    print('\nOpen loop (Table III; mean ± 95% CI)\n' + table3)
+
+  episodes = {}
+  if closed_loop:
+    scenes = closed_loop_scenes(config)
+    fcfg = FeatureConfig.from_config(config.data)
+    ccfg = cl.ClosedLoopConfig(horizon=config.eval.closed_loop.horizon,
+                               off_route=config.eval.closed_loop.off_route,
+                               local_map=model.net.cfg.encoder == 'vector')
+    for name in ablations:
+      m_model, method, m = resolve(config, model, name)
+      plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
+                                 config.eval.ddim_steps)
+      t0 = time.perf_counter()
+      eps = cl.simulate(plan_fn, scenes, fcfg, ccfg, progress=progress)
+      res['speed'][f'closed_loop/{name}'] = len(scenes) / (time.perf_counter() - t0)
+      episodes[name] = eps
+      res['closed_loop'][name] = cl.confidence(eps)
+      with open(os.path.join(out, f'closed_loop_{name}.json'), 'w') as f:
+        json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log')} for e in eps], f,
+                  indent=1)
+    table4 = ol.table3(res['closed_loop'], cl.TABLE4)
+    with open(os.path.join(out, 'closed_loop.md'), 'w') as f:
+      f.write(f'# Closed loop ({len(scenes)} held-out scenes, {ccfg.horizon} s, log replay)\n\n'
+              + table4)
+    if progress:
+      print('\nClosed loop (Table IV; mean ± 95% CI)\n' + table4)
+    res['scenes'] = scenes
+  res['figures'] = _figures(config, model, params, src, key, out, episodes,
+                            res.get('scenes', []))
+  with open(os.path.join(out, 'results.json'), 'w') as f:
+    json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'speed')}, f, indent=1)
+  return res
+
+
+def _figures(config, model, params, src, key, out, episodes, scenes):
+  from jaxplan.eval import figures
+  paths = []
+  n = min(config.eval.figures, len(src))
+  if n:
+    arrays = pipeline._stack([src[i] for i in range(n)])
+    batch = pipeline.to_batch(arrays)
+    o = jax.jit(lambda p, b: baselines.ours(model, p, b, key, config.eval.num_samples,
+                                            config.eval.ddim_steps))(params, batch)
+    paths.append(figures.scenario_grid(batch, np.asarray(o.plan), np.asarray(o.predictions),
+                                       os.path.join(out, 'fig5_scenarios.png')))
+  if episodes and scenes:
+    name = 'ours' if 'ours' in episodes else next(iter(episodes))
+    paths.append(figures.closed_loop_grid(scenes, episodes[name],
+                                          os.path.join(out, f'fig6_closed_loop_{name}.png')))
+    paths.append(figures.episode_strip(scenes[0], episodes[name][0],
+                                       os.path.join(out, f'closed_loop_strip_{name}.png')))
+  return paths

@@ -1,0 +1,1 @@
+"""Training: losses, train state and step, checkpoints, sharding, logging, the loop."""

@@ -1,0 +1,66 @@
+import numpy as np
+import pytest
+
+from jaxplan.data.features import FeatureConfig
+from jaxplan.data.synthetic import generate_scene
+from jaxplan.eval.closed_loop import ClosedLoopConfig, confidence, simulate
+from tests.data.scenes import scene_from_tracks, track
+
+FCFG = FeatureConfig()
+
+
+def perfect(batch):
+  """A 'planner' that returns the logged EV future."""
+  return np.asarray(batch.future[:, 0])
+
+
+def test_perfect_planner_reproduces_the_log():
+  scenes = [generate_scene(s) for s in (0, 1)]
+  eps = simulate(perfect, scenes, FCFG, ClosedLoopConfig(horizon=15.0))
+  for sc, e in zip(scenes, eps):
+    assert e['status'] == 'horizon' and e['success'] == 1.0
+    assert e['steps'] == sc.num_steps - 1 - sc.current_index        # ran to the end of the log
+    ok = np.isfinite(e['log'][:, 0])
+    np.testing.assert_allclose(e['traj'][ok, :2], e['log'][ok, :2], atol=1e-3)
+    assert e['l2_3s'] < 1e-3 and e['l2_5s'] < 1e-3
+    assert np.isnan(e['l2_10s'])                                      # the 9 s log is too short
+    np.testing.assert_allclose(e['acc'], e['human_acc'], rtol=1e-2, atol=1e-2)
+    logged = e['log'][ok, :2]
+    np.testing.assert_allclose(e['progress'],
+                               np.linalg.norm(np.diff(logged, axis=0), axis=-1).sum(), rtol=1e-3)
+  ci = confidence(eps)
+  assert ci['success'][0] == 1.0 and ci['success'][2] == 2
+
+
+def _lead_vehicle_scene():
+  s = 80
+  t = np.arange(s) * 0.1
+  ev = track(10.0 * (t - 1.9), np.zeros(s), speed=10.0)              # at x = 0 at step 19
+  lead = track(np.full(s, 40.0), np.zeros(s), speed=0.0)             # stopped 40 m ahead
+  return scene_from_tracks([ev, lead])
+
+
+def test_driving_straight_through_a_stopped_lead_vehicle_collides_at_the_right_step():
+  def straight(batch):
+    b, t = batch.future.shape[0], batch.future.shape[2]
+    k = np.arange(1, t + 1) * 0.1
+    speed = np.hypot(batch.agents[:, 0, -1, 3], batch.agents[:, 0, -1, 4])
+    x = speed[:, None] * k
+    return np.stack([x, 0 * x, 0 * x, np.broadcast_to(speed[:, None], x.shape)], -1)
+
+  (e,) = simulate(straight, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig())
+  # EV front (x + 2.25) meets the lead's rear (40 - 2.25) once x >= 35.5: at step 36 (x = 36)
+  assert e['status'] == 'collision' and e['collision'] == 1.0 and e['success'] == 0.0
+  assert e['steps'] == 36
+  np.testing.assert_allclose(e['progress'], 36.0, rtol=1e-6)
+
+
+def test_leaving_the_route_stops_the_episode():
+  def veer(batch):
+    b, t = batch.future.shape[0], batch.future.shape[2]
+    out = np.zeros((b, t, 4))
+    out[:, :, 0] = 1.0
+    out[:, :, 1] = 1.0                                                 # 1 m left every step
+    return out
+  (e,) = simulate(veer, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig())
+  assert e['status'] == 'off_route' and e['steps'] == 6               # 6 m > 5 m from the lane
