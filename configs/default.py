@@ -136,7 +136,8 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights')
   # closed loop on held-out synthetic scenes, generated longer than the training windows
   e.closed_loop = ml_collections.ConfigDict(dict(
-      num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0))
+      num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0,
+      ablations=('ours', 'dipp', 'ctrv', 'il')))   # the subset also run in closed loop
   e.figures = 6               # scenario plots in the Fig. 5 grid
   return e
 

@@ -93,7 +93,7 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     ccfg = cl.ClosedLoopConfig(horizon=config.eval.closed_loop.horizon,
                                off_route=config.eval.closed_loop.off_route,
                                local_map=model.net.cfg.encoder == 'vector')
-    for name in ablations:
+    for name in [a for a in ablations if a in config.eval.closed_loop.ablations]:
       m_model, method, m = resolve(config, model, name)
       plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
                                  config.eval.ddim_steps)

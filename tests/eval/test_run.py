@@ -14,6 +14,7 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   cfg.eval.closed_loop.horizon = 0.5
   cfg.eval.closed_loop.duration = 9.1
   cfg.eval.figures = 2
+  cfg.eval.closed_loop.ablations = ('ours',)
   res = evaluate(cfg, str(tmp_path), ablations=('ours', 'il_prediction'), out=str(tmp_path),
                  progress=False, model_params=(tiny['model'], tiny['params']))
   for f in ('open_loop.md', 'closed_loop.md', 'open_loop_ours.csv', 'results.json',
