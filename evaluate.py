@@ -19,6 +19,7 @@ flags.DEFINE_string('workdir', None, 'the training run to evaluate')
 flags.DEFINE_string('ablation', '', 'comma-separated ablations (default: config.eval.ablations)')
 flags.DEFINE_bool('closed_loop', True, 'also run the closed-loop simulation')
 flags.DEFINE_string('out', None, 'output folder (default: workdir/eval)')
+flags.DEFINE_enum('checkpoint', 'latest', ['latest', 'best'], 'which checkpoint to evaluate')
 flags.mark_flags_as_required(['config', 'workdir'])
 
 
@@ -30,7 +31,8 @@ def main(argv):
   try:
     check_config(FLAGS.config)
     abl = [a for a in FLAGS.ablation.split(',') if a] or None
-    evaluate(FLAGS.config, FLAGS.workdir, abl, FLAGS.closed_loop, FLAGS.out)
+    evaluate(FLAGS.config, FLAGS.workdir, abl, FLAGS.closed_loop, FLAGS.out,
+             checkpoint=FLAGS.checkpoint)
   except (ConfigError, FileNotFoundError, ValueError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)

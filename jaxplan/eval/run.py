@@ -50,7 +50,7 @@ def closed_loop_scenes(config):
 
 
 def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out: str = None,
-             progress: bool = True, model_params=None):
+             progress: bool = True, model_params=None, checkpoint: str = 'latest'):
   """Runs the ablations; writes CSVs, tables (markdown) and figures to `out`
   (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci}, ...}."""
   from jaxplan.train.loop import load_trained
@@ -62,7 +62,7 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   os.makedirs(out, exist_ok=True)
   src = pipeline.make_source(config, 'val', progress=progress)
   if model_params is None:
-    model, params, step = load_trained(config, workdir, src)
+    model, params, step = load_trained(config, workdir, src, checkpoint)
   else:
     (model, params), step = model_params, -1
   key = jax.random.key(config.seed + 7)

@@ -48,9 +48,10 @@ def build(config, source):
   return model, state_lib.create(params, tx, config.seed), tx, num_steps, pretrain_steps
 
 
-def load_trained(config, workdir: str, source, which: str = 'best'):
-  """(model, params, step) of a trained run: its best checkpoint (by validation loss) or the
-  latest ('latest')."""
+def load_trained(config, workdir: str, source, which: str = 'latest'):
+  """(model, params, step) of a trained run: its latest checkpoint (the end of training, the
+  default: 'best' by validation loss can be a pre-training checkpoint whose control MLP and
+  cost weights were never trained) or 'best'."""
   model, state, _, _, _ = build(config, source)
   ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
   step = ckpt.best_step() if which == 'best' else None
