@@ -117,6 +117,8 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.loss_weights = ml_collections.ConfigDict(dict(prediction=1.0, cost=1.0, planning=1.0,
                                                   denoise=1.0))
   t.cost_scale = 1e-3         # L_cost = cost_scale * mean planner cost (DIPP: 1e-3 / rows)
+  t.include_ev = True         # L_pred scores the EV's predicted trajectory too
+  t.planner_grad_to_agents = True   # planner losses reach the predicted agents (paper: yes)
   t.log_every = 25            # steps between logged training metrics
   t.eval_every = 300          # steps between validations (and at the end)
   t.checkpoint_every = 300    # steps between checkpoints (and at the end)

@@ -1,21 +1,50 @@
-"""The bigger CPU run behind bench/results/synthetic.md (about an hour on 2 cores):
+"""The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
+seeds; about 10 minutes per seed on 2 cores):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
+  python train.py --config configs/synthetic.py:smoke --workdir /tmp/s   # tiny, for the tests
 """
 from configs import default
 
 
-def get_config():
+def get_config(size: str = 'full'):
   c = default.get_config()
+  if size == 'smoke':
+    c.batch_size = 2
+    c.predictor.dim = 16
+    c.predictor.heads = 2
+    c.predictor.gat_layers = 1
+    c.predictor.denoiser_layers = 1
+    c.input.train_scenes = 3
+    c.input.val_scenes = 1
+    c.input.workers = 1
+    c.train.num_steps = 6
+    c.train.pretrain_steps = 3
+    c.train.warmup_steps = 1
+    c.train.log_every = 3
+    c.train.eval_every = 100
+    c.train.checkpoint_every = 100
+    c.eval.batch_size = 3
+    c.eval.num_samples = 3
+    c.eval.ddim_steps = 2
+    c.eval.figures = 1
+    c.eval.closed_loop.num_scenes = 1
+    c.eval.closed_loop.horizon = 0.3
+    c.eval.closed_loop.duration = 9.1
+    c.planner.test.iterations = 3
+    return c
+  if size != 'full':
+    raise ValueError(f"configs/synthetic.py: size must be 'full' or 'smoke', got {size!r}")
   c.batch_size = 32
-  c.input.train_scenes = 800
-  c.input.val_scenes = 60
-  c.train.num_steps = 6000
-  c.train.pretrain_steps = 4000
+  c.input.train_scenes = 500
+  c.input.val_scenes = 40
+  c.train.num_steps = 3000
+  c.train.pretrain_steps = 2000
   c.train.learning_rate = 1e-3
-  c.train.warmup_steps = 200
+  c.train.warmup_steps = 100
   c.train.log_every = 50
   c.train.eval_every = 1000
   c.train.checkpoint_every = 500
   c.eval.batch_size = 30
+  c.eval.closed_loop.num_scenes = 12
   return c

@@ -145,3 +145,16 @@ def dynamics(traj, valid, dt: float = 0.1):
     out[k] = ((jnp.abs(jnp.where(ok, x, 0.0)) * w).sum(-1) / jnp.maximum(w.sum(-1), 1.0),
               ok.any(-1))
   return out
+
+
+def sample_diversity(samples_xy, final_valid):
+  """How multimodal the predicted futures are: the largest, over agents valid at the final
+  step, of the mean pairwise distance between the M samples' final positions. [B] (m).
+
+  samples_xy: [B, M, N, T, 2]; final_valid: [B, N].
+  """
+  end = samples_xy[:, :, :, -1]                                        # [B, M, N, 2]
+  d = jnp.linalg.norm(end[:, :, None] - end[:, None], axis=-1)         # [B, M, M, N]
+  m = samples_xy.shape[1]
+  spread = d.sum((1, 2)) / max(m * (m - 1), 1)                         # [B, N]
+  return jnp.where(final_valid, spread, 0.0).max(-1)

@@ -56,6 +56,8 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
     put('min_ade', ade, ok)
     put('min_fde', fde, ok)
     put('val_loss', ade + res['plan_l2_mean'], ok & res['plan_l2_mean_valid'])
+    put('diversity', M.sample_diversity(out.predictions[:, :, 1:, :, :2], sa_valid[..., -1]),
+        every)
   put('converged', out.converged, every)
   return res
 

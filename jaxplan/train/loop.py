@@ -32,6 +32,11 @@ def resolve_steps(config, train_size: int):
   return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
 
 
+def joint_options(config) -> dict:
+  t = config.train
+  return dict(include_ev=bool(t.include_ev), planner_grad_to_agents=bool(t.planner_grad_to_agents))
+
+
 def validate(eval_fn, params, source, config, key):
   """Mean validation metrics over the whole val split (or eval.max_batches batches)."""
   return open_loop.aggregate(open_loop.run_split(eval_fn, params, source, config.eval.batch_size,
@@ -94,7 +99,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   state = sharding.replicate(state, mesh)
 
   steps = {s: jax.jit(make_train_step(model, tx, s, dict(config.train.loss_weights),
-                                      config.train.cost_scale),
+                                      config.train.cost_scale, **joint_options(config)),
                       donate_argnums=0) for s in ('pretrain', 'joint')}
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps)
   eval_key = jax.random.key(config.seed + 1)

@@ -20,22 +20,32 @@ from jaxplan.train.state import TrainState, step_key
 STAGES = ('pretrain', 'joint')
 
 
-def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, cost_scale=None):
+def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, **unused):
   loss, metrics = model.net.loss(params, batch, key)
   return loss, {'loss': loss, **metrics}
 
 
-def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0):
-  """Returns (total, metrics) for one batch. loss_weights: mapping with prediction, cost,
-  planning, denoise; L_cost = cost_scale * mean final planner cost."""
+def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0,
+               include_ev=True, planner_grad_to_agents=True):
+  """Returns (total, metrics) for one batch.
+
+  loss_weights: mapping with prediction, cost, planning, denoise; L_cost = cost_scale * mean
+  final planner cost. include_ev: score the EV's predicted trajectory in L_pred.
+  planner_grad_to_agents: let the planner's losses reach the predicted surrounding agents (the
+  paper: yes); False stops that gradient (the EV's actions still train the control MLP path).
+  """
   k_sample, k_denoise = jax.random.split(key)
   net = model.net
   enc = net.encode(params, batch)
   actions = net.sample(params, enc, k_sample, num_samples=1, single_step=True)   # [B,1,A,T,5]
-  res, states = model.plan(params, batch, actions, model.train)
+  plan_actions = actions
+  if not planner_grad_to_agents:
+    plan_actions = actions.at[:, :, 1:].set(jax.lax.stop_gradient(actions[:, :, 1:]))
+  res, _ = model.plan(params, batch, plan_actions, model.train)
+  states = diffusion.actions_to_states(enc.current[:, None], actions)
   terms = {
       'prediction': losses.prediction_loss(states[:, 0], batch.future, batch.future_valid,
-                                           batch.agents_valid),
+                                           batch.agents_valid, include_ev),
       'cost': cost_scale * jnp.mean(res.cost),
       'planning': losses.planning_loss(res.states, batch.future[:, 0], batch.future_valid[:, 0]),
   }
@@ -51,7 +61,7 @@ LOSSES = {'pretrain': pretrain_loss, 'joint': joint_loss}
 
 
 def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stage: str,
-                    loss_weights=None, cost_scale: float = 1.0) -> Callable:
+                    loss_weights=None, cost_scale: float = 1.0, **joint_options) -> Callable:
   """Returns train_step(state, batch) -> (state, metrics): pure, jit it (sharding-agnostic).
 
   The step's key is fold_in(state.key, state.step), so the same (state, batch) always gives the
@@ -63,7 +73,8 @@ def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stag
   lw = dict(loss_weights or {})
 
   def train_step(state: TrainState, batch):
-    grad_fn = jax.value_and_grad(lambda p: loss_fn(model, p, batch, step_key(state), lw, cost_scale),
+    grad_fn = jax.value_and_grad(lambda p: loss_fn(model, p, batch, step_key(state), lw,
+                                                     cost_scale=cost_scale, **joint_options),
                                  has_aux=True)
     (_, metrics), grads = grad_fn(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)

@@ -119,3 +119,11 @@ def test_planning_l2_horizons():
 def test_bad_collision_method():
   with pytest.raises(ValueError, match='circle'):
     _one_step((0, 0, 0), (9, 0, 0), method='disc')
+
+
+def test_sample_diversity():
+  s = jnp.zeros((1, 3, 2, 4, 2))
+  s = s.at[0, 1, 0, -1, 0].set(3.0)          # agent 0: endpoints 0, 3, 0 -> pairs 3,3,0 (x2)/6
+  s = s.at[0, 2, 1, -1, 1].set(9.0)          # agent 1 (masked out): would give 6
+  got = M.sample_diversity(s, jnp.asarray([[True, False]]))
+  np.testing.assert_allclose(float(got[0]), 2.0, rtol=1e-6)

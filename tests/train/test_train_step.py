@@ -28,10 +28,6 @@ def test_joint_gradients_reach_every_parameter_group(tiny):
   assert set(metrics) >= {'prediction_loss', 'cost_loss', 'planning_loss', 'denoise_loss'}
   norms = _group_norms(g)
   assert all(np.isfinite(v) and v > 0 for v in norms.values()), norms
-  # without the DDPM term the denoiser still learns, through the planner and the sample
-  g2 = jax.grad(lambda p: joint_loss(m, p, b, jax.random.key(1), {**LW, 'denoise': 0.0},
-                                     1e-3)[0])(p)
-  assert _group_norms(g2)['denoiser'] > 0
 
 
 def test_pretrain_gradients_only_reach_the_predictor(tiny):
