@@ -118,7 +118,9 @@ def get_train_config() -> ml_collections.ConfigDict:
                                                   denoise=1.0))
   t.cost_scale = 1e-3         # L_cost = cost_scale * mean planner cost (DIPP: 1e-3 / rows)
   t.include_ev = True         # L_pred scores the EV's predicted trajectory too
-  t.planner_grad_to_agents = True   # planner losses reach the predicted agents (paper: yes)
+  # Planner losses reach the predicted agents (paper: yes). Off in the CPU default: measured on
+  # the default run, on -> minADE 2.80 -> 6.59 m in the joint stage, off -> 2.33 m (#5 note).
+  t.planner_grad_to_agents = False
   t.log_every = 25            # steps between logged training metrics
   t.eval_every = 300          # steps between validations (and at the end)
   t.checkpoint_every = 300    # steps between checkpoints (and at the end)

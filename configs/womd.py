@@ -36,6 +36,8 @@ def paper_training(c):
   t.loss_weights.cost = 1.0
   t.loss_weights.planning = 1.0
   t.loss_weights.denoise = 0.0
+  t.include_ev = False          # the paper scores the surrounding agents only
+  t.planner_grad_to_agents = True
   t.log_every = 100
   t.eval_every = 5000
   t.checkpoint_every = 2000

@@ -94,7 +94,10 @@ class Denoiser(nnx.Module):
     # Optional per-agent path: each agent's own current encoding -> its T x 5 actions, added to
     # the joint tokens' output. Joint tokens must route all A agents through a few attention
     # heads; at small widths that bottleneck dominates the error (see the closing note of #5).
-    self.agent_head = MLP([dim, 2 * dim, horizon * 5], rngs=rngs) if agent_head else None
+    # It sees the agent's own noisy actions and the diffusion step too, so its output still
+    # depends on the noise (a head on the encoding alone collapses the M samples to one).
+    self.agent_head = (MLP([2 * dim + horizon * 5, 2 * dim, horizon * 5], rngs=rngs)
+                       if agent_head else None)
 
   def memory(self, obs, obs_valid):
     """O [B, A, H, D], valid [B, A, H] -> (per-block cross-attention keys/values, mask [B, A*H'])
@@ -116,7 +119,8 @@ class Denoiser(nnx.Module):
     n = t // g
     x_k = jnp.where(agent_mask[:, :, None, None], x_k, 0.0)
     tokens = self.in_proj(x_k.transpose(0, 2, 1, 3).reshape(b, n, g * a * 5))  # [B, T/g, D]
-    k_tok = self.k_mlp(sinusoidal_embedding(k, self.dim))[:, None]            # [B, 1, D]
+    k_emb = self.k_mlp(sinusoidal_embedding(k, self.dim))                     # [B, D]
+    k_tok = k_emb[:, None]                                                    # [B, 1, D]
     x = jnp.concatenate([k_tok, tokens], 1) + self.pos[...][None]
     causal = jnp.tril(jnp.ones((n + 1, n + 1), bool))[None, None]
     for blk, kv in zip(self.blocks, memory):
@@ -124,5 +128,7 @@ class Denoiser(nnx.Module):
     y = self.out(self.ln(x[:, 1:]))                                           # [B, T/g, g*A*5]
     y = y.reshape(b, t, a, 5).transpose(0, 2, 1, 3)
     if self.agent_head is not None:
-      y = y + self.agent_head(agent_feat).reshape(b, a, t, 5)
+      inp = jnp.concatenate([agent_feat, jnp.broadcast_to(k_emb[:, None], (b, a, self.dim)),
+                             x_k.reshape(b, a, t * 5)], -1)
+      y = y + self.agent_head(inp).reshape(b, a, t, 5)
     return jnp.where(agent_mask[:, :, None, None], y, 0.0)
