@@ -14,6 +14,7 @@ which is where the time goes.
     plan_fn(batch) -> [B, T, >=3] EV-frame plan (numpy or jax); `model_plan_fn` makes one.
 """
 import dataclasses
+import functools
 
 import jax
 import numpy as np
@@ -156,9 +157,14 @@ def confidence(episodes) -> dict:
   return out
 
 
+@functools.lru_cache(maxsize=64)
+def _jitted_plan(model, method_fn, num_samples, ddim_steps):
+  return jax.jit(lambda p, b, k: method_fn(model, p, b, k, num_samples, ddim_steps).plan)
+
+
 def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
   """A jitted plan_fn for `simulate`: batch -> EV plan [B, T, >=3] of a jaxplan.eval.baselines
   method (a fixed key: the same observation gives the same plan)."""
   import jax.numpy as jnp
-  f = jax.jit(lambda p, b: method_fn(model, p, b, key, num_samples, ddim_steps).plan)
-  return lambda batch: f(params, jax.tree.map(jnp.asarray, batch))
+  f = _jitted_plan(model, method_fn, num_samples, ddim_steps)
+  return lambda batch: f(params, jax.tree.map(jnp.asarray, batch), key)

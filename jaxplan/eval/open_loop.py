@@ -5,6 +5,7 @@ and a markdown table shaped like the paper's Table III.
 `evaluate_batch` is jitted once per (model, method) and reused for every batch of the split.
 """
 import csv
+import functools
 import os
 
 import jax
@@ -62,8 +63,11 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
   return res
 
 
+@functools.lru_cache(maxsize=64)
 def make_evaluate_fn(model: PlanningModel, num_samples: int, ddim_steps: int,
                      method: str = 'ours'):
+  """The jitted per-batch evaluation; cached per (model, M, steps, method), so repeated
+  evaluations in one process (seeds, splits, real data) compile once."""
   if method not in baselines.METHODS:
     raise ValueError(f'unknown method {method!r}; known: {sorted(baselines.METHODS)}')
   return jax.jit(lambda params, batch, key: evaluate_batch(

@@ -1,0 +1,224 @@
+"""The results run (issue #7): train configs/synthetic.py for several seeds, evaluate every
+method open and closed loop on held-out synthetic scenes, answer the central question (does
+planning against M samples with CVaR collide less than planning against one prediction?),
+run the seed-0 model on the real WOMD / AV2 samples, and write bench/results/synthetic.md.
+
+  python bench/synthetic.py                     # 3 seeds, about 45 min on 2 cores
+  python bench/synthetic.py --size smoke --seeds 0,1 --workdir /tmp/r --out /tmp/r/r.md  # tests
+
+Every number in the output file comes from this command (training resumes / is skipped when a
+seed's run is complete).
+"""
+import argparse
+import csv
+import json
+import os
+import shutil
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+from bench.common import header  # noqa: E402
+from configs import synthetic  # noqa: E402
+from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
+from jaxplan.eval.run import evaluate  # noqa: E402
+from jaxplan.train.loop import train_and_evaluate  # noqa: E402
+
+ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights', 'm5', 'm10',
+       'm20')
+SEEDED = ('ours', 'dipp')                       # evaluated on every seed
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
+REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',
+                    'shared', 'data', 'real')
+
+
+def seed_config(size, seed):
+  c = synthetic.get_config(size)
+  c.seed = seed
+  c.input.shuffle_seed = seed
+  return c
+
+
+def _csv(path):
+  with open(path) as f:
+    rows = list(csv.DictReader(f))
+  return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+def across_seeds(values):
+  """mean ± t-interval over per-seed means (n >= 2), else (mean, nan)."""
+  v = np.asarray(values, float)
+  if v.size < 2:
+    return float(v.mean()), float('nan'), v.size
+  return float(v.mean()), T975.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size), v.size
+
+
+def paired(a, b, mask=None):
+  """Mean of a - b over paired samples with a 95% normal interval."""
+  d = np.asarray(a, float) - np.asarray(b, float)
+  if mask is not None:
+    d = d[mask]
+  n = d.size
+  if n < 2:
+    return float(d.mean()) if n else float('nan'), float('nan'), n
+  return float(d.mean()), 1.96 * d.std(ddof=1) / np.sqrt(n), n
+
+
+def fmt(m, h, scale=1.0):
+  return f'{m * scale:.2f} ± {h * scale:.2f}' if np.isfinite(h) else f'{m * scale:.2f}'
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--size', default='full', choices=('full', 'smoke'))
+  ap.add_argument('--seeds', default='0,1,2')
+  ap.add_argument('--workdir', default='runs/results')
+  ap.add_argument('--out', default='bench/results/synthetic.md')
+  ap.add_argument('--ablations', default=','.join(ALL), help='methods run on the first seed')
+  ap.add_argument('--progress', action='store_true')
+  args = ap.parse_args()
+  seeds = [int(s) for s in args.seeds.split(',')]
+  t_start = time.perf_counter()
+  results, train_time = {}, {}
+  for s in seeds:
+    cfg = seed_config(args.size, s)
+    wd = os.path.join(args.workdir, f'seed{s}')
+    t0 = time.perf_counter()
+    train_and_evaluate(cfg, wd, progress=args.progress)
+    train_time[s] = time.perf_counter() - t0
+    abl = tuple(args.ablations.split(',')) if s == seeds[0] else SEEDED
+    results[s] = evaluate(cfg, wd, abl, closed_loop=True, progress=args.progress)
+  cfg0 = seed_config(args.size, seeds[0])
+  fig_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic')
+  os.makedirs(fig_dir, exist_ok=True)
+  for f in results[seeds[0]]['figures']:
+    shutil.copy(f, os.path.join(fig_dir, os.path.basename(f)))
+  curves = os.path.join(args.workdir, f'seed{seeds[0]}', 'curves.png')
+  if os.path.exists(curves):
+    shutil.copy(curves, os.path.join(fig_dir, 'curves.png'))
+
+  text = header('Results on synthetic data (issue #7)')
+  text += (f'Config `configs/synthetic.py` ({args.size}): {cfg0.input.train_scenes} training '
+           f'scenes ({cfg0.train.num_steps} steps at batch {cfg0.batch_size}, '
+           f'{cfg0.train.pretrain_steps} of them pre-training), evaluated on '
+           f'{cfg0.input.val_scenes} held-out scenes (open loop: every 7 s window; closed loop: '
+           f'{cfg0.eval.closed_loop.num_scenes} longer scenes, {cfg0.eval.closed_loop.horizon} s). '
+           f'Seeds {seeds}; training took '
+           + ', '.join(f'{train_time[s] / 60:.1f}' for s in seeds) + ' min (0 = already done).\n\n')
+
+  # Table III / IV: ours and dipp over seeds; the rest from the first seed
+  for mode, cols, title in (('open_loop', ol.TABLE3, 'Open loop (Table III)'),
+                            ('closed_loop', cl.TABLE4, 'Closed loop (Table IV)')):
+    text += f'## {title}\n\nours / dipp: mean over seeds ± t-interval of the seed means; other ' \
+            f'rows: seed {seeds[0]}, mean ± 95% CI over samples.\n\n'
+    text += '| Method | ' + ' | '.join(c[0] for c in cols) + ' | seeds |\n'
+    text += '|---' * (len(cols) + 2) + '|\n'
+    for name in ALL:
+      per = [results[s][mode].get(name) for s in seeds if results[s][mode].get(name)]
+      if not per:
+        continue
+      cells = []
+      for _, key, scale in cols:
+        if name in SEEDED and len(per) > 1:
+          m, h, _ = across_seeds([p[key][0] for p in per if key in p])
+        elif key in per[0]:
+          m, h, _ = per[0][key]
+        else:
+          cells.append('–')
+          continue
+        cells.append(fmt(m, h, scale))
+      text += f'| {name} | ' + ' | '.join(cells) + f' | {len(per)} |\n'
+    text += '\n'
+
+  # The central question
+  text += '## Does planning against M samples with CVaR collide less than one prediction?\n\n'
+  a_all, b_all, div_all = [], [], []
+  per_seed = []
+  for s in seeds:
+    d = os.path.join(args.workdir, f'seed{s}', 'eval')
+    a, b = _csv(os.path.join(d, 'open_loop_ours.csv')), _csv(os.path.join(d, 'open_loop_dipp.csv'))
+    a_all.append(a['collision'])
+    b_all.append(b['collision'])
+    div_all.append(a['diversity'])
+    per_seed.append(a['collision'].mean() - b['collision'].mean())
+  a_all, b_all, div_all = (np.concatenate(x) for x in (a_all, b_all, div_all))
+  multi = div_all > 2.0
+  rows = [('all samples', paired(a_all, b_all)),
+          ('multimodal predictions (sample diversity > 2 m)', paired(a_all, b_all, multi)),
+          ('unimodal predictions (<= 2 m)', paired(a_all, b_all, ~multi)),
+          ('per-seed difference of rates', across_seeds(per_seed))]
+  text += ('Open-loop collision rate, ours minus dipp (same model, same M samples; dipp plans '
+           'against their medoid), paired per sample over all seeds, percentage points:\n\n'
+           '| subset | ours − dipp (pp) | n |\n|---|---|---|\n')
+  for name, (m, h, n) in rows:
+    text += f'| {name} | {fmt(m, h, 100)} | {n} |\n'
+  cs = [paired([e['collision'] for e in _eps(args.workdir, s, 'ours')],
+               [e['collision'] for e in _eps(args.workdir, s, 'dipp')]) for s in seeds]
+  ca = np.concatenate([[e['collision'] for e in _eps(args.workdir, s, 'ours')] for s in seeds])
+  cb = np.concatenate([[e['collision'] for e in _eps(args.workdir, s, 'dipp')] for s in seeds])
+  m, h, n = paired(ca, cb)
+  text += (f'\nClosed loop, collision rate ours − dipp over {n} episodes (all seeds): '
+           f'{fmt(m, h, 100)} pp (per seed: ' + ', '.join(f'{c[0] * 100:.1f}' for c in cs)
+           + ').\n')
+  text += (f'\nPrediction diversity (mean over samples of the largest per-agent mean pairwise '
+           f'endpoint distance across the M samples): {div_all.mean():.2f} m; '
+           f'{multi.mean() * 100:.0f}% of samples above 2 m.\n\n')
+
+  # Real data anecdotes
+  text += _real(args, cfg0, seeds[0])
+  text += ('\n## Figures\n\n' + '\n'.join(f'- `{os.path.relpath(os.path.join(fig_dir, f), os.path.dirname(os.path.abspath(args.out)))}`'
+                                          for f in sorted(os.listdir(fig_dir))) + '\n')
+  text += f'\nWhole run: {(time.perf_counter() - t_start) / 60:.1f} min.\n'
+  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  with open(args.out, 'w') as f:
+    f.write(text)
+  print(text)
+
+
+def _eps(workdir, seed, name):
+  with open(os.path.join(workdir, f'seed{seed}', 'eval', f'closed_loop_{name}.json')) as f:
+    return json.load(f)
+
+
+def _real(args, cfg0, seed):
+  """Converts the real samples and runs the seed model open loop on them (anecdotes)."""
+  from jaxplan.data import convert
+  from jaxplan.data.features import FeatureConfig
+  text = '## Real data (anecdotes: one WOMD and one AV2 scenario, model trained on synthetic)\n\n'
+  if not os.path.isdir(REAL):
+    return text + f'Skipped: {REAL} is absent.\n'
+  fcfg = FeatureConfig.from_config(cfg0.data)
+  wd = os.path.join(args.workdir, f'seed{seed}')
+  text += '| source | windows | method | collision % | off-route % | L2@5s m | minADE m |\n'
+  text += '|---|---|---|---|---|---|---|\n'
+  for source, items in (('womd', [os.path.join(REAL, 'waymo', 'motion_data_one_scenario.tfrecord')]),
+                        ('av2', [os.path.join(REAL, 'av2', d) for d in sorted(os.listdir(
+                            os.path.join(REAL, 'av2'))) if os.path.isdir(os.path.join(REAL, 'av2', d))])):
+    out = os.path.join(args.workdir, 'real', source)
+    summary = convert.run(source, items, out, fcfg=fcfg, progress=False)
+    if not summary['samples']:
+      text += f'| {source} | 0 | – | – | – | – | – |\n'
+      continue
+    c = cfg0.copy_and_resolve_references()
+    c.input.source = 'shards'
+    c.input.val_dir = out
+    c.input.train_dir = out
+    c.eval.figures = min(3, summary['samples'])
+    res = evaluate(c, wd, ('ours', 'dipp'), closed_loop=False,
+                   out=os.path.join(args.workdir, 'real', source + '_eval'), progress=False)
+    for name, ci in res['open_loop'].items():
+      text += (f"| {source} | {summary['samples']} | {name} | {ci['collision'][0] * 100:.0f} | "
+               f"{ci['off_route'][0] * 100:.0f} | {ci['plan_l2_5s'][0]:.2f} | "
+               f"{ci['min_ade'][0]:.2f} |\n")
+    fig = res['figures'][0]
+    dst = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic',
+                       f'real_{source}_scenarios.png')
+    shutil.copy(fig, dst)
+  return text
+
+
+if __name__ == '__main__':
+  main()

@@ -1,0 +1,28 @@
+"""The results pipeline (bench/synthetic.py) at tiny size, so it cannot silently rot: one seed,
+two methods, closed loop, the central-question table and the real-data anecdotes."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.slow
+def test_results_pipeline_smoke(tmp_path):
+  out = tmp_path / 'r.md'
+  env = dict(os.environ, PYTHONPATH=ROOT)
+  env.pop('XLA_FLAGS', None)
+  r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
+                      '--ablations', 'ours,dipp', '--workdir', str(tmp_path / 'w'),
+                      '--out', str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
+                     timeout=900)
+  assert r.returncode == 0, r.stderr[-4000:]
+  text = out.read_text()
+  for needle in ('## Open loop (Table III)', '## Closed loop (Table IV)', '| ours |', '| dipp |',
+                 'ours − dipp (pp)', 'multimodal predictions', '## Figures'):
+    assert needle in text, needle
+  if os.path.isdir(os.path.join(ROOT, '..', 'shared', 'data', 'real')):
+    assert '| womd |' in text and '| av2 |' in text
+  assert (tmp_path / 'synthetic' / 'fig5_scenarios.png').exists()
