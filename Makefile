@@ -17,7 +17,7 @@ main: $(STAMP)
 	$(BIN)/python main.py --out runs/main
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile   # 2 workers: the suite is mostly single-threaded
 
 bench: $(STAMP)
 	$(BIN)/python bench/planner.py
