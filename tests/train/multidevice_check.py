@@ -42,7 +42,8 @@ def main(cache_dir):
              for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params)))
     moved = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
                 for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(state.params)))
-    out[stage] = {'loss_1': float(m1['loss']), 'loss_4': float(m4['loss']),
+    out[stage] = {'terms': {k: (float(m1[k]), float(m4[k])) for k in m1},
+                  'loss_1': float(m1['loss']), 'loss_4': float(m4['loss']),
                   'max_param_diff': dp, 'max_param_update': moved, 'batch_shards': shards}
   print(json.dumps(out))
 
