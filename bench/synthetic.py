@@ -90,7 +90,8 @@ def main():
     train_and_evaluate(cfg, wd, progress=args.progress)
     train_time[s] = time.perf_counter() - t0
     abl = tuple(args.ablations.split(',')) if s == seeds[0] else SEEDED
-    results[s] = evaluate(cfg, wd, abl, closed_loop=True, progress=args.progress)
+    results[s] = _reuse(wd, abl) or evaluate(cfg, wd, abl, closed_loop=True,
+                                             progress=args.progress)
   cfg0 = seed_config(args.size, seeds[0])
   fig_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic')
   os.makedirs(fig_dir, exist_ok=True)
@@ -176,6 +177,25 @@ def main():
   with open(args.out, 'w') as f:
     f.write(text)
   print(text)
+
+
+def _reuse(wd, ablations):
+  """A finished evaluation of the latest checkpoint with these ablations (evaluate.py writes the
+  same files), or None."""
+  path = os.path.join(wd, 'eval', 'results.json')
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    res = json.load(f)
+  from jaxplan.train.checkpoint import Checkpoints
+  ck = Checkpoints(os.path.join(wd, 'checkpoints'), 1, False)
+  latest = ck.latest_step()
+  ck.close()
+  if res.get('step') != latest or not all(a in res['open_loop'] for a in ablations):
+    return None
+  d = os.path.join(wd, 'eval')
+  res['figures'] = [os.path.join(d, f) for f in sorted(os.listdir(d)) if f.endswith('.png')]
+  return res
 
 
 def _eps(workdir, seed, name):
