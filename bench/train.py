@@ -24,7 +24,7 @@ from jaxplan.train.step import make_train_step  # noqa: E402
 
 def measure(cfg, src, stage, batch_size, repeats):
   cfg.batch_size = batch_size
-  arrays = pipeline._stack([src[i % len(src)] for i in range(batch_size)])
+  arrays = pipeline.stack([src[i % len(src)] for i in range(batch_size)])
   batch = jax.tree.map(jnp.asarray, pipeline.to_batch(arrays))
   model, params = PlanningModel.create(cfg, batch, jax.random.key(0))
   tx = state_lib.make_optimizer(cfg.train, 1000)

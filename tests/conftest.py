@@ -26,7 +26,7 @@ def tiny(tiny_cache):
   train_src = pipeline.make_source(cfg, 'train', progress=False)
   val_src = pipeline.make_source(cfg, 'val', progress=False)
   batch = jax.tree.map(jnp.asarray, pipeline.to_batch(
-      pipeline._stack([train_src[i] for i in range(cfg.batch_size)])))
+      pipeline.stack([train_src[i] for i in range(cfg.batch_size)])))
   model, params = PlanningModel.create(cfg, batch, jax.random.key(0))
   tx = state_lib.make_optimizer(cfg.train, cfg.train.num_steps)
   return dict(cfg=cfg, train_src=train_src, val_src=val_src, batch=batch, model=model,

@@ -106,7 +106,8 @@ def make_source(cfg, split: str, progress: bool = True) -> ShardSource:
   raise ValueError(f'input.source must be "synthetic" or "shards", got {inp.source!r}')
 
 
-def _stack(samples):
+def stack(samples):
+  """Stacks dict samples into dict batches (numpy [n, ...])."""
   return {f: np.stack([s[f] for s in samples]) for f in FIELDS}
 
 
@@ -131,7 +132,7 @@ def train_iterator(source, cfg, process_index=None, process_count=None):
     raise ValueError(f'{source}: {len(source)} samples, fewer than batch_size {cfg.batch_size}')
   ds = grain.MapDataset.source(source).shuffle(seed=cfg.input.shuffle_seed).repeat(None)
   # Global batches of consecutive shuffled samples; process pi takes its contiguous part.
-  ds = ds.batch(cfg.batch_size, batch_fn=lambda xs: _stack(xs[pi * b:(pi + 1) * b]))
+  ds = ds.batch(cfg.batch_size, batch_fn=lambda xs: stack(xs[pi * b:(pi + 1) * b]))
   return iter(ds.to_iter_dataset())
 
 
@@ -147,7 +148,7 @@ def eval_batches(source, batch_size: int, max_batches: int = -1):
   for i in range(nb):
     idx = np.arange(i * batch_size, (i + 1) * batch_size)
     valid = idx < n
-    yield _stack([source[int(j)] for j in np.where(valid, idx, n - 1)]), valid
+    yield stack([source[int(j)] for j in np.where(valid, idx, n - 1)]), valid
 
 
 def to_batch(arrays) -> Batch:

@@ -124,7 +124,7 @@ def _figures(config, model, params, src, key, out, episodes, scenes):
   paths = []
   n = min(config.eval.figures, len(src))
   if n:
-    arrays = pipeline._stack([src[i] for i in range(n)])
+    arrays = pipeline.stack([src[i] for i in range(n)])
     batch = pipeline.to_batch(arrays)
     o = jax.jit(lambda p, b: baselines.ours(model, p, b, key, config.eval.num_samples,
                                             config.eval.ddim_steps))(params, batch)

@@ -47,7 +47,7 @@ def build(config, source):
   """(model, fresh TrainState, optimiser, num_steps, pretrain_steps) for `config` and the
   training `source` (its first sample fixes the shapes)."""
   num_steps, pretrain_steps = resolve_steps(config, len(source))
-  example = pipeline.to_batch(pipeline._stack([source[0]]))
+  example = pipeline.to_batch(pipeline.stack([source[0]]))
   model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
   tx = state_lib.make_optimizer(config.train, num_steps)
   return model, state_lib.create(params, tx, config.seed), tx, num_steps, pretrain_steps

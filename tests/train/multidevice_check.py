@@ -21,7 +21,7 @@ def main(cache_dir):
   cfg.input.cache_dir = cache_dir
   cfg.batch_size = 4
   src = pipeline.make_source(cfg, 'train', progress=False)
-  arrays = pipeline._stack([src[i % len(src)] for i in range(4)])
+  arrays = pipeline.stack([src[i % len(src)] for i in range(4)])
   batch1 = jax.tree.map(jnp.asarray, pipeline.to_batch(arrays))
   model, params = PlanningModel.create(cfg, batch1, jax.random.key(0))
   # Plain SGD: Adam's first step is lr * sign(g), which turns rounding in near-zero gradients
