@@ -112,13 +112,15 @@ def main():
 
   # Table III / IV: ours and dipp over seeds; the rest from the first seed
   for mode, cols, title in (('open_loop', ol.TABLE3, 'Open loop (Table III)'),
-                            ('closed_loop', cl.TABLE4, 'Closed loop (Table IV)')):
+                            ('closed_loop', cl.TABLE4, 'Closed loop, log replay (Table IV)'),
+                            ('closed_loop_idm', cl.TABLE4,
+                             'Closed loop, reactive agents (IDM; beyond the paper)')):
     text += f'## {title}\n\nours / dipp: mean over seeds ± t-interval of the seed means; other ' \
             f'rows: seed {seeds[0]}, mean ± 95% CI over samples.\n\n'
     text += '| Method | ' + ' | '.join(c[0] for c in cols) + ' | seeds |\n'
     text += '|---' * (len(cols) + 2) + '|\n'
     for name in ALL:
-      per = [results[s][mode].get(name) for s in seeds if results[s][mode].get(name)]
+      per = [results[s][mode][name] for s in seeds if name in results[s].get(mode, {})]
       if not per:
         continue
       cells = []
@@ -156,17 +158,20 @@ def main():
            '| subset | ours − dipp (pp) | n |\n|---|---|---|\n')
   for name, (m, h, n) in rows:
     text += f'| {name} | {fmt(m, h, 100)} | {n} |\n'
-  cs = [paired([e['collision'] for e in _eps(args.workdir, s, 'ours')],
-               [e['collision'] for e in _eps(args.workdir, s, 'dipp')]) for s in seeds]
-  ca = np.concatenate([[e['collision'] for e in _eps(args.workdir, s, 'ours')] for s in seeds])
-  cb = np.concatenate([[e['collision'] for e in _eps(args.workdir, s, 'dipp')] for s in seeds])
-  m, h, n = paired(ca, cb)
-  text += (f'\nClosed loop, collision rate ours − dipp over {n} episodes (all seeds): '
-           f'{fmt(m, h, 100)} pp (per seed: ' + ', '.join(f'{c[0] * 100:.1f}' for c in cs)
-           + ').\n')
+  for kind, agents in (('closed_loop', 'log replay'), ('closed_loop_idm', 'reactive agents')):
+    if not all(os.path.exists(_eps_path(args.workdir, s, kind, 'ours')) for s in seeds):
+      continue
+    ca = [np.array([e['collision'] for e in _eps(args.workdir, s, kind, 'ours')]) for s in seeds]
+    cb = [np.array([e['collision'] for e in _eps(args.workdir, s, kind, 'dipp')]) for s in seeds]
+    m, h, n = paired(np.concatenate(ca), np.concatenate(cb))
+    text += (f'\nClosed loop ({agents}), collision rate ours − dipp over {n} episodes (all '
+             f'seeds): {fmt(m, h, 100)} pp (per seed: '
+             + ', '.join(f'{(a.mean() - b.mean()) * 100:.1f}' for a, b in zip(ca, cb)) + ').\n')
   text += (f'\nPrediction diversity (mean over samples of the largest per-agent mean pairwise '
            f'endpoint distance across the M samples): {div_all.mean():.2f} m; '
            f'{multi.mean() * 100:.0f}% of samples above 2 m.\n\n')
+
+  text += _diversity_by_step(args.workdir, seeds)
 
   # Real data anecdotes
   text += _real(args, cfg0, seeds[0])
@@ -191,15 +196,43 @@ def _reuse(wd, ablations):
   ck = Checkpoints(os.path.join(wd, 'checkpoints'), 1, False)
   latest = ck.latest_step()
   ck.close()
-  if res.get('step') != latest or not all(a in res['open_loop'] for a in ablations):
+  if (res.get('step') != latest or 'closed_loop_idm' not in res
+      or not all(a in res['open_loop'] for a in ablations)):
     return None
   d = os.path.join(wd, 'eval')
   res['figures'] = [os.path.join(d, f) for f in sorted(os.listdir(d)) if f.endswith('.png')]
   return res
 
 
-def _eps(workdir, seed, name):
-  with open(os.path.join(workdir, f'seed{seed}', 'eval', f'closed_loop_{name}.json')) as f:
+def _diversity_by_step(workdir, seeds):
+  """Validation sample diversity and minADE at each validation step, per seed (metrics.csv)."""
+  curves = {}
+  for s in seeds:
+    path = os.path.join(workdir, f'seed{s}', 'metrics.csv')
+    if not os.path.exists(path):
+      continue
+    with open(path) as f:
+      for r in csv.reader(f):
+        if len(r) == 4 and r[1] == 'val' and r[2] in ('diversity', 'min_ade'):
+          curves.setdefault(int(r[0]), {}).setdefault(s, {})[r[2]] = float(r[3])
+  if not curves:
+    return ''
+  text = ('Validation during training (from each seed\'s `metrics.csv`): sample diversity m / '
+          'minADE m.\n\n| step | ' + ' | '.join(f'seed {s}' for s in seeds) + ' |\n'
+          + '|---' * (len(seeds) + 1) + '|\n')
+  for step in sorted(curves):
+    cells = [f"{curves[step][s]['diversity']:.2f} / {curves[step][s]['min_ade']:.2f}"
+             if s in curves[step] and len(curves[step][s]) == 2 else '–' for s in seeds]
+    text += f'| {step} | ' + ' | '.join(cells) + ' |\n'
+  return text + '\n'
+
+
+def _eps_path(workdir, seed, kind, name):
+  return os.path.join(workdir, f'seed{seed}', 'eval', f'{kind}_{name}.json')
+
+
+def _eps(workdir, seed, kind, name):
+  with open(_eps_path(workdir, seed, kind, name)) as f:
     return json.load(f)
 
 

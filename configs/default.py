@@ -118,9 +118,15 @@ def get_train_config() -> ml_collections.ConfigDict:
                                                   denoise=1.0))
   t.cost_scale = 1e-3         # L_cost = cost_scale * mean planner cost (DIPP: 1e-3 / rows)
   t.include_ev = True         # L_pred scores the EV's predicted trajectory too
+  t.include_agents = True     # L_pred scores the surrounding agents (the paper)
+  # Vanilla IL baseline: the DDPM loss on the EV's future only (pre-training only; evaluate
+  # its EV read-out with --ablation il)
+  t.ev_only = False
   # Planner losses reach the predicted agents (paper: yes). Off in the CPU default: measured on
   # the default run, on -> minADE 2.80 -> 6.59 m in the joint stage, off -> 2.33 m (#5 note).
   t.planner_grad_to_agents = False
+  # Planner losses reach the predictor through the EV's predicted actions (paper: yes).
+  t.planner_grad_to_ev = True
   t.log_every = 25            # steps between logged training metrics
   t.eval_every = 300          # steps between validations (and at the end)
   t.checkpoint_every = 300    # steps between checkpoints (and at the end)
@@ -141,7 +147,13 @@ def get_eval_config() -> ml_collections.ConfigDict:
   # closed loop on held-out synthetic scenes, generated longer than the training windows
   e.closed_loop = ml_collections.ConfigDict(dict(
       num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0,
-      ablations=('ours', 'dipp', 'ctrv', 'il')))   # the subset also run in closed loop
+      ablations=('ours', 'dipp', 'ctrv', 'il'),    # the subset also run in closed loop
+      # the subset also run with reactive agents (log paths + IDM braking for the EV; beyond
+      # the paper), and the IDM parameters (jaxplan.eval.reactive.IDMConfig)
+      reactive=('ours', 'dipp'),
+      idm=ml_collections.ConfigDict(dict(
+          max_accel=2.0, comfort_decel=3.0, min_gap=2.0, headway=1.5, exponent=4.0,
+          lookahead=40.0, lateral_margin=0.5))))
   e.figures = 6               # scenario plots in the Fig. 5 grid
   return e
 

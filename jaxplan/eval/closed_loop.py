@@ -1,6 +1,7 @@
 """Closed-loop simulation (the paper's Table IV): every 0.1 s the model re-observes the scene from
 the simulated EV, re-plans, and the EV executes the first step of the plan (the first state of the
-planner's bicycle-model rollout). Surrounding agents replay the log (non-reactive, as the paper).
+planner's bicycle-model rollout). Surrounding agents replay the log (non-reactive, as the paper)
+or, with `agents='idm'`, follow their logged paths and brake for the EV (`jaxplan.eval.reactive`).
 An episode stops at the first collision (oriented boxes against every valid logged agent),
 off-route (EV centre more than 5 m from the route), or at the horizon / end of the log.
 
@@ -24,9 +25,13 @@ from jaxplan.batch import collate
 from jaxplan.data.features import Frame, make_sample, prepare
 from jaxplan.data.geometry import box_corners, boxes_overlap
 from jaxplan.eval import metrics as M
+from jaxplan.eval.reactive import IDMConfig, init_agents, step_agents
 from jaxplan.scene import HEADING, LENGTH, VALID, VX, VY, WIDTH, X, Y, wrap_angle
 
 L2_STEPS = {'3s': 29, '5s': 49, '10s': 99}
+
+
+AGENT_MODELS = ('log', 'idm')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +39,13 @@ class ClosedLoopConfig:
   horizon: float = 15.0          # s simulated at most (or until the log ends)
   off_route: float = 5.0         # m from the route
   local_map: bool = False        # build per-agent local lanes (vectorized-map encoder only)
+  agents: str = 'log'            # 'log': replay; 'idm': reactive (jaxplan.eval.reactive)
+  idm: IDMConfig = IDMConfig()
+
+  def __post_init__(self):
+    if self.agents not in AGENT_MODELS:
+      raise ValueError(f'ClosedLoopConfig.agents: must be one of {AGENT_MODELS}, '
+                       f'got {self.agents!r}')
 
 
 def _route_distance(xy, line):
@@ -68,6 +80,7 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
   stop_step = list(t0s)
   steps = max(e - t0 for e, t0 in zip(ends, t0s))
   last = [None] * len(scenes)
+  reactive = [init_agents(s, t0) if cfg.agents == 'idm' else [] for s, t0 in zip(scenes, t0s)]
   for k in tqdm(range(steps), desc='closed loop', disable=not progress):
     active = [i for i, st in enumerate(status) if st == 'running']
     if not active:
@@ -100,6 +113,7 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
       nxt[LENGTH], nxt[WIDTH] = row[LENGTH], row[WIDTH]
       nxt[VALID] = 1.0
       stop_step[i] = t + 1
+      step_agents(reactive[i], sim.tracks, t, ev, sim.dt, cfg.idm)
       if _collides(sim.tracks, ev, t + 1):
         status[i] = 'collision'
       elif _route_distance(xy, preps[i].route_line) > cfg.off_route:

@@ -3,6 +3,7 @@
 
     results = evaluate(config, workdir, ablations=('ours', 'dipp'), closed_loop=True)
 """
+import dataclasses
 import json
 import os
 import time
@@ -13,6 +14,7 @@ import numpy as np
 from jaxplan.data import pipeline
 from jaxplan.data.features import FeatureConfig
 from jaxplan.eval import baselines, closed_loop as cl, open_loop as ol
+from jaxplan.eval.reactive import IDMConfig
 from jaxplan.model import PlanningModel
 
 # name -> (method in baselines.METHODS, M override or None, planner weights fixed?)
@@ -52,7 +54,8 @@ def closed_loop_scenes(config):
 def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out: str = None,
              progress: bool = True, model_params=None, checkpoint: str = 'latest'):
   """Runs the ablations; writes CSVs, tables (markdown) and figures to `out`
-  (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci}, ...}."""
+  (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci},
+  'closed_loop_idm': {name: ci} (reactive agents), ...}."""
   from jaxplan.train.loop import load_trained
   ablations = tuple(ablations or config.eval.ablations)
   for a in ablations:
@@ -66,7 +69,7 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   else:
     (model, params), step = model_params, -1
   key = jax.random.key(config.seed + 7)
-  res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'speed': {}}
+  res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'closed_loop_idm': {}, 'speed': {}}
   per_sample = {}
   for name in ablations:
     m_model, method, m = resolve(config, model, name)
@@ -93,29 +96,42 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     ccfg = cl.ClosedLoopConfig(horizon=config.eval.closed_loop.horizon,
                                off_route=config.eval.closed_loop.off_route,
                                local_map=model.net.cfg.encoder == 'vector')
-    for name in [a for a in ablations if a in config.eval.closed_loop.ablations]:
-      m_model, method, m = resolve(config, model, name)
-      plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
-                                 config.eval.ddim_steps)
-      t0 = time.perf_counter()
-      eps = cl.simulate(plan_fn, scenes, fcfg, ccfg, progress=progress)
-      res['speed'][f'closed_loop/{name}'] = len(scenes) / (time.perf_counter() - t0)
-      episodes[name] = eps
-      res['closed_loop'][name] = cl.confidence(eps)
-      with open(os.path.join(out, f'closed_loop_{name}.json'), 'w') as f:
-        json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log')} for e in eps], f,
-                  indent=1)
-    table4 = ol.table3(res['closed_loop'], cl.TABLE4)
-    with open(os.path.join(out, 'closed_loop.md'), 'w') as f:
-      f.write(f'# Closed loop ({len(scenes)} held-out scenes, {ccfg.horizon} s, log replay)\n\n'
-              + table4)
-    if progress:
-      print('\nClosed loop (Table IV; mean ± 95% CI)\n' + table4)
+    c = config.eval.closed_loop
+    runs = [('closed_loop', ccfg, [a for a in ablations if a in c.ablations])]
+    if c.reactive:
+      runs.append(('closed_loop_idm',
+                   dataclasses.replace(ccfg, agents='idm', idm=IDMConfig(**c.idm)),
+                   [a for a in ablations if a in c.reactive]))
+    for kind, run_cfg, names in runs:
+      res[kind] = {}
+      for name in names:
+        m_model, method, m = resolve(config, model, name)
+        plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
+                                   config.eval.ddim_steps)
+        t0 = time.perf_counter()
+        eps = cl.simulate(plan_fn, scenes, fcfg, run_cfg, progress=progress)
+        res['speed'][f'{kind}/{name}'] = len(scenes) / (time.perf_counter() - t0)
+        if kind == 'closed_loop':
+          episodes[name] = eps
+        res[kind][name] = cl.confidence(eps)
+        with open(os.path.join(out, f'{kind}_{name}.json'), 'w') as f:
+          json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log')} for e in eps], f,
+                    indent=1)
+      if not names:
+        continue
+      agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'
+      table4 = ol.table3(res[kind], cl.TABLE4)
+      with open(os.path.join(out, f'{kind}.md'), 'w') as f:
+        f.write(f'# Closed loop ({len(scenes)} held-out scenes, {ccfg.horizon} s, {agents})\n\n'
+                + table4)
+      if progress:
+        print(f'\nClosed loop, {agents} (Table IV; mean ± 95% CI)\n' + table4)
     res['scenes'] = scenes
   res['figures'] = _figures(config, model, params, src, key, out, episodes,
                             res.get('scenes', []))
   with open(os.path.join(out, 'results.json'), 'w') as f:
-    json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'speed')}, f, indent=1)
+    json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'closed_loop_idm',
+                                   'speed')}, f, indent=1)
   return res
 
 

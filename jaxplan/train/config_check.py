@@ -34,6 +34,12 @@ def check_config(config, num_devices: int = None):
           t.num_steps)
     _need(0 <= t.pretrain_steps <= t.num_steps, 'train.pretrain_steps',
           'must be in [0, train.num_steps]', t.pretrain_steps)
+  if t.ev_only:
+    same = (t.pretrain_steps == t.num_steps if t.num_steps != -1
+            else t.pretrain_epochs == t.num_epochs)
+    _need(same, 'train.ev_only', 'trains the EV imitation network (vanilla IL) without the '
+          'joint stage: set train.pretrain_steps = train.num_steps (or the epochs alike)',
+          t.ev_only)
   _need(t.learning_rate > 0, 'train.learning_rate', 'must be > 0', t.learning_rate)
   _need(0 <= t.end_lr_factor <= 1, 'train.end_lr_factor', 'must be in [0, 1]', t.end_lr_factor)
   _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)

@@ -34,7 +34,9 @@ def resolve_steps(config, train_size: int):
 
 def joint_options(config) -> dict:
   t = config.train
-  return dict(include_ev=bool(t.include_ev), planner_grad_to_agents=bool(t.planner_grad_to_agents))
+  return dict(include_ev=bool(t.include_ev), include_agents=bool(t.include_agents),
+              planner_grad_to_agents=bool(t.planner_grad_to_agents),
+              planner_grad_to_ev=bool(t.planner_grad_to_ev), ev_only=bool(t.ev_only))
 
 
 def validate(eval_fn, params, source, config, key):

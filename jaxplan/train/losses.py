@@ -31,23 +31,27 @@ def trajectory_loss(pred, target, valid):
   return all_steps + final
 
 
-def prediction_loss(pred_states, future, future_valid, agents_valid, include_ev: bool = True):
+def prediction_loss(pred_states, future, future_valid, agents_valid, include_ev: bool = True,
+                    include_agents: bool = True):
   """Predicted positions of the agents against the log.
 
   The EV (agent 0) is scored too by default: in joint training its predicted actions also feed
   the control MLP, and without this term the planning gradient turns them into a free latent
   code (measured: EV predictions 20+ m off after 300 joint steps), which breaks the IL baselines
-  that read the EV's predicted trajectory. include_ev=False scores the surrounding agents only.
+  that read the EV's predicted trajectory. include_ev=False scores the surrounding agents only
+  (the paper); include_agents=False the EV only (the surrounding agents then keep only the DDPM
+  loss, which keeps their M samples diverse: see bench/results/synthetic.md).
 
   Args:
     pred_states: [B, A, T, >=2] predicted states (EV at index 0).
     future: [B, A, T, 5] ground truth; future_valid: [B, A, T]; agents_valid: [B, A, H].
 
-  Returns a scalar.
+  Returns a scalar (0 when nothing is scored).
   """
-  first = 0 if include_ev else 1
-  valid = future_valid[:, first:] & agents_valid[:, first:, -1:]
-  return trajectory_loss(pred_states[:, first:, :, :2], future[:, first:, :, :2], valid)
+  scored = jnp.arange(future.shape[1]) == 0
+  scored = jnp.where(scored, include_ev, include_agents)
+  valid = future_valid & agents_valid[:, :, -1:] & scored[None, :, None]
+  return trajectory_loss(pred_states[..., :2], future[..., :2], valid)
 
 
 def planning_loss(plan_states, ev_future, ev_future_valid):

@@ -20,19 +20,34 @@ from jaxplan.train.state import TrainState, step_key
 STAGES = ('pretrain', 'joint')
 
 
-def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, **unused):
+def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, ev_only=False,
+                  **unused):
+  """The DDPM loss over every valid agent, or (ev_only: the vanilla-IL network) over the EV's
+  future alone: the surrounding agents' logged futures are replaced by standing still at their
+  current states, so no information about them reaches the network (not even through the noisy
+  joint sample the denoiser sees), while their histories stay inputs."""
+  if ev_only:
+    t = batch.future.shape[2]
+    still = jnp.repeat(batch.agents[:, 1:, -1:, :batch.future.shape[-1]], t, axis=2)
+    still = still.at[..., 3:].set(0.0)                                 # zero velocity
+    batch = batch.replace(future=batch.future.at[:, 1:].set(still))
   loss, metrics = model.net.loss(params, batch, key)
   return loss, {'loss': loss, **metrics}
 
 
 def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0,
-               include_ev=True, planner_grad_to_agents=True):
+               include_ev=True, include_agents=True, planner_grad_to_agents=True,
+               planner_grad_to_ev=True, **unused):
   """Returns (total, metrics) for one batch.
 
   loss_weights: mapping with prediction, cost, planning, denoise; L_cost = cost_scale * mean
-  final planner cost. include_ev: score the EV's predicted trajectory in L_pred.
+  final planner cost. include_ev / include_agents: score the EV's / the surrounding agents'
+  predicted trajectories in L_pred (the paper: agents only).
   planner_grad_to_agents: let the planner's losses reach the predicted surrounding agents (the
   paper: yes); False stops that gradient (the EV's actions still train the control MLP path).
+  planner_grad_to_ev: let the planner's losses reach the predictor through the EV's predicted
+  actions (the input of the control MLP; paper: yes). With both False the predictor trains on
+  its own losses only, and the control MLP and cost weights on the planner's.
   """
   k_sample, k_denoise = jax.random.split(key)
   net = model.net
@@ -40,12 +55,14 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   actions = net.sample(params, enc, k_sample, num_samples=1, single_step=True)   # [B,1,A,T,5]
   plan_actions = actions
   if not planner_grad_to_agents:
-    plan_actions = actions.at[:, :, 1:].set(jax.lax.stop_gradient(actions[:, :, 1:]))
+    plan_actions = plan_actions.at[:, :, 1:].set(jax.lax.stop_gradient(actions[:, :, 1:]))
+  if not planner_grad_to_ev:
+    plan_actions = plan_actions.at[:, :, :1].set(jax.lax.stop_gradient(actions[:, :, :1]))
   res, _ = model.plan(params, batch, plan_actions, model.train)
   states = diffusion.actions_to_states(enc.current[:, None], actions)
   terms = {
       'prediction': losses.prediction_loss(states[:, 0], batch.future, batch.future_valid,
-                                           batch.agents_valid, include_ev),
+                                           batch.agents_valid, include_ev, include_agents),
       'cost': cost_scale * jnp.mean(res.cost),
       'planning': losses.planning_loss(res.states, batch.future[:, 0], batch.future_valid[:, 0]),
   }

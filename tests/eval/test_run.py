@@ -15,9 +15,11 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   cfg.eval.closed_loop.duration = 9.1
   cfg.eval.figures = 2
   cfg.eval.closed_loop.ablations = ('ours',)
+  cfg.eval.closed_loop.reactive = ('ours',)
   res = evaluate(cfg, str(tmp_path), ablations=('ours', 'il_prediction'), out=str(tmp_path),
                  progress=False, model_params=(tiny['model'], tiny['params']))
-  for f in ('open_loop.md', 'closed_loop.md', 'open_loop_ours.csv', 'results.json',
+  for f in ('open_loop.md', 'closed_loop.md', 'closed_loop_idm.md', 'closed_loop_idm_ours.json',
+            'open_loop_ours.csv', 'results.json',
             'fig5_scenarios.png', 'fig6_closed_loop_ours.png', 'closed_loop_strip_ours.png'):
     assert (tmp_path / f).exists(), f
   md = (tmp_path / 'open_loop.md').read_text()
@@ -30,4 +32,6 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
                              rtol=1e-5)
   ep = res['closed_loop']['ours']
   assert ep['success'][2] == 1 and 0 <= ep['success'][0] <= 1
+  assert res['closed_loop_idm']['ours']['success'][2] == 1
+  assert 'reactive agents (IDM)' in (tmp_path / 'closed_loop_idm.md').read_text()
   assert res['speed']['open_loop/ours'] > 0

@@ -46,6 +46,12 @@ def test_prediction_loss_skips_invalid_agents_and_optionally_the_ev():
   assert float(losses.prediction_loss(pred, future, fv, av)) > 1.0
   np.testing.assert_allclose(float(losses.prediction_loss(pred, future, fv, av, False)),
                              0.125 / 20, rtol=1e-5)
+  # EV only: its error of 10 m in x and y on each of 2 x 5 steps, plus the final step again
+  ev_only = float(losses.prediction_loss(pred, future, fv, av, True, False))
+  np.testing.assert_allclose(ev_only, 2 * 9.5 + 2 * 9.5, rtol=1e-5)
+  pred[:, 0] -= 10.0
+  assert float(losses.prediction_loss(pred, future, fv, av, True, False)) < 1e-9   # +10 -10
+  assert float(losses.prediction_loss(pred, future, fv, av, False, False)) == 0.0
 
 
 def test_total_loss_weights_and_skips_zero_terms():

@@ -38,6 +38,19 @@ def test_pretrain_gradients_only_reach_the_predictor(tiny):
   assert norms['controls'] == 0 and norms['weights'] == 0
 
 
+def test_ev_only_pretraining_ignores_the_surrounding_agents_futures(tiny):
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  f = jax.jit(lambda p, b, ev_only: pretrain_loss(m, p, b, jax.random.key(1), ev_only=ev_only)[0],
+              static_argnums=2)
+  loss = lambda b, ev_only: f(p, b, ev_only)
+  moved_agents = b.replace(future=b.future.at[:, 1:, :, :2].add(5.0))
+  moved_ev = b.replace(future=b.future.at[:, 0, :, :2].add(5.0))
+  base = float(loss(b, True))
+  assert float(loss(moved_agents, True)) == pytest.approx(base, rel=1e-6)
+  assert abs(float(loss(moved_ev, True)) - base) > 1e-3
+  assert abs(float(loss(moved_agents, False)) - float(loss(b, False))) > 1e-3
+
+
 def test_joint_steps_change_cost_weights_and_are_deterministic(tiny, joint_step):
   m = tiny['model']
   s0 = state_lib.create(tiny['params'], tiny['tx'], seed=3)
