@@ -27,19 +27,54 @@ from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
-ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights', 'm5', 'm10',
-       'm20')
+ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights', 'oracle', 'm5',
+       'm10', 'm20')
 SEEDED = ('ours', 'dipp')                       # evaluated on every seed
+# Table rows: internal name -> what the row is
+LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction: the medoid)',
+          'vanilla_il': 'Vanilla IL (EV-only network, no planner)',
+          'il': 'IL + prediction (EV of a joint sample, no planner)',
+          'il_prediction': 'IL + prediction, GT-closest sample (uses the log)',
+          'ctrv': 'CTRV prediction + planner', 'no_init': 'ours, zero initial controls',
+          'fixed_weights': 'ours, fixed cost weights',
+          'oracle': 'planner + logged future (uses the log)',
+          'm5': 'ours, M = 5', 'm10': 'ours, M = 10', 'm20': 'ours, M = 20'}
+# Joint-stage recipes (config overrides). 'default': configs/synthetic.py as is (the paper's joint
+# stage: L_pred on the single-step sample, planner gradients into the predictor through the EV's
+# actions; the surrounding agents' planner gradient is off, see configs/default.py). 'diverse': the joint stage keeps the predictor on the
+# DDPM loss alone and lets no planner gradient into it (the investigation of the null result).
+RECIPES = {'default': {},
+           'diverse': {'train.loss_weights.prediction': 0.0, 'train.planner_grad_to_ev': False}}
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',
                     'shared', 'data', 'real')
 
 
-def seed_config(size, seed):
+def seed_config(size, seed, recipe='default'):
   c = synthetic.get_config(size)
   c.seed = seed
   c.input.shuffle_seed = seed
+  for key, value in RECIPES[recipe].items():
+    node, path = c, key.split('.')
+    for k in path[:-1]:
+      node = node[k]
+    node[path[-1]] = value
+  if recipe != 'default':
+    c.eval.closed_loop.reactive = ()
   return c
+
+
+def vanilla_il_config(size, seed):
+  """The EV-only imitation network (pre-training stage only, DDPM on the EV's future)."""
+  c = seed_config(size, seed)
+  c.train.ev_only = True
+  c.train.num_steps = c.train.pretrain_steps
+  c.eval.closed_loop.reactive = ()
+  return c
+
+
+def run_dir(workdir, recipe, seed):
+  return os.path.join(workdir, f'seed{seed}' if recipe == 'default' else f'{recipe}/seed{seed}')
 
 
 def _csv(path):
@@ -71,77 +106,47 @@ def fmt(m, h, scale=1.0):
   return f'{m * scale:.2f} ± {h * scale:.2f}' if np.isfinite(h) else f'{m * scale:.2f}'
 
 
-def main():
-  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-  ap.add_argument('--size', default='full', choices=('full', 'smoke'))
-  ap.add_argument('--seeds', default='0,1,2')
-  ap.add_argument('--workdir', default='runs/results')
-  ap.add_argument('--out', default='bench/results/synthetic.md')
-  ap.add_argument('--ablations', default=','.join(ALL), help='methods run on the first seed')
-  ap.add_argument('--progress', action='store_true')
-  args = ap.parse_args()
-  seeds = [int(s) for s in args.seeds.split(',')]
-  t_start = time.perf_counter()
-  results, train_time = {}, {}
-  for s in seeds:
-    cfg = seed_config(args.size, s)
-    wd = os.path.join(args.workdir, f'seed{s}')
-    t0 = time.perf_counter()
-    train_and_evaluate(cfg, wd, progress=args.progress)
-    train_time[s] = time.perf_counter() - t0
-    abl = tuple(args.ablations.split(',')) if s == seeds[0] else SEEDED
-    results[s] = _reuse(wd, abl) or evaluate(cfg, wd, abl, closed_loop=True,
-                                             progress=args.progress)
-  cfg0 = seed_config(args.size, seeds[0])
-  fig_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic')
-  os.makedirs(fig_dir, exist_ok=True)
-  for f in results[seeds[0]]['figures']:
-    shutil.copy(f, os.path.join(fig_dir, os.path.basename(f)))
-  curves = os.path.join(args.workdir, f'seed{seeds[0]}', 'curves.png')
-  if os.path.exists(curves):
-    shutil.copy(curves, os.path.join(fig_dir, 'curves.png'))
+def train_and_eval(cfg, wd, ablations, progress):
+  """Trains (or resumes / skips) one run and evaluates it (or reuses a finished evaluation);
+  returns (results, training minutes)."""
+  t0 = time.perf_counter()
+  train_and_evaluate(cfg, wd, progress=progress)
+  minutes = (time.perf_counter() - t0) / 60
+  return _reuse(wd, ablations) or evaluate(cfg, wd, ablations, closed_loop=True,
+                                           progress=progress), minutes
 
-  text = header('Results on synthetic data (issue #7)')
-  text += (f'Config `configs/synthetic.py` ({args.size}): {cfg0.input.train_scenes} training '
-           f'scenes ({cfg0.train.num_steps} steps at batch {cfg0.batch_size}, '
-           f'{cfg0.train.pretrain_steps} of them pre-training), evaluated on '
-           f'{cfg0.input.val_scenes} held-out scenes (open loop: every 7 s window; closed loop: '
-           f'{cfg0.eval.closed_loop.num_scenes} longer scenes, {cfg0.eval.closed_loop.horizon} s). '
-           f'Seeds {seeds}; training took '
-           + ', '.join(f'{train_time[s] / 60:.1f}' for s in seeds) + ' min (0 = already done).\n\n')
 
-  # Table III / IV: ours and dipp over seeds; the rest from the first seed
-  for mode, cols, title in (('open_loop', ol.TABLE3, 'Open loop (Table III)'),
-                            ('closed_loop', cl.TABLE4, 'Closed loop, log replay (Table IV)'),
-                            ('closed_loop_idm', cl.TABLE4,
-                             'Closed loop, reactive agents (IDM; beyond the paper)')):
-    text += f'## {title}\n\nours / dipp: mean over seeds ± t-interval of the seed means; other ' \
-            f'rows: seed {seeds[0]}, mean ± 95% CI over samples.\n\n'
-    text += '| Method | ' + ' | '.join(c[0] for c in cols) + ' | seeds |\n'
-    text += '|---' * (len(cols) + 2) + '|\n'
-    for name in ALL:
-      per = [results[s][mode][name] for s in seeds if name in results[s].get(mode, {})]
-      if not per:
+def table(results, seeds, mode, cols, names):
+  """Markdown rows: names in SEEDED with several seeds as mean ± t-interval of the seed means;
+  others from the first seed with their 95% CI over samples."""
+  text = '| Method | ' + ' | '.join(c[0] for c in cols) + ' | seeds |\n'
+  text += '|---' * (len(cols) + 2) + '|\n'
+  for name in names:
+    per = [results[s][mode][name] for s in seeds if name in results[s].get(mode, {})]
+    if not per:
+      continue
+    cells = []
+    for _, key, scale in cols:
+      if name == 'vanilla_il' and key in ('min_ade', 'min_fde'):
+        cells.append('–')                       # it predicts no surrounding agents
         continue
-      cells = []
-      for _, key, scale in cols:
-        if name in SEEDED and len(per) > 1:
-          m, h, _ = across_seeds([p[key][0] for p in per if key in p])
-        elif key in per[0]:
-          m, h, _ = per[0][key]
-        else:
-          cells.append('–')
-          continue
-        cells.append(fmt(m, h, scale))
-      text += f'| {name} | ' + ' | '.join(cells) + f' | {len(per)} |\n'
-    text += '\n'
+      if name in SEEDED and len(per) > 1:
+        m, h, _ = across_seeds([p[key][0] for p in per if key in p])
+      elif key in per[0]:
+        m, h, _ = per[0][key]
+      else:
+        cells.append('–')
+        continue
+      cells.append(fmt(m, h, scale))
+    text += f'| {LABELS.get(name, name)} | ' + ' | '.join(cells) + f' | {len(per)} |\n'
+  return text + '\n'
 
-  # The central question
-  text += '## Does planning against M samples with CVaR collide less than one prediction?\n\n'
-  a_all, b_all, div_all = [], [], []
-  per_seed = []
+
+def central(workdir, recipe, seeds):
+  """The central question for one recipe: paired ours − dipp collision differences."""
+  a_all, b_all, div_all, per_seed = [], [], [], []
   for s in seeds:
-    d = os.path.join(args.workdir, f'seed{s}', 'eval')
+    d = os.path.join(run_dir(workdir, recipe, s), 'eval')
     a, b = _csv(os.path.join(d, 'open_loop_ours.csv')), _csv(os.path.join(d, 'open_loop_dipp.csv'))
     a_all.append(a['collision'])
     b_all.append(b['collision'])
@@ -153,16 +158,19 @@ def main():
           ('multimodal predictions (sample diversity > 2 m)', paired(a_all, b_all, multi)),
           ('unimodal predictions (<= 2 m)', paired(a_all, b_all, ~multi)),
           ('per-seed difference of rates', across_seeds(per_seed))]
-  text += ('Open-loop collision rate, ours minus dipp (same model, same M samples; dipp plans '
-           'against their medoid), paired per sample over all seeds, percentage points:\n\n'
-           '| subset | ours − dipp (pp) | n |\n|---|---|---|\n')
+  text = (f'Recipe `{recipe}`: open-loop collision rate, ours minus dipp (same model, same M '
+          'samples; dipp plans against their medoid), paired per sample over all seeds, '
+          'percentage points:\n\n| subset | ours − dipp (pp) | n |\n|---|---|---|\n')
   for name, (m, h, n) in rows:
     text += f'| {name} | {fmt(m, h, 100)} | {n} |\n'
   for kind, agents in (('closed_loop', 'log replay'), ('closed_loop_idm', 'reactive agents')):
-    if not all(os.path.exists(_eps_path(args.workdir, s, kind, 'ours')) for s in seeds):
+    paths = [_eps_path(run_dir(workdir, recipe, s), kind, n) for s in seeds for n in SEEDED]
+    if not all(os.path.exists(p) for p in paths):
       continue
-    ca = [np.array([e['collision'] for e in _eps(args.workdir, s, kind, 'ours')]) for s in seeds]
-    cb = [np.array([e['collision'] for e in _eps(args.workdir, s, kind, 'dipp')]) for s in seeds]
+    ca = [np.array([e['collision'] for e in _eps(run_dir(workdir, recipe, s), kind, 'ours')])
+          for s in seeds]
+    cb = [np.array([e['collision'] for e in _eps(run_dir(workdir, recipe, s), kind, 'dipp')])
+          for s in seeds]
     m, h, n = paired(np.concatenate(ca), np.concatenate(cb))
     text += (f'\nClosed loop ({agents}), collision rate ours − dipp over {n} episodes (all '
              f'seeds): {fmt(m, h, 100)} pp (per seed: '
@@ -170,8 +178,74 @@ def main():
   text += (f'\nPrediction diversity (mean over samples of the largest per-agent mean pairwise '
            f'endpoint distance across the M samples): {div_all.mean():.2f} m; '
            f'{multi.mean() * 100:.0f}% of samples above 2 m.\n\n')
+  return text + _diversity_by_step(workdir, recipe, seeds)
 
-  text += _diversity_by_step(args.workdir, seeds)
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--size', default='full', choices=('full', 'smoke'))
+  ap.add_argument('--seeds', default='0,1,2')
+  ap.add_argument('--workdir', default='runs/results')
+  ap.add_argument('--out', default='bench/results/synthetic.md')
+  ap.add_argument('--ablations', default=','.join(ALL), help='methods run on the first seed')
+  ap.add_argument('--recipes', default='default,diverse', help=f'joint-stage recipes {list(RECIPES)}'
+                  ' (the first gets the ablations; every one gets ours and dipp on every seed)')
+  ap.add_argument('--no_vanilla_il', action='store_true', help='skip the vanilla-IL network')
+  ap.add_argument('--progress', action='store_true')
+  args = ap.parse_args()
+  seeds = [int(s) for s in args.seeds.split(',')]
+  recipes = args.recipes.split(',')
+  t_start = time.perf_counter()
+  results = {r: {} for r in recipes}
+  train_time = {}
+  for r in recipes:
+    for s in seeds:
+      abl = tuple(args.ablations.split(',')) if (s, r) == (seeds[0], recipes[0]) else SEEDED
+      results[r][s], train_time[r, s] = train_and_eval(seed_config(args.size, s, r),
+                                                       run_dir(args.workdir, r, s), abl,
+                                                       args.progress)
+  main_res = results[recipes[0]]
+  if not args.no_vanilla_il:
+    res, train_time['vanilla_il', seeds[0]] = train_and_eval(
+        vanilla_il_config(args.size, seeds[0]),
+        os.path.join(args.workdir, 'vanilla_il', f'seed{seeds[0]}'), ('il',), args.progress)
+    for mode in ('open_loop', 'closed_loop'):
+      if 'il' in res[mode]:
+        main_res[seeds[0]][mode]['vanilla_il'] = res[mode]['il']
+  cfg0 = seed_config(args.size, seeds[0])
+  fig_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic')
+  os.makedirs(fig_dir, exist_ok=True)
+  for f in main_res[seeds[0]]['figures']:
+    shutil.copy(f, os.path.join(fig_dir, os.path.basename(f)))
+  curves = os.path.join(args.workdir, f'seed{seeds[0]}', 'curves.png')
+  if os.path.exists(curves):
+    shutil.copy(curves, os.path.join(fig_dir, 'curves.png'))
+
+  text = header('Results on synthetic data (issue #7)')
+  text += (f'Config `configs/synthetic.py` ({args.size}): {cfg0.input.train_scenes} training '
+           f'scenes ({cfg0.train.num_steps} steps at batch {cfg0.batch_size}, '
+           f'{cfg0.train.pretrain_steps} of them pre-training), evaluated on '
+           f'{cfg0.input.val_scenes} held-out scenes (open loop: every 7 s window; closed loop: '
+           f'{cfg0.eval.closed_loop.num_scenes} longer scenes, {cfg0.eval.closed_loop.horizon} s). '
+           f'Seeds {seeds}, joint-stage recipes {recipes} (`RECIPES` in bench/synthetic.py). '
+           'Training minutes (0 = already done): '
+           + ', '.join(f'{k[0]}/{k[1]} {v:.1f}' for k, v in train_time.items()) + '.\n\n')
+  names = [n for n in ('ours', 'dipp', 'vanilla_il') + ALL[2:] if n in LABELS]
+  for mode, cols, title in (('open_loop', ol.TABLE3, 'Open loop (Table III)'),
+                            ('closed_loop', cl.TABLE4, 'Closed loop, log replay (Table IV)'),
+                            ('closed_loop_idm', cl.TABLE4,
+                             'Closed loop, reactive agents (IDM; beyond the paper)')):
+    text += (f'## {title}\n\nRecipe `{recipes[0]}`. ours / DIPP-style: mean over seeds ± '
+             f't-interval of the seed means; other rows: seed {seeds[0]}, mean ± 95% CI over '
+             'samples.\n\n')
+    text += table(main_res, seeds, mode, cols, names)
+    for r in recipes[1:]:
+      if any(mode in results[r][s] and results[r][s][mode] for s in seeds):
+        text += f'Recipe `{r}`, same scenes:\n\n' + table(results[r], seeds, mode, cols, SEEDED)
+
+  text += '## Does planning against M samples with CVaR collide less than one prediction?\n\n'
+  for r in recipes:
+    text += central(args.workdir, r, seeds)
 
   # Real data anecdotes
   text += _real(args, cfg0, seeds[0])
@@ -204,11 +278,11 @@ def _reuse(wd, ablations):
   return res
 
 
-def _diversity_by_step(workdir, seeds):
+def _diversity_by_step(workdir, recipe, seeds):
   """Validation sample diversity and minADE at each validation step, per seed (metrics.csv)."""
   curves = {}
   for s in seeds:
-    path = os.path.join(workdir, f'seed{s}', 'metrics.csv')
+    path = os.path.join(run_dir(workdir, recipe, s), 'metrics.csv')
     if not os.path.exists(path):
       continue
     with open(path) as f:
@@ -227,12 +301,12 @@ def _diversity_by_step(workdir, seeds):
   return text + '\n'
 
 
-def _eps_path(workdir, seed, kind, name):
-  return os.path.join(workdir, f'seed{seed}', 'eval', f'{kind}_{name}.json')
+def _eps_path(wd, kind, name):
+  return os.path.join(wd, 'eval', f'{kind}_{name}.json')
 
 
-def _eps(workdir, seed, kind, name):
-  with open(_eps_path(workdir, seed, kind, name)) as f:
+def _eps(wd, kind, name):
+  with open(_eps_path(wd, kind, name)) as f:
     return json.load(f)
 
 

@@ -15,6 +15,8 @@ one planner and one metric implementation; `METHODS` maps the names used by conf
 - ctrv: no learned prediction: constant turn rate and velocity futures for all agents (the EV's
   feeds the control MLP), planner with M = 1.
 - no_init: ours with zero initial controls instead of the control MLP.
+- oracle: the planner against the logged future of the surrounding agents (ground truth) as its
+  one prediction: what perfect prediction would give this planner and cost.
 - fixed_weights: ours with the planner's default weights instead of the learned ones (the model
   must be built with `fixed_weights`; see `with_fixed_weights`).
 """
@@ -122,10 +124,23 @@ def ctrv_planner(model, params, batch, key, num_samples, ddim_steps):
   return Outcome(res.states, pred, res.converged.astype(jnp.float32))
 
 
+def oracle(model, params, batch, key, num_samples, ddim_steps):
+  """The planner against the logged future as its single prediction (uses the ground truth: an
+  upper bound on what better prediction can give this planner and cost). Invalid logged steps
+  hold the agent's last valid state."""
+  fut, ok = batch.future, batch.future_valid
+  fill = jax.lax.associative_scan(jnp.maximum, jnp.where(ok, jnp.arange(fut.shape[2]), -1), axis=2)
+  held = jnp.take_along_axis(fut, jnp.maximum(fill, 0)[..., None], 2)
+  cur = jnp.broadcast_to(batch.agents[:, :, -1:, :fut.shape[-1]], fut.shape)
+  states = jnp.where((fill >= 0)[..., None], held, cur)[:, None]       # [B, 1, A, T, 5]
+  res = _plan_states(model, params, batch, states)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+
+
 def with_fixed_weights(model: PlanningModel, weights: dict) -> PlanningModel:
   """The same model planning with fixed weights (ablation: no learned cost weights)."""
   return dataclasses.replace(model, fixed_weights=tuple(sorted(weights.items())))
 
 
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,
-           'ctrv': ctrv_planner, 'no_init': no_init, 'fixed_weights': ours}
+           'ctrv': ctrv_planner, 'no_init': no_init, 'fixed_weights': ours, 'oracle': oracle}

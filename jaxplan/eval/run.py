@@ -26,6 +26,7 @@ ABLATIONS = {
     'ctrv': ('ctrv', None, False),
     'no_init': ('no_init', None, False),
     'fixed_weights': ('ours', None, True),
+    'oracle': ('oracle', None, False),
     'm5': ('ours', 5, False),
     'm10': ('ours', 10, False),
     'm20': ('ours', 20, False),

@@ -115,7 +115,8 @@ def test_config_errors_name_the_key(tiny):
                           ('input.source', 'tfds', 'input.source'),
                           ('planner.cvar_delta', 2.0, 'cvar_delta'),
                           ('planner.test.step_size', 0.0, 'planner.test'),
-                          ('predictor.encoder', 'cnn', 'encoder')):
+                          ('predictor.encoder', 'cnn', 'encoder'),
+                          ('train.ev_only', True, 'train.ev_only.*pretrain_steps')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
