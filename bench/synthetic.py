@@ -127,8 +127,8 @@ def table(results, seeds, mode, cols, names):
       continue
     cells = []
     for _, key, scale in cols:
-      if name == 'vanilla_il' and key in ('min_ade', 'min_fde'):
-        cells.append('–')                       # it predicts no surrounding agents
+      if name in ('vanilla_il', 'oracle') and key in ('min_ade', 'min_fde'):
+        cells.append('–')                       # no predicted agents / the log itself
         continue
       if name in SEEDED and len(per) > 1:
         m, h, _ = across_seeds([p[key][0] for p in per if key in p])
@@ -143,38 +143,48 @@ def table(results, seeds, mode, cols, names):
 
 
 def central(workdir, recipe, seeds):
-  """The central question for one recipe: paired ours − dipp collision differences."""
-  a_all, b_all, div_all, per_seed = [], [], [], []
+  """The central question for one recipe: paired ours − dipp collision differences (all
+  collisions, and those where the EV drove into the agent)."""
+  cols = {'collision': 'all collisions', 'collision_ahead': 'drove into an agent'}
+  a_all, b_all, div_all, per_seed = {k: [] for k in cols}, {k: [] for k in cols}, [], []
   for s in seeds:
     d = os.path.join(run_dir(workdir, recipe, s), 'eval')
     a, b = _csv(os.path.join(d, 'open_loop_ours.csv')), _csv(os.path.join(d, 'open_loop_dipp.csv'))
-    a_all.append(a['collision'])
-    b_all.append(b['collision'])
+    for k in cols:
+      a_all[k].append(a[k])
+      b_all[k].append(b[k])
     div_all.append(a['diversity'])
     per_seed.append(a['collision'].mean() - b['collision'].mean())
-  a_all, b_all, div_all = (np.concatenate(x) for x in (a_all, b_all, div_all))
+  a_all = {k: np.concatenate(v) for k, v in a_all.items()}
+  b_all = {k: np.concatenate(v) for k, v in b_all.items()}
+  div_all = np.concatenate(div_all)
   multi = div_all > 2.0
-  rows = [('all samples', paired(a_all, b_all)),
-          ('multimodal predictions (sample diversity > 2 m)', paired(a_all, b_all, multi)),
-          ('unimodal predictions (<= 2 m)', paired(a_all, b_all, ~multi)),
-          ('per-seed difference of rates', across_seeds(per_seed))]
   text = (f'Recipe `{recipe}`: open-loop collision rate, ours minus dipp (same model, same M '
-          'samples; dipp plans against their medoid), paired per sample over all seeds, '
-          'percentage points:\n\n| subset | ours − dipp (pp) | n |\n|---|---|---|\n')
-  for name, (m, h, n) in rows:
-    text += f'| {name} | {fmt(m, h, 100)} | {n} |\n'
+          'samples, same initial controls; dipp plans against their medoid), paired per sample '
+          'over all seeds, percentage points:\n\n| subset | '
+          + ' | '.join(f'ours − dipp, {v} (pp)' for v in cols.values()) + ' | n |\n'
+          + '|---' * (len(cols) + 2) + '|\n')
+  for name, mask in (('all samples', None), ('multimodal predictions (sample diversity > 2 m)',
+                                             multi), ('unimodal predictions (<= 2 m)', ~multi)):
+    cells = [paired(a_all[k], b_all[k], mask) for k in cols]
+    text += f'| {name} | ' + ' | '.join(fmt(m, h, 100) for m, h, _ in cells) + \
+        f' | {cells[0][2]} |\n'
+  m, h, n = across_seeds(per_seed)
+  text += f'| per-seed difference of rates | {fmt(m, h, 100)} | – | {n} seeds |\n'
   for kind, agents in (('closed_loop', 'log replay'), ('closed_loop_idm', 'reactive agents')):
     paths = [_eps_path(run_dir(workdir, recipe, s), kind, n) for s in seeds for n in SEEDED]
     if not all(os.path.exists(p) for p in paths):
       continue
-    ca = [np.array([e['collision'] for e in _eps(run_dir(workdir, recipe, s), kind, 'ours')])
-          for s in seeds]
-    cb = [np.array([e['collision'] for e in _eps(run_dir(workdir, recipe, s), kind, 'dipp')])
-          for s in seeds]
-    m, h, n = paired(np.concatenate(ca), np.concatenate(cb))
-    text += (f'\nClosed loop ({agents}), collision rate ours − dipp over {n} episodes (all '
-             f'seeds): {fmt(m, h, 100)} pp (per seed: '
-             + ', '.join(f'{(a.mean() - b.mean()) * 100:.1f}' for a, b in zip(ca, cb)) + ').\n')
+    for key, what in cols.items():
+      ca = [np.array([e.get(key, np.nan) for e in _eps(run_dir(workdir, recipe, s), kind, 'ours')])
+            for s in seeds]
+      cb = [np.array([e.get(key, np.nan) for e in _eps(run_dir(workdir, recipe, s), kind, 'dipp')])
+            for s in seeds]
+      m, h, n = paired(np.concatenate(ca), np.concatenate(cb))
+      text += (f'\nClosed loop ({agents}), {what}: rate ours − dipp over {n} episodes (all '
+               f'seeds) {fmt(m, h, 100)} pp (per seed: '
+               + ', '.join(f'{(a.mean() - b.mean()) * 100:.1f}' for a, b in zip(ca, cb)) + ').')
+    text += '\n'
   text += (f'\nPrediction diversity (mean over samples of the largest per-agent mean pairwise '
            f'endpoint distance across the M samples): {div_all.mean():.2f} m; '
            f'{multi.mean() * 100:.0f}% of samples above 2 m.\n\n')
@@ -271,7 +281,7 @@ def _reuse(wd, ablations):
   latest = ck.latest_step()
   ck.close()
   if (res.get('step') != latest or 'closed_loop_idm' not in res
-      or not all(a in res['open_loop'] for a in ablations)):
+      or not all('collision_ahead' in res['open_loop'].get(a, {}) for a in ablations)):
     return None
   d = os.path.join(wd, 'eval')
   res['figures'] = [os.path.join(d, f) for f in sorted(os.listdir(d)) if f.endswith('.png')]

@@ -1,5 +1,6 @@
 """The results pipeline (bench/synthetic.py) at tiny size, so it cannot silently rot: one seed,
-two methods, closed loop, the central-question table and the real-data anecdotes."""
+two methods, both joint-stage recipes, the vanilla-IL network, closed loop with logged and
+reactive agents, the central-question tables and the real-data anecdotes."""
 import os
 import subprocess
 import sys
@@ -20,8 +21,12 @@ def test_results_pipeline_smoke(tmp_path):
                      timeout=900)
   assert r.returncode == 0, r.stderr[-4000:]
   text = out.read_text()
-  for needle in ('## Open loop (Table III)', '## Closed loop (Table IV)', '| ours |', '| dipp |',
-                 'ours − dipp (pp)', 'multimodal predictions', '## Figures'):
+  for needle in ('## Open loop (Table III)', '## Closed loop, log replay (Table IV)',
+                 '## Closed loop, reactive agents (IDM', '| ours (M samples, CVaR) |',
+                 '| DIPP-style (one prediction: the medoid) |', '| Vanilla IL',
+                 'Recipe `diverse`', 'ours − dipp, all collisions (pp)', 'multimodal predictions',
+                 'Closed loop (reactive agents), all collisions', '| step | seed 0 |',
+                 '## Figures'):
     assert needle in text, needle
   if os.path.isdir(os.path.join(ROOT, '..', 'shared', 'data', 'real')):
     assert '| womd |' in text and '| av2 |' in text

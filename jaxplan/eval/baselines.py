@@ -6,9 +6,11 @@ with the EV plan [B, T, >=3] (EV frame), the predicted joint futures used for mi
 ([B, M, A, T, 5] states, or None) and the planner's convergence flags. All share one predictor,
 one planner and one metric implementation; `METHODS` maps the names used by configs and tables.
 
-- ours: M DDIM samples, the planner against all M with the CVaR safety term.
+- ours: M DDIM samples, the planner against all M with the CVaR safety term; initial controls
+  from the control MLP on the medoid sample's EV actions (a sample, not an average of modes).
 - dipp: the same samples, one prediction (the medoid: the sample closest to all others) fed to
-  the same planner with the same cost (DIPP-style single-prediction planning).
+  the same planner with the same cost and the same initial controls (DIPP-style
+  single-prediction planning): ours and dipp differ only in the futures the planner sees.
 - il: imitation: the EV trajectory of one predicted joint sample (no planner).
 - il_prediction: the EV trajectory of the sample with the smallest prediction error on the
   surrounding agents. This choice uses the ground truth (as the paper defines the baseline).
@@ -79,9 +81,17 @@ def _plan_states(model, params, batch, states, u0=None):
   return res
 
 
+def _medoid_actions(actions, states, batch):
+  """The medoid sample's actions [B, 1, A, T, 5]."""
+  valid = batch.agents_valid[:, :, -1:] & jnp.ones_like(batch.future_valid)
+  pick = medoid(states, valid)
+  return jnp.take_along_axis(actions, pick[:, None, None, None, None], 1)
+
+
 def ours(model, params, batch, key, num_samples, ddim_steps):
   actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
-  res, _ = model.plan(params, batch, actions, model.test)
+  u0 = model.net.initial_controls(params, _medoid_actions(actions, states, batch)[:, 0, 0])
+  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32))
 
 
@@ -94,9 +104,7 @@ def no_init(model, params, batch, key, num_samples, ddim_steps):
 
 def dipp(model, params, batch, key, num_samples, ddim_steps):
   actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
-  valid = batch.agents_valid[:, :, -1:] & jnp.ones_like(batch.future_valid)
-  pick = medoid(states, valid)
-  one = jnp.take_along_axis(actions, pick[:, None, None, None, None], 1)  # [B, 1, A, T, 5]
+  one = _medoid_actions(actions, states, batch)                        # [B, 1, A, T, 5]
   u0 = model.net.initial_controls(params, one[:, 0, 0])
   res, _ = model.plan(params, batch, one, model.test, u0=u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32))

@@ -56,16 +56,19 @@ def _route_distance(xy, line):
 
 
 def _collides(tracks, ev, t):
-  """EV (row ev) at step t overlaps any other valid agent at step t."""
+  """(EV (row ev) at step t overlaps any other valid agent at step t, one of those agents'
+  centres is ahead of the EV's centre along its heading: the EV drove into it)."""
   ok = tracks[:, t, VALID] > 0.5
   ok[ev] = False
   if not ok.any():
-    return False
+    return False, False
   r = tracks[ok, t]
   e = tracks[ev, t]
   eb = box_corners(e[X], e[Y], e[HEADING], e[LENGTH], e[WIDTH])
   ob = box_corners(r[:, X], r[:, Y], r[:, HEADING], r[:, LENGTH], r[:, WIDTH])
-  return bool(np.any(boxes_overlap(eb[None], ob)))
+  hit = boxes_overlap(eb[None], ob)
+  ahead = (r[:, X] - e[X]) * np.cos(e[HEADING]) + (r[:, Y] - e[Y]) * np.sin(e[HEADING]) > 0
+  return bool(np.any(hit)), bool(np.any(hit & ahead))
 
 
 def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
@@ -77,6 +80,7 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
   t0s = [s.current_index for s in scenes]
   ends = [min(s.num_steps - 1, t0 + int(round(cfg.horizon / s.dt))) for s, t0 in zip(scenes, t0s)]
   status = ['running'] * len(scenes)
+  ahead = [False] * len(scenes)
   stop_step = list(t0s)
   steps = max(e - t0 for e, t0 in zip(ends, t0s))
   last = [None] * len(scenes)
@@ -114,16 +118,18 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
       nxt[VALID] = 1.0
       stop_step[i] = t + 1
       step_agents(reactive[i], sim.tracks, t, ev, sim.dt, cfg.idm)
-      if _collides(sim.tracks, ev, t + 1):
+      hit, ahead[i] = _collides(sim.tracks, ev, t + 1)
+      if hit:
         status[i] = 'collision'
       elif _route_distance(xy, preps[i].route_line) > cfg.off_route:
         status[i] = 'off_route'
       elif t + 1 >= ends[i]:
         status[i] = 'horizon'
-  return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i]) for i in range(len(scenes))]
+  return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i], ahead[i])
+          for i in range(len(scenes))]
 
 
-def _episode(log, sim, t0, stop, status):
+def _episode(log, sim, t0, stop, status, ahead=False):
   ev = log.sdc_index
   traj = sim.tracks[ev, t0:stop + 1][:, [X, Y, HEADING]]                # includes the start
   logged = log.tracks[ev, t0:stop + 1]
@@ -131,7 +137,9 @@ def _episode(log, sim, t0, stop, status):
   steps = np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=-1)
   out = {'scenario': log.scenario_id, 'status': status,
          'success': float(status not in ('collision', 'off_route')),
-         'collision': float(status == 'collision'), 'off_route': float(status == 'off_route'),
+         'collision': float(status == 'collision'),
+         'collision_ahead': float(status == 'collision' and ahead),
+         'off_route': float(status == 'off_route'),
          'steps': stop - t0, 'progress': float(steps.sum())}
   dyn = M.dynamics(traj[None, 1:].astype(np.float32), np.ones((1, stop - t0), bool), log.dt)
   hum = M.dynamics(logged[None, 1:, :3].astype(np.float32), log_ok[None, 1:], log.dt)
@@ -154,6 +162,7 @@ def _episode(log, sim, t0, stop, status):
 
 
 TABLE4 = (('Success %', 'success', 100.0), ('Collision %', 'collision', 100.0),
+          ('Drove into %', 'collision_ahead', 100.0),
           ('Off-route %', 'off_route', 100.0), ('Progress m', 'progress', 1.0),
           ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
           ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@3s m', 'l2_3s', 1.0), ('L2@5s m', 'l2_5s', 1.0), ('L2@10s m', 'l2_10s', 1.0))

@@ -69,6 +69,23 @@ def circle_centers(traj, size):
   return c, use
 
 
+def _box_hits(plan, ev_size, agents, agents_size):
+  """[B, N, T] oriented-box overlap of the planned EV with every agent at every step."""
+  return boxes_overlap(_boxes(plan, ev_size)[:, None], _boxes(agents, agents_size), xp=jnp)
+
+
+def collision_ahead(plan, ev_size, agents, agents_size, valid):
+  """Collisions with an agent whose centre is ahead of the EV's centre (along the EV heading)
+  at the colliding step: the EV drove into it. The rest (an agent from behind) are, against
+  logged non-reactive agents, mostly a logged follower running into an EV that is slower than
+  its log, which no planner can avoid by being careful. Same arguments as `collision`, box test.
+  Returns [B] bool."""
+  hit = _box_hits(plan, ev_size, agents, agents_size) & valid        # [B, N, T]
+  d = agents[..., :2] - plan[:, None, :, :2]
+  ahead = (d[..., 0] * jnp.cos(plan[:, None, :, 2]) + d[..., 1] * jnp.sin(plan[:, None, :, 2])) > 0
+  return jnp.any(hit & ahead, (1, 2))
+
+
 def collision(plan, ev_size, agents, agents_size, valid, method: str = 'box'):
   """Collision of the planned EV with the logged agents at every future step.
 
@@ -81,7 +98,7 @@ def collision(plan, ev_size, agents, agents_size, valid, method: str = 'box'):
     (collided [B] bool, first_step [B] int: the first colliding step, T if none).
   """
   if method == 'box':
-    hit = boxes_overlap(_boxes(plan, ev_size)[:, None], _boxes(agents, agents_size), xp=jnp)
+    hit = _box_hits(plan, ev_size, agents, agents_size)
   elif method == 'circle':
     ce, ue = circle_centers(plan, ev_size)                             # [B, T, 5, 2], [B, 5]
     ca, ua = circle_centers(agents, agents_size)                       # [B, N, T, 5, 2]

@@ -18,7 +18,8 @@ from jaxplan.eval import baselines, metrics as M
 from jaxplan.model import PlanningModel
 
 # Table III of the paper, in its order: (column title, metric key, scale)
-TABLE3 = (('Collision %', 'collision', 100.0), ('Off-route %', 'off_route', 100.0),
+TABLE3 = (('Collision %', 'collision', 100.0), ('Drove into %', 'collision_ahead', 100.0),
+          ('Off-route %', 'off_route', 100.0),
           ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
           ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@1s m', 'plan_l2_1s', 1.0), ('L2@3s m', 'plan_l2_3s', 1.0),
           ('L2@5s m', 'plan_l2_5s', 1.0), ('minADE m', 'min_ade', 1.0),
@@ -42,6 +43,8 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
                            batch.agents_size[:, 1:], sa_valid, 'box')
   put('collision', hit, every)
   put('collision_step', first, every)
+  put('collision_ahead', M.collision_ahead(plan, batch.agents_size[:, 0], batch.future[:, 1:],
+                                           batch.agents_size[:, 1:], sa_valid), every)
   put('collision_circle', M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
                                       batch.agents_size[:, 1:], sa_valid, 'circle')[0], every)
   put('off_route', M.off_route(plan[..., :2], batch.route), every)

@@ -51,6 +51,7 @@ def test_driving_straight_through_a_stopped_lead_vehicle_collides_at_the_right_s
   (e,) = simulate(straight, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig())
   # EV front (x + 2.25) meets the lead's rear (40 - 2.25) once x >= 35.5: at step 36 (x = 36)
   assert e['status'] == 'collision' and e['collision'] == 1.0 and e['success'] == 0.0
+  assert e['collision_ahead'] == 1.0                                  # the EV drove into it
   assert e['steps'] == 36
   np.testing.assert_allclose(e['progress'], 36.0, rtol=1e-6)
 

@@ -41,6 +41,20 @@ def test_collision_masks_invalid_agents_and_reports_the_first_step():
   assert not bool(hit[0]) and int(first[0]) == t
 
 
+def test_collision_ahead_separates_driving_into_an_agent_from_being_run_into():
+  # EV heading 90 degrees (north) at the origin; overlapping agents 3 m north / 3 m south
+  size, ev = jnp.full((1, 1, 2), 2.0).at[..., 0].set(4.0), jnp.asarray([[4.0, 2.0]])
+  plan = jnp.asarray([[[0.0, 0.0, np.pi / 2]]])
+  for dy, ahead in ((3.0, True), (-3.0, False)):
+    agents = jnp.asarray([[[[0.0, dy, np.pi / 2]]]])
+    ok = jnp.ones((1, 1, 1), bool)
+    assert bool(M.collision(plan, ev, agents, size, ok)[0][0])
+    assert bool(M.collision_ahead(plan, ev, agents, size, ok)[0]) is ahead, dy
+    assert not bool(M.collision_ahead(plan, ev, agents, size, ~ok)[0])     # masked
+  far = jnp.asarray([[[[0.0, 9.0, 0.0]]]])                                  # ahead, no overlap
+  assert not bool(M.collision_ahead(plan, ev, far, size, jnp.ones((1, 1, 1), bool))[0])
+
+
 def test_dipp_circle_collision_threshold():
   # two 4 x 2 cars head to head: 3 centres each at 0, +-1; threshold (2 + 2) / sqrt(3.8) = 2.052
   thr = 4 / np.sqrt(3.8)

@@ -46,6 +46,7 @@ def test_a_follower_brakes_behind_a_waiting_ev_instead_of_running_into_it():
   sc = _follower_scene()
   (e_log,) = simulate(_stand_still, [sc], FCFG, LOG)
   assert e_log['status'] == 'collision'                              # log replay: rear-ended
+  assert e_log['collision_ahead'] == 0.0                             # ... from behind
   (e,) = simulate(_stand_still, [sc], FCFG, IDM)
   assert e['status'] == 'horizon' and e['collision'] == 0.0
 
@@ -75,9 +76,9 @@ def _run_and_get_tracks(sc):
   seen = {}
   orig = cl._episode
 
-  def record(log, sim, t0, stop, status):
+  def record(log, sim, *rest):
     seen['tracks'] = sim.tracks.copy()
-    return orig(log, sim, t0, stop, status)
+    return orig(log, sim, *rest)
   cl._episode = record
   try:
     (e,) = simulate(_stand_still, [sc], FCFG, IDM)
