@@ -240,18 +240,30 @@ def main():
            f'Seeds {seeds}, joint-stage recipes {recipes} (`RECIPES` in bench/synthetic.py). '
            'Training minutes (0 = already done): '
            + ', '.join(f'{k[0]}/{k[1]} {v:.1f}' for k, v in train_time.items()) + '.\n\n')
-  names = [n for n in ('ours', 'dipp', 'vanilla_il') + ALL[2:] if n in LABELS]
-  for mode, cols, title in (('open_loop', ol.TABLE3, 'Open loop (Table III)'),
-                            ('closed_loop', cl.TABLE4, 'Closed loop, log replay (Table IV)'),
-                            ('closed_loop_idm', cl.TABLE4,
-                             'Closed loop, reactive agents (IDM; beyond the paper)')):
+  methods = ('ours', 'dipp', 'vanilla_il', 'il', 'il_prediction', 'oracle')
+  groups = (('Open loop (Table III): methods', 'open_loop', ol.TABLE3, methods),
+            ('Open loop (Table V): ablations', 'open_loop', ol.TABLE3,
+             ('ours', 'no_init', 'ctrv', 'fixed_weights')),
+            ('Open loop (Table VI): number of samples M', 'open_loop', ol.TABLE3,
+             ('m5', 'm10', 'm20')),
+            ('Closed loop, log replay (Table IV)', 'closed_loop', cl.TABLE4, methods + ALL),
+            ('Closed loop, reactive agents (IDM; beyond the paper)', 'closed_loop_idm',
+             cl.TABLE4, methods + ALL))
+  for title, mode, cols, names in groups:
+    names = list(dict.fromkeys(names))
+    if not any(n in main_res[s].get(mode, {}) for n in names for s in seeds):
+      continue
     text += (f'## {title}\n\nRecipe `{recipes[0]}`. ours / DIPP-style: mean over seeds ± '
              f't-interval of the seed means; other rows: seed {seeds[0]}, mean ± 95% CI over '
              'samples.\n\n')
     text += table(main_res, seeds, mode, cols, names)
     for r in recipes[1:]:
-      if any(mode in results[r][s] and results[r][s][mode] for s in seeds):
+      if 'ours' in names and any(results[r][s].get(mode) for s in seeds):
         text += f'Recipe `{r}`, same scenes:\n\n' + table(results[r], seeds, mode, cols, SEEDED)
+  text += ('Table II (seconds per epoch, directed lane graph vs vectorized map) is measured by '
+           '`python bench/train.py` in `bench/results/train.md`; the vectorized map\'s accuracy '
+           'is a separately trained run (`--config.predictor.encoder vector`), not part of this '
+           'command.\n\n')
 
   text += '## Does planning against M samples with CVaR collide less than one prediction?\n\n'
   for r in recipes:

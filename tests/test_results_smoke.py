@@ -21,7 +21,8 @@ def test_results_pipeline_smoke(tmp_path):
                      timeout=900)
   assert r.returncode == 0, r.stderr[-4000:]
   text = out.read_text()
-  for needle in ('## Open loop (Table III)', '## Closed loop, log replay (Table IV)',
+  for needle in ('## Open loop (Table III): methods', '## Open loop (Table V): ablations',
+                 '## Closed loop, log replay (Table IV)',
                  '## Closed loop, reactive agents (IDM', '| ours (M samples, CVaR) |',
                  '| DIPP-style (one prediction: the medoid) |', '| Vanilla IL',
                  'Recipe `diverse`', 'ours − dipp, all collisions (pp)', 'multimodal predictions',
