@@ -143,7 +143,8 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.ddim_steps = 20
   e.max_batches = -1          # -1: the whole split
   # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS)
-  e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights')
+  e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights',
+                 'oracle')
   # closed loop on held-out synthetic scenes, generated longer than the training windows
   e.closed_loop = ml_collections.ConfigDict(dict(
       num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0,
