@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from bench.common import header  # noqa: E402
 from configs import synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
-from jaxplan.eval.run import evaluate  # noqa: E402
+from jaxplan.eval.run import evaluate, rerun_closed_loop  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
 ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights', 'oracle', 'm5',
@@ -112,8 +112,15 @@ def train_and_eval(cfg, wd, ablations, progress):
   t0 = time.perf_counter()
   train_and_evaluate(cfg, wd, progress=progress)
   minutes = (time.perf_counter() - t0) / 60
-  return _reuse(wd, ablations) or evaluate(cfg, wd, ablations, closed_loop=True,
-                                           progress=progress), minutes
+  res = _reuse(wd, ablations)
+  if res is None:
+    return evaluate(cfg, wd, ablations, closed_loop=True, progress=progress), minutes
+  want = [a for a in ablations if a in cfg.eval.closed_loop.reactive]
+  if not all(a in res.get('closed_loop_idm', {}) for a in want):   # reactive part missing
+    figures = res['figures']
+    res = rerun_closed_loop(cfg, wd, ('closed_loop_idm',), ablations, progress)
+    res['figures'] = figures
+  return res, minutes
 
 
 def table(results, seeds, mode, cols, names):
@@ -292,7 +299,7 @@ def _reuse(wd, ablations):
   ck = Checkpoints(os.path.join(wd, 'checkpoints'), 1, False)
   latest = ck.latest_step()
   ck.close()
-  if (res.get('step') != latest or 'closed_loop_idm' not in res
+  if (res.get('step') != latest
       or not all('collision_ahead' in res['open_loop'].get(a, {}) for a in ablations)):
     return None
   d = os.path.join(wd, 'eval')

@@ -84,7 +84,8 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
   stop_step = list(t0s)
   steps = max(e - t0 for e, t0 in zip(ends, t0s))
   last = [None] * len(scenes)
-  reactive = [init_agents(s, t0) if cfg.agents == 'idm' else [] for s, t0 in zip(scenes, t0s)]
+  reactive = [init_agents(s, t0, cfg.idm) if cfg.agents == 'idm' else []
+              for s, t0 in zip(scenes, t0s)]
   for k in tqdm(range(steps), desc='closed loop', disable=not progress):
     active = [i for i, st in enumerate(status) if st == 'running']
     if not active:

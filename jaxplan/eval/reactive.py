@@ -46,29 +46,36 @@ def idm_accel(v, v0, gap, dv, cfg: IDMConfig):
 class PathAgent:
   """One reactive agent: its logged path and its state along it (arc length s, speed v)."""
   row: int
-  path: np.ndarray           # [P, 2] logged positions at the steps in `steps`
-  heading: np.ndarray        # [P] unwrapped logged headings
-  arc: np.ndarray            # [P] cumulative arc length
-  steps: np.ndarray          # [P] scene step of each path point
+  path: np.ndarray           # [P + 1, 2] logged positions at `steps`, then one point ahead
+  heading: np.ndarray        # [P + 1] unwrapped logged headings (the last one repeated)
+  arc: np.ndarray            # [P + 1] cumulative arc length
+  steps: np.ndarray          # [P] scene step of each logged path point
   v0: float                  # desired speed
   s: float
   v: float
 
 
-def init_agents(scene, t0: int):
+def init_agents(scene, t0: int, cfg: 'IDMConfig' = None):
   """Reactive agents of `scene` from step t0: every non-EV agent valid at t0 (agents appearing
   later replay their log)."""
+  cfg = cfg or IDMConfig()
   out = []
   for a in range(scene.tracks.shape[0]):
     tr = scene.tracks[a]
     if a == scene.sdc_index or tr[t0, VALID] < 0.5:
       continue
     steps = np.nonzero(tr[t0:, VALID] > 0.5)[0] + t0
-    path = tr[steps][:, [X, Y]]
+    heading = np.unwrap(tr[steps, HEADING])
+    # the logged path, extended straight ahead by the lookahead from its last point: an EV just
+    # beyond where the log ends (a slow agent covers little ground) still blocks the agent
+    end = tr[steps[-1], [X, Y]] + cfg.lookahead * np.array([np.cos(heading[-1]),
+                                                             np.sin(heading[-1])])
+    path = np.concatenate([tr[steps][:, [X, Y]], end[None]])
+    heading = np.concatenate([heading, heading[-1:]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
     speeds = np.hypot(tr[steps, VX], tr[steps, VY])
-    out.append(PathAgent(a, path, np.unwrap(tr[steps, HEADING]), arc, steps,
-                         v0=max(float(speeds.max()), 0.5), s=0.0, v=float(speeds[0])))
+    out.append(PathAgent(a, path, heading, arc, steps, v0=max(float(speeds.max()), 0.5), s=0.0,
+                         v=float(speeds[0])))
   return out
 
 
@@ -102,7 +109,7 @@ def step_agents(agents, tracks, t: int, ev_index: int, dt: float, cfg: IDMConfig
     log_next = tracks[ag.row, t + 1]
     if log_next[VALID] < 0.5:                  # the log ends (or pauses): so does the agent
       continue
-    s_log = float(np.interp(t + 1, ag.steps, ag.arc))
+    s_log = float(np.interp(t + 1, ag.steps, ag.arc[:-1]))
     gap, v_lead = _ev_gap(ag, tracks[ag.row, t], ev, cfg)
     acc = float(idm_accel(ag.v, ag.v0, gap, ag.v - v_lead, cfg))
     v = max(0.0, ag.v + acc * dt)
@@ -110,7 +117,7 @@ def step_agents(agents, tracks, t: int, ev_index: int, dt: float, cfg: IDMConfig
     ag.v, ag.s = (s - ag.s) / dt, s
     x = np.interp(s, ag.arc, ag.path[:, 0])
     y = np.interp(s, ag.arc, ag.path[:, 1])
-    h = np.interp(s, ag.arc, ag.heading) if ag.arc[-1] > 0 else ag.heading[0]
+    h = np.interp(s, ag.arc, ag.heading)
     if s >= s_log - 1e-9:                      # on its log: the logged state exactly
       continue
     log_next[X], log_next[Y], log_next[HEADING] = x, y, (h + np.pi) % (2 * np.pi) - np.pi

@@ -92,47 +92,89 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
 
   episodes = {}
   if closed_loop:
-    scenes = closed_loop_scenes(config)
-    fcfg = FeatureConfig.from_config(config.data)
-    ccfg = cl.ClosedLoopConfig(horizon=config.eval.closed_loop.horizon,
-                               off_route=config.eval.closed_loop.off_route,
-                               local_map=model.net.cfg.encoder == 'vector')
-    c = config.eval.closed_loop
-    runs = [('closed_loop', ccfg, [a for a in ablations if a in c.ablations])]
-    if c.reactive:
-      runs.append(('closed_loop_idm',
-                   dataclasses.replace(ccfg, agents='idm', idm=IDMConfig(**c.idm)),
-                   [a for a in ablations if a in c.reactive]))
-    for kind, run_cfg, names in runs:
-      res[kind] = {}
-      for name in names:
-        m_model, method, m = resolve(config, model, name)
-        plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
-                                   config.eval.ddim_steps)
-        t0 = time.perf_counter()
-        eps = cl.simulate(plan_fn, scenes, fcfg, run_cfg, progress=progress)
-        res['speed'][f'{kind}/{name}'] = len(scenes) / (time.perf_counter() - t0)
-        if kind == 'closed_loop':
-          episodes[name] = eps
-        res[kind][name] = cl.confidence(eps)
-        with open(os.path.join(out, f'{kind}_{name}.json'), 'w') as f:
-          json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log')} for e in eps], f,
-                    indent=1)
-      if not names:
-        continue
-      agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'
-      table4 = ol.table3(res[kind], cl.TABLE4)
-      with open(os.path.join(out, f'{kind}.md'), 'w') as f:
-        f.write(f'# Closed loop ({len(scenes)} held-out scenes, {ccfg.horizon} s, {agents})\n\n'
-                + table4)
-      if progress:
-        print(f'\nClosed loop, {agents} (Table IV; mean ± 95% CI)\n' + table4)
-    res['scenes'] = scenes
+    kinds = ('closed_loop', 'closed_loop_idm')
+    parts, speed, episodes, res['scenes'] = closed_loop_runs(config, model, params, key, ablations,
+                                                             out, kinds, progress)
+    res.update(parts)
+    res['speed'].update(speed)
   res['figures'] = _figures(config, model, params, src, key, out, episodes,
                             res.get('scenes', []))
   with open(os.path.join(out, 'results.json'), 'w') as f:
     json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'closed_loop_idm',
                                    'speed')}, f, indent=1)
+  return res
+
+
+def closed_loop_runs(config, model, params, key, ablations, out: str,
+                     kinds=('closed_loop', 'closed_loop_idm'), progress: bool = True):
+  """Closed-loop simulations on config's held-out scenes: 'closed_loop' (log replay, the
+  ablations in config.eval.closed_loop.ablations) and 'closed_loop_idm' (reactive agents, those
+  in .reactive). Writes per-episode JSON and a table per kind to `out`.
+
+  Returns ({kind: {name: ci}}, {'<kind>/<name>': scenes/s}, {name: log-replay episodes}, scenes).
+  """
+  c = config.eval.closed_loop
+  scenes = closed_loop_scenes(config)
+  fcfg = FeatureConfig.from_config(config.data)
+  ccfg = cl.ClosedLoopConfig(horizon=c.horizon, off_route=c.off_route,
+                             local_map=model.net.cfg.encoder == 'vector')
+  runs = {'closed_loop': (ccfg, c.ablations),
+          'closed_loop_idm': (dataclasses.replace(ccfg, agents='idm', idm=IDMConfig(**c.idm)),
+                              c.reactive)}
+  parts, speed, episodes = {}, {}, {}
+  for kind in kinds:
+    run_cfg, subset = runs[kind]
+    names = [a for a in ablations if a in subset]
+    parts[kind] = {}
+    for name in names:
+      m_model, method, m = resolve(config, model, name)
+      plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
+                                 config.eval.ddim_steps)
+      t0 = time.perf_counter()
+      eps = cl.simulate(plan_fn, scenes, fcfg, run_cfg, progress=progress)
+      speed[f'{kind}/{name}'] = len(scenes) / (time.perf_counter() - t0)
+      if kind == 'closed_loop':
+        episodes[name] = eps
+      parts[kind][name] = cl.confidence(eps)
+      with open(os.path.join(out, f'{kind}_{name}.json'), 'w') as f:
+        json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log')} for e in eps], f,
+                  indent=1)
+    if not names:
+      continue
+    agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'
+    table4 = ol.table3(parts[kind], cl.TABLE4)
+    with open(os.path.join(out, f'{kind}.md'), 'w') as f:
+      f.write(f'# Closed loop ({len(scenes)} held-out scenes, {ccfg.horizon} s, {agents})\n\n'
+              + table4)
+    if progress:
+      print(f'\nClosed loop, {agents} (Table IV; mean ± 95% CI)\n' + table4)
+  return parts, speed, episodes, scenes
+
+
+def rerun_closed_loop(config, workdir: str, kinds, ablations=None, progress: bool = True,
+                      out: str = None, model_params=None):
+  """Re-runs only the closed-loop `kinds` of a finished evaluation in `out` (default
+  workdir/eval; e.g. after a change to the simulator) and merges them into its results.json;
+  returns the merged results."""
+  from jaxplan.train.loop import load_trained
+  out = out or os.path.join(workdir, 'eval')
+  with open(os.path.join(out, 'results.json')) as f:
+    res = json.load(f)
+  if model_params is None:
+    model, params, step = load_trained(config, workdir,
+                                       pipeline.make_source(config, 'val', progress=False))
+  else:
+    (model, params), step = model_params, -1
+  if step != res['step']:
+    raise ValueError(f'{out}: evaluated step {res["step"]}, latest checkpoint {step}: '
+                     're-run the whole evaluation')
+  ablations = tuple(ablations or res['open_loop'])
+  parts, speed, _, _ = closed_loop_runs(config, model, params, jax.random.key(config.seed + 7),
+                                        ablations, out, kinds, progress)
+  res.update(parts)
+  res['speed'].update(speed)
+  with open(os.path.join(out, 'results.json'), 'w') as f:
+    json.dump(res, f, indent=1)
   return res
 
 

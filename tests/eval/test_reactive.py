@@ -64,6 +64,20 @@ def test_reactive_follower_stops_at_about_the_standing_gap_and_never_passes_its_
   assert gap.min() > 2.0 and gap[-1] < 5.0 and (x[-1] - x[-2]) / 0.1 < 0.5
 
 
+def test_a_slow_follower_whose_log_ends_short_of_the_ev_still_sees_it():
+  # creeping at 0.5 m/s, the follower's whole logged path (x = -9.7 .. -4.5) ends where its front
+  # touches the waiting EV's rear: the EV lies beyond the logged path, not on it
+  s = 90
+  t = np.arange(s) * 0.1
+  ev = track(np.zeros(s), np.zeros(s), speed=0.0)
+  follower = track(-4.5 - 0.5 * (8.9 - t), np.zeros(s), speed=0.5)
+  sc = scene_from_tracks([ev, follower], lanes=straight_lanes(n=3))
+  (e_log,) = simulate(_stand_still, [sc], FCFG, LOG)
+  assert e_log['status'] == 'collision'
+  (e,) = simulate(_stand_still, [sc], FCFG, IDM)
+  assert e['status'] == 'horizon'
+
+
 def test_agents_the_ev_does_not_obstruct_replay_their_log_exactly():
   sc = _follower_scene(lateral=-7.0)                                  # two lanes to the right
   tracks = _run_and_get_tracks(sc)

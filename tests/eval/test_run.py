@@ -1,11 +1,12 @@
 """The evaluation driver end to end at tiny size: tables, CSVs and figures are written and the
 numbers in them are the per-sample metrics' means."""
 import csv
+import json
 import os
 
 import numpy as np
 
-from jaxplan.eval.run import evaluate
+from jaxplan.eval.run import evaluate, rerun_closed_loop
 
 
 def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
@@ -35,3 +36,15 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   assert res['closed_loop_idm']['ours']['success'][2] == 1
   assert 'reactive agents (IDM)' in (tmp_path / 'closed_loop_idm.md').read_text()
   assert res['speed']['open_loop/ours'] > 0
+
+  # re-running only the reactive part (e.g. after a simulator change) restores it and leaves
+  # the open-loop results alone
+  path = tmp_path / 'results.json'
+  saved = json.loads(path.read_text())
+  partial = {k: v for k, v in saved.items() if k != 'closed_loop_idm'}
+  partial['open_loop']['ours']['marker'] = [1, 2, 3]
+  path.write_text(json.dumps(partial))
+  merged = rerun_closed_loop(cfg, str(tmp_path), ('closed_loop_idm',), ('ours',), progress=False,
+                             out=str(tmp_path), model_params=(tiny['model'], tiny['params']))
+  assert json.dumps(merged['closed_loop_idm']) == json.dumps(saved['closed_loop_idm'])  # same again
+  assert json.loads(path.read_text())['open_loop']['ours']['marker'] == [1, 2, 3]
