@@ -26,6 +26,7 @@ def get_planner_config() -> ml_collections.ConfigDict:
   p.lateral_margin = 0.5      # m, corridor half width = (W_ev + W_sa) / 2 + margin
   p.stop_margin = 3.0         # m, red-light residual starts this far before the stop line
   p.damping = 1e-4            # Levenberg damping added to J^T J (relative to its mean diagonal)
+  # Weights never learned (collision and red light); the learned ones start at default_weights
   p.fixed_weights = ml_collections.ConfigDict(dict(red_light=10.0, safety=10.0))
   p.default_weights = ml_collections.ConfigDict(dict(
       speed=1.0, acc=1.0, jerk=1.0, steer=1.0, steer_rate=1.0, lane_xy=2.0, lane_heading=10.0))
@@ -78,7 +79,6 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.num_samples = 10           # M joint futures
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step
-  p.fixed_weights = ml_collections.ConfigDict(dict(red_light=10.0, safety=10.0))
   # Learned planner weights = weight_scale * 7 * softmax(logits): the planner's defaults at init.
   p.weight_scale = get_planner_config().default_weights
   return p

@@ -49,8 +49,11 @@ class PlanningModel:
   @classmethod
   def create(cls, config, batch, key):
     """Builds the predictor for batches shaped like `batch`; returns (model, params)."""
-    net, params = predictor_lib.init(key, batch,
-                                     predictor_lib.PredictorConfig.from_config(config.predictor))
+    pcfg = predictor_lib.PredictorConfig.from_config(config.predictor)
+    # the fixed (never learned) weights have one home: config.planner.fixed_weights
+    pcfg = dataclasses.replace(
+        pcfg, fixed_weights=tuple(sorted(dict(config.planner.fixed_weights).items())))
+    net, params = predictor_lib.init(key, batch, pcfg)
     return cls(net, PlannerConfig.from_config(config.planner),
                SolverSettings.from_config(config.planner.train),
                SolverSettings.from_config(config.planner.test)), params

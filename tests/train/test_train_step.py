@@ -91,3 +91,12 @@ def test_step_key_depends_on_step_only():
   k2 = jax.random.key_data(state_lib.step_key(s.replace(step=jnp.int32(6))))
   k3 = jax.random.key_data(state_lib.step_key(s))
   assert not np.array_equal(k1, k2) and np.array_equal(k1, k3)
+
+
+def test_the_fixed_weights_come_from_the_planner_config(tiny):
+  cfg = tiny['cfg'].copy_and_resolve_references()
+  cfg.planner.fixed_weights.safety = 50.0
+  from jaxplan.model import PlanningModel
+  model, params = PlanningModel.create(cfg, tiny['batch'], jax.random.key(0))
+  assert float(model.weights(params)['safety']) == 50.0
+  assert float(tiny['model'].weights(tiny['params'])['safety']) == 10.0
