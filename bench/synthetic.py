@@ -354,6 +354,7 @@ def _real(args, cfg0, seed):
                         ('av2', [os.path.join(REAL, 'av2', d) for d in sorted(os.listdir(
                             os.path.join(REAL, 'av2'))) if os.path.isdir(os.path.join(REAL, 'av2', d))])):
     out = os.path.join(args.workdir, 'real', source)
+    shutil.rmtree(out, ignore_errors=True)       # convert resumes: a fresh run counts them all
     summary = convert.run(source, items, out, fcfg=fcfg, progress=False)
     if not summary['samples']:
       text += f'| {source} | 0 | – | – | – | – | – |\n'
