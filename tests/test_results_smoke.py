@@ -31,4 +31,5 @@ def test_results_pipeline_smoke(tmp_path):
     assert needle in text, needle
   if os.path.isdir(os.path.join(ROOT, '..', 'shared', 'data', 'real')):
     assert '| womd |' in text and '| av2 |' in text
+    assert '| womd | 0 |' not in text and '| av2 | 0 |' not in text     # windows were converted
   assert (tmp_path / 'synthetic' / 'fig5_scenarios.png').exists()
