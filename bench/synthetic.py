@@ -129,15 +129,17 @@ def table(results, seeds, mode, cols, names):
   text = '| Method | ' + ' | '.join(c[0] for c in cols) + ' | seeds |\n'
   text += '|---' * (len(cols) + 2) + '|\n'
   for name in names:
-    per = [results[s][mode][name] for s in seeds if name in results[s].get(mode, {})]
+    base, first_only = name.split('@')[0], name.endswith('@first')
+    per = [results[s][mode][base] for s in seeds if base in results[s].get(mode, {})]
+    per = per[:1] if first_only else per
     if not per:
       continue
     cells = []
     for _, key, scale in cols:
-      if name in ('vanilla_il', 'oracle') and key in ('min_ade', 'min_fde'):
+      if base in ('vanilla_il', 'oracle') and key in ('min_ade', 'min_fde'):
         cells.append('–')                       # no predicted agents / the log itself
         continue
-      if name in SEEDED and len(per) > 1:
+      if base in SEEDED and len(per) > 1:
         m, h, _ = across_seeds([p[key][0] for p in per if key in p])
       elif key in per[0]:
         m, h, _ = per[0][key]
@@ -145,7 +147,8 @@ def table(results, seeds, mode, cols, names):
         cells.append('–')
         continue
       cells.append(fmt(m, h, scale))
-    text += f'| {LABELS.get(name, name)} | ' + ' | '.join(cells) + f' | {len(per)} |\n'
+    label = LABELS.get(base, base) + (f' (seed {seeds[0]} only)' if first_only else '')
+    text += f'| {label} | ' + ' | '.join(cells) + f' | {len(per)} |\n'
   return text + '\n'
 
 
@@ -250,9 +253,9 @@ def main():
   methods = ('ours', 'dipp', 'vanilla_il', 'il', 'il_prediction', 'oracle')
   groups = (('Open loop (Table III): methods', 'open_loop', ol.TABLE3, methods),
             ('Open loop (Table V): ablations', 'open_loop', ol.TABLE3,
-             ('ours', 'no_init', 'ctrv', 'fixed_weights')),
+             ('ours', 'ours@first', 'no_init', 'ctrv', 'fixed_weights')),
             ('Open loop (Table VI): number of samples M', 'open_loop', ol.TABLE3,
-             ('m5', 'm10', 'm20')),
+             ('m5', 'm10', 'm20')),   # m10 is ours on the first seed
             ('Closed loop, log replay (Table IV)', 'closed_loop', cl.TABLE4, methods + ALL),
             ('Closed loop, reactive agents (IDM; beyond the paper)', 'closed_loop_idm',
              cl.TABLE4, methods + ALL))
