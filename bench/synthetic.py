@@ -250,7 +250,7 @@ def main():
            f'Seeds {seeds}, joint-stage recipes {recipes} (`RECIPES` in bench/synthetic.py). '
            'Training minutes (0 = already done): '
            + ', '.join(f'{k[0]}/{k[1]} {v:.1f}' for k, v in train_time.items()) + '.\n\n')
-  methods = ('ours', 'dipp', 'vanilla_il', 'il', 'il_prediction', 'oracle')
+  methods = ('ours', 'dipp', 'ours@first', 'vanilla_il', 'il', 'il_prediction', 'oracle')
   groups = (('Open loop (Table III): methods', 'open_loop', ol.TABLE3, methods),
             ('Open loop (Table V): ablations', 'open_loop', ol.TABLE3,
              ('ours', 'ours@first', 'no_init', 'ctrv', 'fixed_weights')),
