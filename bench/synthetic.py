@@ -108,10 +108,16 @@ def fmt(m, h, scale=1.0):
 
 def train_and_eval(cfg, wd, ablations, progress):
   """Trains (or resumes / skips) one run and evaluates it (or reuses a finished evaluation);
-  returns (results, training minutes)."""
+  returns (results, training minutes or None where the run was trained before this record was
+  kept). The minutes of a run trained here are kept in workdir/timing.json."""
   t0 = time.perf_counter()
   train_and_evaluate(cfg, wd, progress=progress)
   minutes = (time.perf_counter() - t0) / 60
+  timing = os.path.join(wd, 'timing.json')
+  if minutes > 1.0:                                 # trained (not just resumed at its end)
+    with open(timing, 'w') as f:
+      json.dump({'train_min': minutes}, f)
+  minutes = json.load(open(timing))['train_min'] if os.path.exists(timing) else None
   res = _reuse(wd, ablations)
   if res is None:
     return evaluate(cfg, wd, ablations, closed_loop=True, progress=progress), minutes
@@ -248,8 +254,9 @@ def main():
            f'{cfg0.input.val_scenes} held-out scenes (open loop: every 7 s window; closed loop: '
            f'{cfg0.eval.closed_loop.num_scenes} longer scenes, {cfg0.eval.closed_loop.horizon} s). '
            f'Seeds {seeds}, joint-stage recipes {recipes} (`RECIPES` in bench/synthetic.py). '
-           'Training minutes (0 = already done): '
-           + ', '.join(f'{k[0]}/{k[1]} {v:.1f}' for k, v in train_time.items()) + '.\n\n')
+           'Training minutes on this machine (– : trained before timing was recorded): '
+           + ', '.join(f'{k[0]}/{k[1]} ' + (f'{v:.1f}' if v is not None else '–')
+                       for k, v in train_time.items()) + '.\n\n')
   methods = ('ours', 'dipp', 'ours@first', 'vanilla_il', 'il', 'il_prediction', 'oracle')
   groups = (('Open loop (Table III): methods', 'open_loop', ol.TABLE3, methods),
             ('Open loop (Table V): ablations', 'open_loop', ol.TABLE3,
