@@ -2,14 +2,13 @@
 the collision weight, on the default config (minutes on 2 cores).
 
 One pre-training run (configs/default.py's 600 steps, stopped there) is shared: every recipe
-copies its step-600 checkpoint and trains the 300 joint steps with its own overrides, then ours and dipp
-are evaluated open loop on 40 held-out scenes; the last recipe is also evaluated with other
-CVaR levels and collision weights, and the first against the logged future (oracle).
+copies its step-600 checkpoint and trains the 300 joint steps with its own overrides, then ours
+and dipp are evaluated open loop on 40 held-out scenes; the last recipe is also evaluated with
+other CVaR levels and collision weights, and the first against the logged future (oracle).
 
   python bench/joint_recipes.py            # writes bench/results/joint_recipes.md
 """
 import argparse
-import csv
 import os
 import shutil
 import sys
@@ -19,6 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from bench.common import header  # noqa: E402
+from bench.synthetic import read_csv, paired  # noqa: E402
 from configs import default  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
@@ -40,31 +40,12 @@ SWEEPS = (  # evaluated on the last recipe: name, overrides of the config
 )
 
 
-def _set(c, key, value):
-  node, path = c, key.split('.')
-  for k in path[:-1]:
-    node = node[k]
-  node[path[-1]] = value
-
-
 def _config(val_scenes, train=None, other=None):
   c = default.get_config()
   c.input.val_scenes = val_scenes
-  for k, v in (train or {}).items():
-    _set(c.train, k, v)
-  for k, v in (other or {}).items():
-    _set(c, k, v)
+  c.update_from_flattened_dict({f'train.{k}': v for k, v in (train or {}).items()})
+  c.update_from_flattened_dict(dict(other or {}))
   return c
-
-
-def _rows(path):
-  with open(path) as f:
-    return list(csv.DictReader(f))
-
-
-def _paired(a, b):
-  d = np.asarray(a, float) - np.asarray(b, float)
-  return d.mean(), 1.96 * d.std(ddof=1) / np.sqrt(d.size)
 
 
 def main():
@@ -110,8 +91,9 @@ def main():
        'dipp L2@5s m')) + ' |\n' + '|---' * 12 + '|\n'
   for name, what, _, res, wd, out in lines:
     d = out or os.path.join(wd, 'eval')
-    a, b = _rows(os.path.join(d, 'open_loop_ours.csv')), _rows(os.path.join(d, 'open_loop_dipp.csv'))
-    m, h = _paired([float(r['collision']) for r in a], [float(r['collision']) for r in b])
+    a = read_csv(os.path.join(d, 'open_loop_ours.csv'))
+    b = read_csv(os.path.join(d, 'open_loop_dipp.csv'))
+    m, h, _ = paired(a['collision'], b['collision'])
     oo, od = res['open_loop']['ours'], res['open_loop']['dipp']
     cells = [f"{oo['diversity'][0]:.2f}", f"{oo['min_ade'][0]:.2f}",
              f"{oo['collision'][0] * 100:.1f}", f"{od['collision'][0] * 100:.1f}",

@@ -41,8 +41,9 @@ LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction:
           'm5': 'ours, M = 5', 'm10': 'ours, M = 10', 'm20': 'ours, M = 20'}
 # Joint-stage recipes (config overrides). 'default': configs/synthetic.py as is (the paper's joint
 # stage: L_pred on the single-step sample, planner gradients into the predictor through the EV's
-# actions; the surrounding agents' planner gradient is off, see configs/default.py). 'diverse': the joint stage keeps the predictor on the
-# DDPM loss alone and lets no planner gradient into it (the investigation of the null result).
+# actions; the surrounding agents' planner gradient is off, see configs/default.py). 'diverse':
+# the joint stage keeps the predictor on the DDPM loss alone and lets no planner gradient into
+# it (the investigation of the null result).
 RECIPES = {'default': {},
            'diverse': {'train.loss_weights.prediction': 0.0, 'train.planner_grad_to_ev': False}}
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
@@ -54,11 +55,7 @@ def seed_config(size, seed, recipe='default'):
   c = synthetic.get_config(size)
   c.seed = seed
   c.input.shuffle_seed = seed
-  for key, value in RECIPES[recipe].items():
-    node, path = c, key.split('.')
-    for k in path[:-1]:
-      node = node[k]
-    node[path[-1]] = value
+  c.update_from_flattened_dict(RECIPES[recipe])
   if recipe != 'default':
     c.eval.closed_loop.reactive = ()
   return c
@@ -77,7 +74,7 @@ def run_dir(workdir, recipe, seed):
   return os.path.join(workdir, f'seed{seed}' if recipe == 'default' else f'{recipe}/seed{seed}')
 
 
-def _csv(path):
+def read_csv(path):
   with open(path) as f:
     rows = list(csv.DictReader(f))
   return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
@@ -117,7 +114,10 @@ def train_and_eval(cfg, wd, ablations, progress):
   if minutes > 1.0:                                 # trained (not just resumed at its end)
     with open(timing, 'w') as f:
       json.dump({'train_min': minutes}, f)
-  minutes = json.load(open(timing))['train_min'] if os.path.exists(timing) else None
+  minutes = None
+  if os.path.exists(timing):
+    with open(timing) as f:
+      minutes = json.load(f)['train_min']
   res = _reuse(wd, ablations)
   if res is None:
     return evaluate(cfg, wd, ablations, closed_loop=True, progress=progress), minutes
@@ -165,7 +165,8 @@ def central(workdir, recipe, seeds):
   a_all, b_all, div_all, per_seed = {k: [] for k in cols}, {k: [] for k in cols}, [], []
   for s in seeds:
     d = os.path.join(run_dir(workdir, recipe, s), 'eval')
-    a, b = _csv(os.path.join(d, 'open_loop_ours.csv')), _csv(os.path.join(d, 'open_loop_dipp.csv'))
+    a = read_csv(os.path.join(d, 'open_loop_ours.csv'))
+    b = read_csv(os.path.join(d, 'open_loop_dipp.csv'))
     for k in cols:
       a_all[k].append(a[k])
       b_all[k].append(b[k])
@@ -214,8 +215,9 @@ def main():
   ap.add_argument('--workdir', default='runs/results')
   ap.add_argument('--out', default='bench/results/synthetic.md')
   ap.add_argument('--ablations', default=','.join(ALL), help='methods run on the first seed')
-  ap.add_argument('--recipes', default='default,diverse', help=f'joint-stage recipes {list(RECIPES)}'
-                  ' (the first gets the ablations; every one gets ours and dipp on every seed)')
+  ap.add_argument('--recipes', default='default,diverse',
+                  help=f'joint-stage recipes {list(RECIPES)} (the first gets the ablations; every '
+                  'one gets ours and dipp on every seed)')
   ap.add_argument('--no_vanilla_il', action='store_true', help='skip the vanilla-IL network')
   ap.add_argument('--progress', action='store_true')
   args = ap.parse_args()

@@ -115,11 +115,11 @@ def step_agents(agents, tracks, t: int, ev_index: int, dt: float, cfg: IDMConfig
     v = max(0.0, ag.v + acc * dt)
     s = min(ag.s + v * dt, s_log)
     ag.v, ag.s = (s - ag.s) / dt, s
+    if s >= s_log - 1e-9:                      # on its log: the logged state exactly
+      continue
     x = np.interp(s, ag.arc, ag.path[:, 0])
     y = np.interp(s, ag.arc, ag.path[:, 1])
     h = np.interp(s, ag.arc, ag.heading)
-    if s >= s_log - 1e-9:                      # on its log: the logged state exactly
-      continue
     log_next[X], log_next[Y], log_next[HEADING] = x, y, (h + np.pi) % (2 * np.pi) - np.pi
     log_next[VX], log_next[VY] = ag.v * np.cos(h), ag.v * np.sin(h)
   return agents

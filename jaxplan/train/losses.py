@@ -40,7 +40,7 @@ def prediction_loss(pred_states, future, future_valid, agents_valid, include_ev:
   code (measured: EV predictions 20+ m off after 300 joint steps), which breaks the IL baselines
   that read the EV's predicted trajectory. include_ev=False scores the surrounding agents only
   (the paper); include_agents=False the EV only (the surrounding agents then keep only the DDPM
-  loss, which keeps their M samples diverse: see bench/results/synthetic.md).
+  loss).
 
   Args:
     pred_states: [B, A, T, >=2] predicted states (EV at index 0).

@@ -100,3 +100,17 @@ def test_the_fixed_weights_come_from_the_planner_config(tiny):
   model, params = PlanningModel.create(cfg, tiny['batch'], jax.random.key(0))
   assert float(model.weights(params)['safety']) == 50.0
   assert float(tiny['model'].weights(tiny['params'])['safety']) == 10.0
+
+
+def test_without_planner_gradients_the_predictor_gets_none_from_the_planner(tiny):
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  planner_only = {'prediction': 0.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 0.0}
+
+  def grads(to_ev):
+    return jax.jit(jax.grad(lambda p: joint_loss(
+        m, p, b, jax.random.key(1), planner_only, 1e-3, planner_grad_to_agents=False,
+        planner_grad_to_ev=to_ev)[0]))(p)
+  cut, through = _group_norms(grads(False)), _group_norms(grads(True))
+  assert cut['encoder'] == 0 and cut['denoiser'] == 0              # planner losses stop there
+  assert cut['controls'] > 0 and cut['weights'] > 0                # ... but still train these
+  assert through['encoder'] > 0 and through['denoiser'] > 0        # via the EV's actions
