@@ -2,11 +2,12 @@
 
   python evaluate.py --config configs/default.py --workdir runs/default
   python evaluate.py --config configs/default.py --workdir runs/default --ablation dipp,ctrv,m20
-  python evaluate.py ... --no_closed_loop
+  python evaluate.py ... --noclosed_loop
 
 Writes workdir/eval/: per-sample CSVs, open_loop.md, closed_loop.md, results.json and figures.
-Known ablations: ours, dipp, il, il_prediction, ctrv, no_init, fixed_weights, m5, m10, m20 (the
-vectorized-map ablation is a separately trained run: --config.predictor.encoder vector).
+Known ablations: ours, dipp, il, il_prediction, ctrv, no_init, oracle, swap_weights, m5, m10,
+m20. Separately trained runs, evaluated as ours: the vectorized map
+(--config.predictor.encoder vector) and fixed cost weights (--config.train.learn_weights=False).
 """
 import sys
 

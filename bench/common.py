@@ -1,5 +1,6 @@
 """Shared benchmark helpers: timing jitted calls, machine facts, markdown output."""
 import datetime
+import hashlib
 import os
 import platform
 import subprocess
@@ -48,6 +49,37 @@ def header(title: str) -> str:
     rev = '?'
   return (f'# {title}\n\n- command: `{cmd}`\n- machine: {machine()}\n'
           f'- date: {datetime.date.today().isoformat()}, commit {rev}\n\n')
+
+
+CODE_PATHS = ('jaxplan', 'configs', 'bench', 'train.py', 'evaluate.py', 'main.py')
+
+
+def _git(*args) -> str:
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  try:
+    return subprocess.run(['git', *args], capture_output=True, text=True, check=False,
+                          cwd=root).stdout.strip()
+  except OSError:
+    return ''
+
+
+def code_version() -> str:
+  """The commit of the code behind a result: the last commit touching CODE_PATHS, with
+  '+dirty-<hash of the uncommitted changes>' when they have any (then nothing made by another
+  working tree matches it). 'unknown' outside a git checkout."""
+  commit = _git('log', '-1', '--format=%H', '--', *CODE_PATHS)
+  if not commit:
+    return 'unknown'
+  changes = _git('status', '--porcelain', '--', *CODE_PATHS)
+  if changes:
+    diff = _git('diff', 'HEAD', '--', *CODE_PATHS) + changes
+    return f'{commit[:12]}+dirty-{hashlib.sha1(diff.encode()).hexdigest()[:8]}'
+  return commit[:12]
+
+
+def config_hash(config) -> str:
+  """Short hash of an ml_collections config's full contents."""
+  return hashlib.sha1(config.to_json(sort_keys=True).encode()).hexdigest()[:12]
 
 
 def table(columns, rows) -> str:

@@ -18,7 +18,7 @@ from jaxplan.data import pipeline  # noqa: E402
 from jaxplan.data.features import FeatureConfig  # noqa: E402
 from jaxplan.eval import baselines, closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import closed_loop_scenes  # noqa: E402
-from jaxplan.train.loop import build  # noqa: E402
+from jaxplan.train.state import build  # noqa: E402
 
 
 def main():

@@ -21,24 +21,27 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from bench.common import header  # noqa: E402
+from bench.common import code_version, config_hash, header  # noqa: E402
 from configs import synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
-from jaxplan.eval.run import evaluate, rerun_closed_loop  # noqa: E402
+from jaxplan.eval.run import evaluate  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
-ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights', 'oracle', 'm5',
-       'm10', 'm20')
+ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'swap_weights', 'oracle', 'm5',
+       'm10', 'm20', 'delta0.3', 'delta1.0')
 SEEDED = ('ours', 'dipp')                       # evaluated on every seed
 # Table rows: internal name -> what the row is
 LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction: the medoid)',
           'vanilla_il': 'Vanilla IL (EV-only network, no planner)',
           'il': 'IL + prediction (EV of a joint sample, no planner)',
           'il_prediction': 'IL + prediction, GT-closest sample (uses the log)',
-          'ctrv': 'CTRV prediction + planner', 'no_init': 'ours, zero initial controls',
-          'fixed_weights': 'ours, fixed cost weights',
-          'oracle': 'planner + logged future (uses the log)',
-          'm5': 'ours, M = 5', 'm10': 'ours, M = 10', 'm20': 'ours, M = 20'}
+          'ctrv': 'CTRV prediction + planner (ours\' initial controls)',
+          'no_init': 'ours, zero initial controls',
+          'fixed_weights': 'no learnable cost function (trained with constant weights)',
+          'swap_weights': 'ours, constant weights swapped in at test time (not the paper\'s row)',
+          'oracle': 'planner + logged future, ours\' initial controls (uses the log)',
+          'm5': 'ours, M = 5', 'm10': 'ours, M = 10', 'm20': 'ours, M = 20',
+          'delta0.3': 'ours, CVaR delta = 0.3', 'delta1.0': 'ours, CVaR delta = 1.0 (the mean)'}
 # Joint-stage recipes (config overrides). 'default': configs/synthetic.py as is (the paper's joint
 # stage: L_pred on the single-step sample, planner gradients into the predictor through the EV's
 # actions; the surrounding agents' planner gradient is off, see configs/default.py). 'diverse':
@@ -46,6 +49,15 @@ LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction:
 # it (the investigation of the null result).
 RECIPES = {'default': {},
            'diverse': {'train.loss_weights.prediction': 0.0, 'train.planner_grad_to_ev': False}}
+# What the numbers of this command are still known to get wrong (the planner, predictor and CVaR
+# issues of this wave); each fix removes its line.
+KNOWN_DEFECTS = (
+    'the planner does not clamp speed at 0: plans may reverse (planner issue);',
+    "the safety term is DIPP's Frenet corridor, blind to crossing and oncoming agents at "
+    'junctions (planner issue);',
+    'the joint stage collapses the M samples (diversity 2 m -> 0.2 m), and the predictor is not '
+    'clearly better than constant velocity (predictor issue).',
+)
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',
                     'shared', 'data', 'real')
@@ -58,6 +70,14 @@ def seed_config(size, seed, recipe='default'):
   c.update_from_flattened_dict(RECIPES[recipe])
   if recipe != 'default':
     c.eval.closed_loop.reactive = ()
+  return c
+
+
+def fixed_weights_config(size, seed):
+  """Table V's "no learnable cost function": the same run trained with constant weights."""
+  c = seed_config(size, seed)
+  c.train.learn_weights = False
+  c.eval.closed_loop.reactive = ()
   return c
 
 
@@ -103,30 +123,46 @@ def fmt(m, h, scale=1.0):
   return f'{m * scale:.2f} ± {h * scale:.2f}' if np.isfinite(h) else f'{m * scale:.2f}'
 
 
+def provenance(cfg) -> dict:
+  """What a cached run or evaluation was made by: the code version and the config's hash."""
+  return {'code': code_version(), 'config': config_hash(cfg)}
+
+
+def _load_json(path):
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    return json.load(f)
+
+
 def train_and_eval(cfg, wd, ablations, progress):
-  """Trains (or resumes / skips) one run and evaluates it (or reuses a finished evaluation);
-  returns (results, training minutes or None where the run was trained before this record was
-  kept). The minutes of a run trained here are kept in workdir/timing.json."""
-  t0 = time.perf_counter()
-  train_and_evaluate(cfg, wd, progress=progress)
-  minutes = (time.perf_counter() - t0) / 60
-  timing = os.path.join(wd, 'timing.json')
-  if minutes > 1.0:                                 # trained (not just resumed at its end)
-    with open(timing, 'w') as f:
-      json.dump({'train_min': minutes}, f)
-  minutes = None
-  if os.path.exists(timing):
-    with open(timing) as f:
-      minutes = json.load(f)['train_min']
-  res = _reuse(wd, ablations)
+  """Trains one run and evaluates it, reusing a finished training or evaluation only when the
+  same code version and config made it (`provenance`; recorded in wd/provenance.json and in the
+  evaluation's results.json). A run made by other code is deleted and redone. Returns (results,
+  training minutes)."""
+  key = provenance(cfg)
+  prov_path = os.path.join(wd, 'provenance.json')
+  prov = _load_json(prov_path)
+  if os.path.exists(wd) and (prov is None or prov.get('train') != key
+                             or 'dirty' in key['code']):
+    print(f'{wd}: made by {prov and prov.get("train")}, not {key}: training again', flush=True)
+    shutil.rmtree(wd)
+    prov = None
+  if prov is None:
+    t0 = time.perf_counter()
+    train_and_evaluate(cfg, wd, progress=progress)
+    prov = {'train': key, 'train_min': (time.perf_counter() - t0) / 60}
+    with open(prov_path, 'w') as f:
+      json.dump(prov, f, indent=1)
+  res = _reuse(wd, ablations, key)
   if res is None:
-    return evaluate(cfg, wd, ablations, closed_loop=True, progress=progress), minutes
-  want = [a for a in ablations if a in cfg.eval.closed_loop.reactive]
-  if not all(a in res.get('closed_loop_idm', {}) for a in want):   # reactive part missing
-    figures = res['figures']
-    res = rerun_closed_loop(cfg, wd, ('closed_loop_idm',), ablations, progress)
-    res['figures'] = figures
-  return res, minutes
+    res = evaluate(cfg, wd, ablations, closed_loop=True, progress=progress)
+    path = os.path.join(wd, 'eval', 'results.json')
+    saved = _load_json(path)
+    saved['provenance'] = key
+    with open(path, 'w') as f:
+      json.dump(saved, f, indent=1)
+  return res, prov['train_min']
 
 
 def table(results, seeds, mode, cols, names):
@@ -155,6 +191,50 @@ def table(results, seeds, mode, cols, names):
       cells.append(fmt(m, h, scale))
     label = LABELS.get(base, base) + (f' (seed {seeds[0]} only)' if first_only else '')
     text += f'| {label} | ' + ' | '.join(cells) + f' | {len(per)} |\n'
+  return text + '\n'
+
+
+# rows compared with ours in `paired_table`: (row, run folder under the seed-0 workdir or None,
+# the method's CSV in that run's eval/)
+PAIRED_ROWS = (('dipp', None, 'dipp'), ('ctrv', None, 'ctrv'), ('no_init', None, 'no_init'),
+               ('fixed_weights', 'fixed_weights', 'ours'), ('swap_weights', None, 'swap_weights'),
+               ('oracle', None, 'oracle'), ('m5', None, 'm5'), ('m20', None, 'm20'),
+               ('delta0.3', None, 'delta0.3'), ('delta1.0', None, 'delta1.0'),
+               ('il', None, 'il'), ('vanilla_il', 'vanilla_il', 'il'))
+
+
+def paired_table(workdir, seed):
+  """Every row minus ours on the same held-out windows (seed `seed`, recipe default): paired
+  differences with 95% intervals, so "A beats B" can be read as significant or not."""
+  ours = os.path.join(run_dir(workdir, 'default', seed), 'eval', 'open_loop_ours.csv')
+  if not os.path.exists(ours):
+    return ''
+  a = read_csv(ours)
+  cols = (('collision', 'collision pp', 100), ('collision_ahead', 'drove into pp', 100),
+          ('plan_l2_5s', 'L2@5s m', 1), ('acc', 'acc m/s²', 1))
+  text = (f'## Paired differences from ours (seed {seed}, same windows)
+
+Row minus ours per '
+          'held-out window, mean ± 95% interval; an interval that contains 0 is no evidence of a '
+          'difference.
+
+| row | ' + ' | '.join(c[1] for c in cols) + ' | n |
+'
+          + '|---' * (len(cols) + 2) + '|
+')
+  for row, folder, method in PAIRED_ROWS:
+    wd = os.path.join(workdir, folder, f'seed{seed}') if folder else run_dir(workdir, 'default',
+                                                                            seed)
+    path = os.path.join(wd, 'eval', f'open_loop_{method}.csv')
+    if not os.path.exists(path):
+      continue
+    b = read_csv(path)
+    cells = []
+    for key, _, scale in cols:
+      ok = np.isfinite(a[key]) & np.isfinite(b[key])
+      m, h, n = paired(b[key], a[key], ok)
+      cells.append(fmt(m, h, scale))
+    text += f'| {LABELS.get(row, row)} | ' + ' | '.join(cells) + f' | {n} |\n'
   return text + '\n'
 
 
@@ -219,6 +299,8 @@ def main():
                   help=f'joint-stage recipes {list(RECIPES)} (the first gets the ablations; every '
                   'one gets ours and dipp on every seed)')
   ap.add_argument('--no_vanilla_il', action='store_true', help='skip the vanilla-IL network')
+  ap.add_argument('--no_fixed_weights', action='store_true',
+                  help='skip the run trained with constant cost weights')
   ap.add_argument('--progress', action='store_true')
   args = ap.parse_args()
   seeds = [int(s) for s in args.seeds.split(',')]
@@ -233,13 +315,18 @@ def main():
                                                        run_dir(args.workdir, r, s), abl,
                                                        args.progress)
   main_res = results[recipes[0]]
-  if not args.no_vanilla_il:
-    res, train_time['vanilla_il', seeds[0]] = train_and_eval(
-        vanilla_il_config(args.size, seeds[0]),
-        os.path.join(args.workdir, 'vanilla_il', f'seed{seeds[0]}'), ('il',), args.progress)
+  # separately trained seed-0 runs: (row name, config, method evaluated, skipped?)
+  extra = (('vanilla_il', vanilla_il_config, 'il', args.no_vanilla_il),
+           ('fixed_weights', fixed_weights_config, 'ours', args.no_fixed_weights))
+  for row, make_config, method, skip in extra:
+    if skip:
+      continue
+    res, train_time[row, seeds[0]] = train_and_eval(
+        make_config(args.size, seeds[0]), os.path.join(args.workdir, row, f'seed{seeds[0]}'),
+        (method,), args.progress)
     for mode in ('open_loop', 'closed_loop'):
-      if 'il' in res[mode]:
-        main_res[seeds[0]][mode]['vanilla_il'] = res[mode]['il']
+      if method in res[mode]:
+        main_res[seeds[0]][mode][row] = res[mode][method]
   cfg0 = seed_config(args.size, seeds[0])
   fig_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic')
   os.makedirs(fig_dir, exist_ok=True)
@@ -256,15 +343,22 @@ def main():
            f'{cfg0.input.val_scenes} held-out scenes (open loop: every 7 s window; closed loop: '
            f'{cfg0.eval.closed_loop.num_scenes} longer scenes, {cfg0.eval.closed_loop.horizon} s). '
            f'Seeds {seeds}, joint-stage recipes {recipes} (`RECIPES` in bench/synthetic.py). '
-           'Training minutes on this machine (– : trained before timing was recorded): '
-           + ', '.join(f'{k[0]}/{k[1]} ' + (f'{v:.1f}' if v is not None else '–')
-                       for k, v in train_time.items()) + '.\n\n')
+           'Training minutes on this machine: '
+           + ', '.join(f'{k[0]}/{k[1]} {v:.1f}' for k, v in train_time.items()) + '.\n\n'
+           f'Every number below was made by code version `{code_version()}` (the last commit '
+           'touching the code; cached runs and evaluations are reused only when their code '
+           'version and config hash match).\n\n')
+  if KNOWN_DEFECTS:
+    text += ('**Known defects these numbers still carry** (open issues):\n\n'
+             + ''.join(f'- {d}\n' for d in KNOWN_DEFECTS) + '\n')
   methods = ('ours', 'dipp', 'ours@first', 'vanilla_il', 'il', 'il_prediction', 'oracle')
   groups = (('Open loop (Table III): methods', 'open_loop', ol.TABLE3, methods),
             ('Open loop (Table V): ablations', 'open_loop', ol.TABLE3,
-             ('ours', 'ours@first', 'no_init', 'ctrv', 'fixed_weights')),
+             ('ours', 'ours@first', 'no_init', 'ctrv', 'fixed_weights', 'swap_weights')),
             ('Open loop (Table VI): number of samples M', 'open_loop', ol.TABLE3,
              ('m5', 'm10', 'm20')),   # m10 is ours on the first seed
+            ('Open loop: CVaR level delta (beyond the paper)', 'open_loop', ol.TABLE3,
+             ('ours@first', 'delta0.3', 'delta1.0')),
             ('Closed loop, log replay (Table IV)', 'closed_loop', cl.TABLE4, methods + ALL),
             ('Closed loop, reactive agents (IDM; beyond the paper)', 'closed_loop_idm',
              cl.TABLE4, methods + ALL))
@@ -284,6 +378,7 @@ def main():
            'is a separately trained run (`--config.predictor.encoder vector`), not part of this '
            'command.\n\n')
 
+  text += paired_table(args.workdir, seeds[0])
   text += '## Does planning against M samples with CVaR collide less than one prediction?\n\n'
   for r in recipes:
     text += central(args.workdir, r, seeds)
@@ -299,20 +394,12 @@ def main():
   print(text)
 
 
-def _reuse(wd, ablations):
-  """A finished evaluation of the latest checkpoint with these ablations (evaluate.py writes the
-  same files), or None."""
-  path = os.path.join(wd, 'eval', 'results.json')
-  if not os.path.exists(path):
-    return None
-  with open(path) as f:
-    res = json.load(f)
-  from jaxplan.train.checkpoint import Checkpoints
-  ck = Checkpoints(os.path.join(wd, 'checkpoints'), 1, False)
-  latest = ck.latest_step()
-  ck.close()
-  if (res.get('step') != latest
-      or not all('collision_ahead' in res['open_loop'].get(a, {}) for a in ablations)):
+def _reuse(wd, ablations, key):
+  """A finished evaluation of this run with these ablations made by the same code and config
+  (`key`), or None."""
+  res = _load_json(os.path.join(wd, 'eval', 'results.json'))
+  if (res is None or res.get('provenance') != key
+      or not all(a in res['open_loop'] for a in ablations)):
     return None
   d = os.path.join(wd, 'eval')
   res['figures'] = [os.path.join(d, f) for f in sorted(os.listdir(d)) if f.endswith('.png')]

@@ -3,6 +3,9 @@
   python -m jaxplan.data.convert --source av2 --input 'AV2/train/*' --out data/av2/train
   python -m jaxplan.data.convert --source av2 --input 'AV2/val/*' --out data/av2/val
   python train.py --config configs/av2.py --workdir runs/av2
+
+The same settings as configs/womd.py, with its `PAPER` values and its `DEVIATIONS` (checked by
+tests/train/test_paper_configs.py).
 """
 from configs import default, womd
 

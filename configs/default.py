@@ -56,6 +56,8 @@ def get_data_config() -> ml_collections.ConfigDict:
   d.local_lanes = 6           # per-agent lanes for the vectorized-map ablation
   d.local_points = 100        # points per local lane
   d.local_length = 50.0       # m ahead of the agent
+  d.speed_lookahead = 100.0   # m: the speed limit is the maximum over the route's lanes this far
+  d.default_speed_limit = 11.176   # m/s (25 mph) where no lane on the route carries a limit
   d.synthetic = ml_collections.ConfigDict(dict(duration=9.1, current_index=19, warmup=2.0))
   return d
 
@@ -127,6 +129,9 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.planner_grad_to_agents = False
   # Planner losses reach the predictor through the EV's predicted actions (paper: yes).
   t.planner_grad_to_ev = True
+  # Learn the planner's cost weights (the paper). False trains with constant weights
+  # (planner.default_weights and fixed_weights): the Table V "no learnable cost function" model.
+  t.learn_weights = True
   t.log_every = 25            # steps between logged training metrics
   t.eval_every = 300          # steps between validations (and at the end)
   t.checkpoint_every = 300    # steps between checkpoints (and at the end)
@@ -143,8 +148,7 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.ddim_steps = 20
   e.max_batches = -1          # -1: the whole split
   # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS)
-  e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'fixed_weights',
-                 'oracle')
+  e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
   # closed loop on held-out synthetic scenes, generated longer than the training windows
   e.closed_loop = ml_collections.ConfigDict(dict(
       num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0,

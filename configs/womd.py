@@ -4,8 +4,44 @@
   python -m jaxplan.data.convert --source womd --input 'WOMD/validation/*' --out data/womd/val
   python train.py --config configs/womd.py --workdir runs/womd \
       --config.input.train_dir data/womd/train --config.input.val_dir data/womd/val
+
+Every value the paper states (its Table I and Sec. III) is in `PAPER`, and this config sets it,
+except for the deviations in `DEVIATIONS` (tests/train/test_paper_configs.py checks exactly
+this list):
+
+- train.cost_scale = 1e-3 (paper: L_cost is the planner's cost with lambda_2 = 1): DIPP's
+  scaling (1e-3 of the cost); unscaled, the cost was ~2500 and its gradient norm 3e5 on our
+  runs, swamping L_pred and L_plan.
+
+The CPU-scale choices of configs/default.py (per-agent denoiser head, the EV scored in L_pred,
+no planner gradient into the predicted agents, a DDPM term in the joint stage, coarser
+denoiser tokens and memory) are all reset here to the paper's.
 """
 from configs import default
+
+# The paper's settings, as flattened config keys (Table I; Sec. III for the loss and the model).
+PAPER = {
+    'data.num_agents': 10, 'eval.num_samples': 10, 'data.history': 20, 'data.future': 50,
+    'train.warmup_steps': 2000, 'train.learning_rate': 5e-4,
+    'planner.train.step_size': 0.4, 'planner.train.iterations': 2,
+    'train.num_epochs': 100.0, 'train.pretrain_epochs': 80.0, 'predictor.dim': 256,
+    'batch_size': 512, 'predictor.diffusion_steps': 100,
+    'train.loss_weights.prediction': 1.0, 'train.loss_weights.cost': 1.0,
+    'train.loss_weights.planning': 1.0, 'train.loss_weights.denoise': 0.0,
+    'planner.test.step_size': 0.2, 'planner.test.iterations': 50, 'planner.cvar_delta': 0.1,
+    'eval.ddim_steps': 20, 'train.clip_norm': 5.0,
+    # Sec. III: L_pred on the surrounding agents; planner gradients into the predicted agents and
+    # through the EV's actions; learned cost weights; one joint denoiser (no per-agent head);
+    # L_cost the planner's cost itself
+    'train.include_ev': False, 'train.include_agents': True,
+    'train.planner_grad_to_agents': True, 'train.planner_grad_to_ev': True,
+    'train.learn_weights': True, 'predictor.agent_head': False, 'train.cost_scale': 1.0,
+    'predictor.memory_stride': 1, 'predictor.steps_per_token': 1,
+}
+# key -> why this config differs from the paper (also in the docstring above)
+DEVIATIONS = {
+    'train.cost_scale': "DIPP's 1e-3 scaling of the cost; unscaled it swamps the other losses",
+}
 
 
 def paper_predictor(c):
@@ -18,6 +54,7 @@ def paper_predictor(c):
   p.ff_mult = 4
   p.memory_stride = 1
   p.steps_per_token = 1
+  p.agent_head = False          # the paper's joint denoiser has no per-agent output head
 
 
 def paper_training(c):
@@ -37,7 +74,10 @@ def paper_training(c):
   t.loss_weights.planning = 1.0
   t.loss_weights.denoise = 0.0
   t.include_ev = False          # the paper scores the surrounding agents only
+  t.include_agents = True
   t.planner_grad_to_agents = True
+  t.planner_grad_to_ev = True
+  t.learn_weights = True
   t.log_every = 100
   t.eval_every = 5000
   t.checkpoint_every = 2000

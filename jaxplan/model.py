@@ -38,13 +38,22 @@ def ev_state(batch):
   return jnp.stack([cur[:, 0], cur[:, 1], cur[:, 2], jnp.hypot(cur[:, 3], cur[:, 4])], -1)
 
 
+def constant_weights(config) -> tuple:
+  """((name, value), ...): every planner weight constant, the learned ones at
+  config.planner.default_weights (the paper's "no learnable cost function": trained so)."""
+  w = {**dict(config.planner.default_weights), **dict(config.planner.fixed_weights)}
+  return tuple(sorted(w.items()))
+
+
 @dataclasses.dataclass(frozen=True)
 class PlanningModel:
   net: predictor_lib.Predictor
   planner: PlannerConfig
   train: SolverSettings          # DIPP/paper: 2 iterations, step 0.4
   test: SolverSettings           # 50 iterations, step 0.2, tol 1e-2
-  fixed_weights: Optional[tuple] = None   # ((name, value), ...): ablation "fixed cost weights"
+  # ((name, value), ...): constant planner weights instead of the weight MLP's (a model trained
+  # with config.train.learn_weights = False; the weight MLP is then unused and gets no gradient)
+  fixed_weights: Optional[tuple] = None
 
   @classmethod
   def create(cls, config, batch, key):
@@ -56,7 +65,8 @@ class PlanningModel:
     net, params = predictor_lib.init(key, batch, pcfg)
     return cls(net, PlannerConfig.from_config(config.planner),
                SolverSettings.from_config(config.planner.train),
-               SolverSettings.from_config(config.planner.test)), params
+               SolverSettings.from_config(config.planner.test),
+               fixed_weights=None if config.train.learn_weights else constant_weights(config)), params
 
   def weights(self, params) -> dict:
     """Planner weights for the configured terms (learned unless `fixed_weights` is set)."""

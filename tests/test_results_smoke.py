@@ -27,9 +27,54 @@ def test_results_pipeline_smoke(tmp_path):
                  '| DIPP-style (one prediction: the medoid) |', '| Vanilla IL',
                  'Recipe `diverse`', 'ours − dipp, all collisions (pp)', 'multimodal predictions',
                  'Closed loop (reactive agents), all collisions', '| step | seed 0 |',
-                 '## Figures'):
+                 '| no learnable cost function (trained with constant weights) |',
+                 '## Paired differences from ours',
+                 'Every number below was made by code version', 'Known defects', '## Figures'):
     assert needle in text, needle
   if os.path.isdir(os.path.join(ROOT, '..', 'shared', 'data', 'real')):
     assert '| womd |' in text and '| av2 |' in text
     assert '| womd | 0 |' not in text and '| av2 | 0 |' not in text     # windows were converted
   assert (tmp_path / 'synthetic' / 'fig5_scenarios.png').exists()
+  minutes = text.split('Training minutes on this machine: ')[1].split('.\n')[0]
+  assert '–' not in minutes and 'fixed_weights/0' in minutes, minutes
+
+
+def test_cached_runs_are_reused_only_by_the_code_and_config_that_made_them(tmp_path, monkeypatch):
+  """bench/synthetic.py keys every cached training and evaluation by (code version, config
+  hash): the same key reuses both, another code version or config trains and evaluates again."""
+  import json
+  from bench import synthetic
+  calls = []
+
+  def fake_train(cfg, wd, progress=True):
+    calls.append(('train', cfg.seed))
+    os.makedirs(wd, exist_ok=True)
+
+  def fake_eval(cfg, wd, ablations, closed_loop=True, progress=True):
+    calls.append(('eval', cfg.seed))
+    os.makedirs(os.path.join(wd, 'eval'), exist_ok=True)
+    res = {'step': 1, 'open_loop': {a: {} for a in ablations}}
+    with open(os.path.join(wd, 'eval', 'results.json'), 'w') as f:
+      json.dump(res, f)
+    return res
+
+  version = ['abc']
+  monkeypatch.setattr(synthetic, 'train_and_evaluate', fake_train)
+  monkeypatch.setattr(synthetic, 'evaluate', fake_eval)
+  monkeypatch.setattr(synthetic, 'code_version', lambda: version[0])
+  cfg = synthetic.seed_config('smoke', 0)
+  wd = str(tmp_path / 'run')
+  _, minutes = synthetic.train_and_eval(cfg, wd, ('ours',), False)
+  assert calls == [('train', 0), ('eval', 0)] and minutes >= 0
+  synthetic.train_and_eval(cfg, wd, ('ours',), False)
+  assert calls == [('train', 0), ('eval', 0)]                  # same key: both reused
+  synthetic.train_and_eval(cfg, wd, ('ours', 'dipp'), False)
+  assert calls[2:] == [('eval', 0)]                            # new ablation: evaluated again
+  version[0] = 'def'
+  synthetic.train_and_eval(cfg, wd, ('ours',), False)
+  assert calls[3:] == [('train', 0), ('eval', 0)]              # other code: all redone
+  cfg.eval.num_samples = 7
+  synthetic.train_and_eval(cfg, wd, ('ours',), False)
+  assert calls[5:] == [('train', 0), ('eval', 0)]              # other config: all redone
+  with open(os.path.join(wd, 'eval', 'results.json')) as f:
+    assert json.load(f)['provenance'] == {'code': 'def', 'config': synthetic.config_hash(cfg)}

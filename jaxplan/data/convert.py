@@ -6,7 +6,7 @@
 
 One shard per input file (per scenario directory for AV2, per 50 seeds for synthetic) named
 after it, written atomically, so a re-run skips finished shards (resume). Windows: H past and T
-future steps at a stride (configs/default.py: data), e.g. 7 s windows every 1 s. Prints and writes
+future steps at a stride (FeatureConfig's defaults = configs/default.py: data), e.g. 7 s windows every 1 s. Prints and writes
 OUT/summary.json: scenes, samples, skipped records and scenes with their reasons.
 """
 import argparse
@@ -18,7 +18,6 @@ import time
 
 from tqdm import tqdm
 
-from configs import default as default_config
 from jaxplan.data.features import FeatureConfig, make_samples
 from jaxplan.data.shards import write_shard
 
@@ -84,7 +83,7 @@ def convert_one(args):
 def run(source, items, out, workers=1, skip_corrupt=True, fcfg=None, progress=True):
   """Converts all items; returns the combined summary."""
   os.makedirs(out, exist_ok=True)
-  fcfg = fcfg or FeatureConfig.from_config(default_config.get_config().data)
+  fcfg = fcfg or FeatureConfig()        # its defaults are configs/default.py's data section
   jobs = [(source, it, out, fcfg, skip_corrupt) for it in items]
   results = []
   bar = tqdm(total=len(jobs), desc=f'convert {source}', unit='file', disable=not progress)

@@ -34,6 +34,8 @@ class FeatureConfig:
   local_lanes: int = 6
   local_points: int = 100
   local_length: float = 50.0
+  speed_lookahead: float = 100.0          # m of route ahead whose lanes set the speed limit
+  default_speed_limit: float = 25 * 0.44704   # m/s where no lane on the route has one (> 0)
 
   @classmethod
   def from_config(cls, data_cfg) -> 'FeatureConfig':
@@ -215,7 +217,7 @@ def make_sample(scene, t, cfg: FeatureConfig, prep: Prepared = None, local_map: 
   route_w = crop_route(prep.route_line, frame.origin, cfg.route_points, cfg.route_spacing,
                        cfg.route_behind)
   route = np.c_[frame.points(route_w[:, :2]), frame.angles(route_w[:, 2])]
-  speed_limit = _speed_limit(scene, prep, frame.origin, ev_row[HEADING])
+  speed_limit = _speed_limit(prep.graph, route_w, cfg)
 
   if local_map:
     pos = tr[rows, t][:, [X, Y]]
@@ -234,14 +236,30 @@ def make_sample(scene, t, cfg: FeatureConfig, prep: Prepared = None, local_map: 
                local_lanes=local, local_lanes_valid=local_ok)
 
 
-def _speed_limit(scene, prep, position, heading):
-  g = prep.graph
-  if not g.num_nodes:
-    return 0.0
-  d = np.min(np.linalg.norm(g.points - position, axis=-1), axis=-1)
-  dh = np.abs(wrap_angle(g.heading[:, g.points.shape[1] // 2] - heading))
-  score = d + 5.0 * (dh > np.pi / 2)
-  return float(g.speed_limit[int(np.argmin(score))])
+def _speed_limit(graph, route_w, cfg: FeatureConfig, match_dist=2.0, match_heading=np.pi / 4):
+  """The EV's speed limit: the maximum over the lanes of the route ahead (DIPP: the maximum over
+  its reference line), m/s.
+
+  Lane-graph nodes within `match_dist` of a route point from the EV to `speed_lookahead` metres
+  ahead, heading within `match_heading` of the route's, are the route's lanes. A limit of 0 means
+  "unknown" (WOMD lanes with speed_limit_mph = 0; stopping the EV on them would be wrong), so
+  only positive limits count; with none, `default_speed_limit` (25 mph, as for AV2 maps, which
+  carry no limits).
+
+  route_w: [R, 3] world route (x, y, heading) starting `route_behind` metres behind the EV.
+  """
+  if graph.num_nodes:
+    first = int(round(cfg.route_behind / cfg.route_spacing))
+    last = first + int(round(cfg.speed_lookahead / cfg.route_spacing)) + 1
+    ahead = route_w[first:last]
+    d = np.linalg.norm(graph.points[None] - ahead[:, None, None, :2], axis=-1)   # [Q, L, P]
+    dh = np.abs(wrap_angle(graph.heading[None] - ahead[:, None, None, 2]))
+    on_route = np.any((d < match_dist) & (dh < match_heading), axis=(0, 2))       # [L]
+    limits = graph.speed_limit[on_route]
+    limits = limits[limits > 0]
+    if limits.size:
+      return float(limits.max())
+  return float(cfg.default_speed_limit)
 
 
 def make_samples(scene, cfg: FeatureConfig, local_map: bool = True):

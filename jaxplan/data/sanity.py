@@ -1,7 +1,7 @@
 """Checks of generated scenes, shared by the tests and bench/data.py."""
 import numpy as np
 
-from jaxplan.data.geometry import box_corners, boxes_overlap
+from jaxplan.geometry import box_corners, boxes_overlap
 from jaxplan.data.synthetic import generate_scene
 from jaxplan.scene import HEADING, LENGTH, TYPE, VEHICLE, VX, VY, WIDTH, X, Y
 

@@ -14,22 +14,28 @@ one planner and one metric implementation; `METHODS` maps the names used by conf
 - il: imitation: the EV trajectory of one predicted joint sample (no planner).
 - il_prediction: the EV trajectory of the sample with the smallest prediction error on the
   surrounding agents. This choice uses the ground truth (as the paper defines the baseline).
-- ctrv: no learned prediction: constant turn rate and velocity futures for all agents (the EV's
-  feeds the control MLP), planner with M = 1.
+- ctrv: no learned prediction of the surrounding agents: their constant turn rate and velocity
+  futures, planner with M = 1; the initial controls are ours (the control MLP on the medoid
+  sample's EV actions), so only the futures the planner sees differ from ours.
 - no_init: ours with zero initial controls instead of the control MLP.
 - oracle: the planner against the logged future of the surrounding agents (ground truth) as its
-  one prediction: what perfect prediction would give this planner and cost.
-- fixed_weights: ours with the planner's default weights instead of the learned ones (the model
-  must be built with `fixed_weights`; see `with_fixed_weights`).
+  one prediction, with ours' initial controls: what perfect prediction would give this planner
+  and cost (only the futures the planner sees differ from ours).
+- swap_weights: ours with the planner's default weights swapped in at test time for the learned
+  ones of a model trained with learned weights (`PlanningModel.fixed_weights`). Not the paper's
+  "no learnable cost function", which is a model *trained* with constant weights
+  (config.train.learn_weights = False) and evaluated as ours.
+
+Every row that plans (ours, dipp, ctrv, oracle, swap_weights, m*) starts from the same initial
+controls for the same key; no_init from zeros.
 """
-import dataclasses
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
 from jaxplan import diffusion
-from jaxplan.model import PlanningModel
+
 from jaxplan.planner import wrap_angle
 
 
@@ -37,6 +43,7 @@ class Outcome(NamedTuple):
   plan: jax.Array                    # [B, T, >=3] EV (x, y, heading, ...)
   predictions: Optional[jax.Array]   # [B, M, A, T, 5] predicted states or None
   converged: jax.Array               # [B] float (1 where the planner converged; 1 without one)
+  init: Optional[jax.Array] = None   # [B, T, 2] the planner's initial controls (None: no planner)
 
 
 def _samples(model, params, batch, key, num_samples, ddim_steps):
@@ -75,7 +82,7 @@ def ctrv(batch, horizon: int, dt: float = 0.1):
                    -1)
 
 
-def _plan_states(model, params, batch, states, u0=None):
+def _plan_states(model, params, batch, states, u0):
   actions = diffusion.states_to_actions(batch.agents[:, None, :, -1], states)
   res, _ = model.plan(params, batch, actions, model.test, u0=u0)
   return res
@@ -88,26 +95,33 @@ def _medoid_actions(actions, states, batch):
   return jnp.take_along_axis(actions, pick[:, None, None, None, None], 1)
 
 
+def _ours_u0(model, params, actions, states, batch):
+  """Initial controls [B, T, 2] shared by the planning rows: the control MLP on the medoid
+  sample's EV actions."""
+  return model.net.initial_controls(params, _medoid_actions(actions, states, batch)[:, 0, 0])
+
+
 def ours(model, params, batch, key, num_samples, ddim_steps):
   actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
-  u0 = model.net.initial_controls(params, _medoid_actions(actions, states, batch)[:, 0, 0])
+  u0 = _ours_u0(model, params, actions, states, batch)
   res, _ = model.plan(params, batch, actions, model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0)
 
 
 def no_init(model, params, batch, key, num_samples, ddim_steps):
   actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
   b, _, _, t, _ = actions.shape
-  res, _ = model.plan(params, batch, actions, model.test, u0=jnp.zeros((b, t, 2)))
-  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+  u0 = jnp.zeros((b, t, 2))
+  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0)
 
 
 def dipp(model, params, batch, key, num_samples, ddim_steps):
   actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
   one = _medoid_actions(actions, states, batch)                        # [B, 1, A, T, 5]
-  u0 = model.net.initial_controls(params, one[:, 0, 0])
+  u0 = _ours_u0(model, params, actions, states, batch)
   res, _ = model.plan(params, batch, one, model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0)
 
 
 def il(model, params, batch, key, num_samples, ddim_steps):
@@ -126,29 +140,34 @@ def il_prediction(model, params, batch, key, num_samples, ddim_steps):
 
 
 def ctrv_planner(model, params, batch, key, num_samples, ddim_steps):
+  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  u0 = _ours_u0(model, params, actions, states, batch)           # the learned initial controls
   t = batch.future.shape[2]
   pred = ctrv(batch, t, model.planner.dt)[:, None]                     # [B, 1, A, T, 5]
-  res = _plan_states(model, params, batch, pred)        # u0 from the control MLP on CTRV EV
-  return Outcome(res.states, pred, res.converged.astype(jnp.float32))
+  res = _plan_states(model, params, batch, pred, u0)
+  return Outcome(res.states, pred, res.converged.astype(jnp.float32), u0)
 
 
-def oracle(model, params, batch, key, num_samples, ddim_steps):
-  """The planner against the logged future as its single prediction (uses the ground truth: an
-  upper bound on what better prediction can give this planner and cost). Invalid logged steps
-  hold the agent's last valid state."""
+def logged_future(batch):
+  """The logged future as one prediction [B, 1, A, T, 5]; invalid logged steps hold the
+  agent's last valid state (its current state before the first valid one)."""
   fut, ok = batch.future, batch.future_valid
   fill = jax.lax.associative_scan(jnp.maximum, jnp.where(ok, jnp.arange(fut.shape[2]), -1), axis=2)
   held = jnp.take_along_axis(fut, jnp.maximum(fill, 0)[..., None], 2)
   cur = jnp.broadcast_to(batch.agents[:, :, -1:, :fut.shape[-1]], fut.shape)
-  states = jnp.where((fill >= 0)[..., None], held, cur)[:, None]       # [B, 1, A, T, 5]
-  res = _plan_states(model, params, batch, states)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32))
+  return jnp.where((fill >= 0)[..., None], held, cur)[:, None]
 
 
-def with_fixed_weights(model: PlanningModel, weights: dict) -> PlanningModel:
-  """The same model planning with fixed weights (ablation: no learned cost weights)."""
-  return dataclasses.replace(model, fixed_weights=tuple(sorted(weights.items())))
+def oracle(model, params, batch, key, num_samples, ddim_steps):
+  """The planner against the logged future as its single prediction (uses the ground truth: an
+  upper bound on what better prediction can give this planner and cost), from ours' initial
+  controls."""
+  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  u0 = _ours_u0(model, params, actions, states, batch)
+  logged = logged_future(batch)
+  res = _plan_states(model, params, batch, logged, u0)
+  return Outcome(res.states, logged, res.converged.astype(jnp.float32), u0)
 
 
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,
-           'ctrv': ctrv_planner, 'no_init': no_init, 'fixed_weights': ours, 'oracle': oracle}
+           'ctrv': ctrv_planner, 'no_init': no_init, 'swap_weights': ours, 'oracle': oracle}

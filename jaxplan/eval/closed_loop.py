@@ -12,7 +12,8 @@ advance together, so each simulated step is one jitted batched call of the model
 which is where the time goes.
 
     results = simulate(plan_fn, scenes, fcfg, ClosedLoopConfig())
-    plan_fn(batch) -> [B, T, >=3] EV-frame plan (numpy or jax); `model_plan_fn` makes one.
+    plan_fn(batch, step) -> [B, T, >=3] EV-frame plan (numpy or jax) at simulation step `step`
+    (0, 1, ...); `model_plan_fn` makes one that draws fresh samples at every step.
 """
 import dataclasses
 import functools
@@ -23,7 +24,7 @@ from tqdm import tqdm
 
 from jaxplan.batch import collate
 from jaxplan.data.features import Frame, make_sample, prepare
-from jaxplan.data.geometry import box_corners, boxes_overlap
+from jaxplan.geometry import box_corners, boxes_overlap
 from jaxplan.eval import metrics as M
 from jaxplan.eval.reactive import IDMConfig, init_agents, step_agents
 from jaxplan.scene import HEADING, LENGTH, VALID, VX, VY, WIDTH, X, Y, wrap_angle
@@ -96,7 +97,7 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         last[i] = make_sample(sim, t0s[i] + k, fcfg, preps[i], local_map=cfg.local_map,
                               partial_future=True)
       samples.append(last[i])
-    plan = np.asarray(jax.device_get(plan_fn(collate(samples))))
+    plan = np.asarray(jax.device_get(plan_fn(collate(samples), k)))
     for i in active:
       sim, t = sims[i], t0s[i] + k
       ev = sim.sdc_index
@@ -187,8 +188,10 @@ def _jitted_plan(model, method_fn, num_samples, ddim_steps):
 
 
 def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
-  """A jitted plan_fn for `simulate`: batch -> EV plan [B, T, >=3] of a jaxplan.eval.baselines
-  method (a fixed key: the same observation gives the same plan)."""
+  """A jitted plan_fn for `simulate`: (batch, step) -> EV plan [B, T, >=3] of a
+  jaxplan.eval.baselines method, with the key fold_in(key, step): every re-plan draws fresh
+  samples (one fixed key would re-use the same noise at every step), and a run is repeatable."""
   import jax.numpy as jnp
   f = _jitted_plan(model, method_fn, num_samples, ddim_steps)
-  return lambda batch: f(params, jax.tree.map(jnp.asarray, batch), key)
+  return lambda batch, step: f(params, jax.tree.map(jnp.asarray, batch),
+                               jax.random.fold_in(key, step))

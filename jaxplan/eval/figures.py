@@ -6,7 +6,7 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxplan.data.geometry import box_corners  # noqa: E402
+from jaxplan.geometry import box_corners  # noqa: E402
 from jaxplan.eval.plots import _draw_box, plot_sample, plot_scene  # noqa: E402
 from jaxplan.scene import LENGTH, WIDTH  # noqa: E402
 

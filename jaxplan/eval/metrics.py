@@ -6,7 +6,7 @@ unless stated; where DIPP has a bug we say so and do what it meant.
 """
 import jax.numpy as jnp
 
-from jaxplan.data.geometry import box_corners, boxes_overlap
+from jaxplan.geometry import box_corners, boxes_overlap
 
 L2_STEPS = {'1s': 9, '3s': 29, '5s': 49}   # 0-based future indices (DIPP: error[9], [29], [49])
 

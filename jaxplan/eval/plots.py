@@ -6,7 +6,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
-from jaxplan.data.geometry import box_corners  # noqa: E402
+from jaxplan.geometry import box_corners  # noqa: E402
 from jaxplan.scene import PEDESTRIAN, VALID, X, Y, HEADING, LENGTH, WIDTH, TYPE  # noqa: E402
 
 EDGE_COLORS = {1: '#4c72b0', 2: '#4c72b0', 3: '#dd8452', 4: '#55a868'}  # succ, pred, left, right

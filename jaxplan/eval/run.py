@@ -15,32 +15,46 @@ from jaxplan.data import pipeline
 from jaxplan.data.features import FeatureConfig
 from jaxplan.eval import baselines, closed_loop as cl, open_loop as ol
 from jaxplan.eval.reactive import IDMConfig
-from jaxplan.model import PlanningModel
+from jaxplan.model import PlanningModel, constant_weights
 
-# name -> (method in baselines.METHODS, M override or None, planner weights fixed?)
+# name -> (method in baselines.METHODS, M override or None, planner weights constant?, CVaR delta
+# override or None)
 ABLATIONS = {
-    'ours': ('ours', None, False),
-    'dipp': ('dipp', None, False),
-    'il': ('il', None, False),
-    'il_prediction': ('il_prediction', None, False),
-    'ctrv': ('ctrv', None, False),
-    'no_init': ('no_init', None, False),
-    'fixed_weights': ('ours', None, True),
-    'oracle': ('oracle', None, False),
-    'm5': ('ours', 5, False),
-    'm10': ('ours', 10, False),
-    'm20': ('ours', 20, False),
+    'ours': ('ours', None, False, None),
+    'dipp': ('dipp', None, False, None),
+    'il': ('il', None, False, None),
+    'il_prediction': ('il_prediction', None, False, None),
+    'ctrv': ('ctrv', None, False, None),
+    'no_init': ('no_init', None, False, None),
+    'swap_weights': ('ours', None, True, None),     # test-time swap; see baselines.py
+    'oracle': ('oracle', None, False, None),
+    'm5': ('ours', 5, False, None),
+    'm10': ('ours', 10, False, None),
+    'm20': ('ours', 20, False, None),
+    'delta0.3': ('ours', None, False, 0.3),
+    'delta0.5': ('ours', None, False, 0.5),
+    'delta1.0': ('ours', None, False, 1.0),
 }
+
+
+def check_ablation(name: str):
+  if name == 'fixed_weights':
+    raise ValueError("ablation 'fixed_weights' (no learnable cost function) is a model trained "
+                     "with constant weights: train with --config.train.learn_weights=False and "
+                     "evaluate it as 'ours'; 'swap_weights' swaps them in at test time")
+  if name not in ABLATIONS:
+    raise ValueError(f'unknown ablation {name!r}; known: {sorted(ABLATIONS)}')
 
 
 def resolve(config, model: PlanningModel, name: str):
   """(model, method name, M) for an ablation name."""
-  if name not in ABLATIONS:
-    raise ValueError(f'unknown ablation {name!r}; known: {sorted(ABLATIONS)}')
-  method, m, fixed = ABLATIONS[name]
+  check_ablation(name)
+  method, m, fixed, delta = ABLATIONS[name]
   if fixed:
-    weights = {**dict(config.planner.default_weights), **dict(config.planner.fixed_weights)}
-    model = baselines.with_fixed_weights(model, weights)
+    model = dataclasses.replace(model, fixed_weights=constant_weights(config))
+  if delta is not None:
+    model = dataclasses.replace(model, planner=dataclasses.replace(model.planner,
+                                                                   cvar_delta=delta))
   return model, method, m or config.eval.num_samples
 
 
@@ -57,11 +71,10 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   """Runs the ablations; writes CSVs, tables (markdown) and figures to `out`
   (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci},
   'closed_loop_idm': {name: ci} (reactive agents), ...}."""
-  from jaxplan.train.loop import load_trained
+  from jaxplan.train.checkpoint import load_trained
   ablations = tuple(ablations or config.eval.ablations)
   for a in ablations:
-    if a not in ABLATIONS:
-      raise ValueError(f'unknown ablation {a!r}; known: {sorted(ABLATIONS)}')
+    check_ablation(a)
   out = out or os.path.join(workdir, 'eval')
   os.makedirs(out, exist_ok=True)
   src = pipeline.make_source(config, 'val', progress=progress)
@@ -156,7 +169,7 @@ def rerun_closed_loop(config, workdir: str, kinds, ablations=None, progress: boo
   """Re-runs only the closed-loop `kinds` of a finished evaluation in `out` (default
   workdir/eval; e.g. after a change to the simulator) and merges them into its results.json;
   returns the merged results."""
-  from jaxplan.train.loop import load_trained
+  from jaxplan.train.checkpoint import load_trained
   out = out or os.path.join(workdir, 'eval')
   with open(os.path.join(out, 'results.json')) as f:
     res = json.load(f)

@@ -128,11 +128,18 @@ class Predictor:
     return x * jnp.asarray(self.cfg.action_scale)
 
   def targets(self, batch):
-    """Normalised ground-truth actions [B, A, T, 5] and their mask [B, A, T]."""
+    """Normalised ground-truth actions x0 [B, A, T, 5] and their mask [B, A, T].
+
+    A step is valid when it and the step before it are logged (and the agent is valid now).
+    x0 is 0 at every other step: differences of zero-padded states there are jumps of tens
+    of normalised units, and x0 also builds the noisy tokens x_k the denoiser sees, so masking
+    only the loss would still feed them to the network. At masked steps x_k is then pure noise,
+    as at sampling time, and nothing of the padded future reaches the network.
+    """
     actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)
     prev_valid = jnp.concatenate([batch.agents_valid[:, :, -1:], batch.future_valid[:, :, :-1]], -1)
     mask = batch.future_valid & prev_valid & batch.agents_valid[:, :, -1:]
-    return self.normalise(actions), mask
+    return jnp.where(mask[..., None], self.normalise(actions), 0.0), mask
 
   def loss(self, params, batch, key):
     """DDPM loss in the x0 parameterisation over valid agent steps."""

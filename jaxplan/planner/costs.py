@@ -100,14 +100,14 @@ def red_light_residual(controls, states, ctx, cfg):
 
 
 def safety_residual(controls, states, ctx, cfg):
-  """Empirical-CVaR safety rows [K * k_max]; their sum is j_safety (see `cvar`)."""
+  """Empirical-CVaR safety rows [K]: per key time the mean of the k worst gaps (see `cvar`)."""
   del controls
   key_idx = tuple(t - 1 for t in cfg.key_times)
   st = states[jnp.asarray(key_idx)]
   proj = project(st[:, :2], ctx.route)
   gaps = cvar.safety_gaps(st[:, :2], proj.s, proj.l, ctx, key_idx, cfg.lateral_margin,
                           cfg.safety_margin)
-  return cvar.top_k_residuals(gaps, cfg.cvar_delta, ctx.sample_valid).reshape(-1)
+  return cvar.top_k_residuals(gaps, cfg.cvar_delta, ctx.sample_valid)
 
 
 def _every_step(cfg, num_steps, num_samples):
@@ -121,9 +121,8 @@ def _lane_rows(cfg, num_steps, num_samples):
 
 
 def _safety_rows(cfg, num_steps, num_samples):
-  del num_steps
-  k_max = cvar.static_k(num_samples, cfg.cvar_delta)
-  return tuple(t - 1 for t in cfg.key_times for _ in range(k_max))
+  del num_steps, num_samples
+  return tuple(t - 1 for t in cfg.key_times)
 
 
 COST_TERMS = {

@@ -3,7 +3,8 @@
 For each sample m and key time t, the *interacting agent* is the closest valid agent ahead of the
 EV in its corridor (Frenet frame of the route); its gap is d_gap = max(eps - d, 0) with
 eps = (L_ev + L_sa) / 2 + margin and d the EV-agent distance. Over the M samples, the k = ceil(M delta)
-largest gaps at each t are kept, and j_safety = (1/k) sum_t sum_{i<=k} d_gap^(i),t.
+largest gaps at each t are kept: the residual row of key time t is their mean
+(1/k) sum_{i<=k} d_gap^(i),t, and the cost is 1/2 sum_t w^2 row_t^2.
 """
 import math
 
@@ -33,30 +34,21 @@ def top_k_mean(values, k, valid=None):
   return jnp.sum(w * xs, -1) / jnp.maximum(jnp.sum(w, -1), 1.0)
 
 
-def static_k(num_samples: int, delta: float) -> int:
-  """k_max = ceil(M * delta), at least 1: the static number of CVaR rows per key time."""
-  return max(1, math.ceil(num_samples * delta - 1e-9))
-
-
 def cvar_k(num_valid, delta):
   """k = ceil(M_valid * delta), at least 1 (integer array)."""
   return jnp.maximum(1, jnp.ceil(num_valid * delta - 1e-6).astype(jnp.int32))
 
 
 def top_k_residuals(gaps, delta, sample_valid):
-  """CVaR residual rows from gaps [K, M]: the k largest per key time, divided by k.
+  """CVaR residual rows from gaps [K, M]: one row per key time, the mean of its k largest gaps.
 
-  Returns [K, k_max] with k_max = ceil(M * delta) static; entries past the dynamic
-  k = ceil(M_valid * delta) are zero. Their sum equals (1/k) sum_t sum_{i<=k} gap^(i),t.
+  Row t is (1/k) sum_{i<=k} gap^(i),t with k = ceil(M_valid * delta) (dynamic, from the valid
+  samples), so the cost 1/2 sum_t row_t^2 is the squared CVaR of each key time: M identical
+  samples give the same safety cost for any M and delta (rows of gap / k would instead weaken
+  the term k-fold as k grows). Padded samples never count. Returns [K].
   """
-  m = gaps.shape[-1]
-  k_max = static_k(m, delta)
   k = cvar_k(jnp.sum(sample_valid), delta)
-  g = jnp.where(sample_valid[None, :], gaps, -jnp.inf)
-  _, idx = jax.lax.top_k(jax.lax.stop_gradient(g), k_max)          # [K, k_max]
-  top = jnp.take_along_axis(jnp.where(sample_valid[None, :], gaps, 0.0), idx, -1)
-  keep = (jnp.arange(k_max) < k)[None, :]
-  return jnp.where(keep, top, 0.0) / k.astype(gaps.dtype)
+  return top_k_mean(gaps, k, jnp.broadcast_to(sample_valid[None, :], gaps.shape))
 
 
 def safety_gaps(ev_xy, ev_s, ev_l, ctx, key_idx, lateral_margin, safety_margin):

@@ -1,5 +1,6 @@
 """Orbax checkpoints of the train state plus the data-iterator state: the latest K and the best by
-validation loss are kept; `restore` resumes exactly where the last finished save left off."""
+validation loss are kept; `restore` resumes exactly where the last finished save left off;
+`load_trained` gives evaluation a trained run's model and parameters."""
 import os
 
 import jax
@@ -44,3 +45,20 @@ class Checkpoints:
 
   def close(self):
     self.manager.close()
+
+
+def load_trained(config, workdir: str, source, which: str = 'latest'):
+  """(model, params, step) of a trained run: its latest checkpoint (the end of training, the
+  default: 'best' by validation loss can be a pre-training checkpoint whose control MLP and
+  cost weights were never trained) or 'best'."""
+  from jaxplan.train.state import build
+  model, state, _, _, _ = build(config, source)
+  ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
+  step = ckpt.best_step() if which == 'best' else None
+  step = ckpt.latest_step() if step is None else step      # runs saved without metrics
+  if step is None:
+    raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '
+                            f'--config ... --workdir {workdir})')
+  state, _ = ckpt.restore(state, step)
+  ckpt.close()
+  return model, state.params, step

@@ -40,6 +40,9 @@ def check_config(config, num_devices: int = None):
     _need(same, 'train.ev_only', 'trains the EV imitation network (vanilla IL) without the '
           'joint stage: set train.pretrain_steps = train.num_steps (or the epochs alike)',
           t.ev_only)
+  for k in ('learn_weights', 'include_ev', 'include_agents', 'planner_grad_to_agents',
+            'planner_grad_to_ev', 'ev_only'):
+    _need(isinstance(t[k], bool), f'train.{k}', 'must be True or False', t[k])
   _need(t.learning_rate > 0, 'train.learning_rate', 'must be > 0', t.learning_rate)
   _need(0 <= t.end_lr_factor <= 1, 'train.end_lr_factor', 'must be in [0, 1]', t.end_lr_factor)
   _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)

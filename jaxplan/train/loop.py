@@ -15,21 +15,12 @@ from tqdm import tqdm
 
 from jaxplan.data import pipeline
 from jaxplan.eval import open_loop
-from jaxplan.model import PlanningModel
-from jaxplan.train import sharding, state as state_lib
+from jaxplan.train import sharding
 from jaxplan.train.checkpoint import Checkpoints
 from jaxplan.train.config_check import check_config
 from jaxplan.train.logger import MetricLogger, plot_curves
+from jaxplan.train.state import build
 from jaxplan.train.step import make_train_step
-
-
-def resolve_steps(config, train_size: int):
-  """(num_steps, pretrain_steps), from steps or from epochs over `train_size` samples."""
-  t = config.train
-  if t.num_steps != -1:
-    return int(t.num_steps), int(t.pretrain_steps)
-  per_epoch = max(1, train_size // config.batch_size)
-  return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
 
 
 def joint_options(config) -> dict:
@@ -43,32 +34,6 @@ def validate(eval_fn, params, source, config, key):
   """Mean validation metrics over the whole val split (or eval.max_batches batches)."""
   return open_loop.aggregate(open_loop.run_split(eval_fn, params, source, config.eval.batch_size,
                                                  key, config.eval.max_batches))
-
-
-def build(config, source):
-  """(model, fresh TrainState, optimiser, num_steps, pretrain_steps) for `config` and the
-  training `source` (its first sample fixes the shapes)."""
-  num_steps, pretrain_steps = resolve_steps(config, len(source))
-  example = pipeline.to_batch(pipeline.stack([source[0]]))
-  model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
-  tx = state_lib.make_optimizer(config.train, num_steps)
-  return model, state_lib.create(params, tx, config.seed), tx, num_steps, pretrain_steps
-
-
-def load_trained(config, workdir: str, source, which: str = 'latest'):
-  """(model, params, step) of a trained run: its latest checkpoint (the end of training, the
-  default: 'best' by validation loss can be a pre-training checkpoint whose control MLP and
-  cost weights were never trained) or 'best'."""
-  model, state, _, _, _ = build(config, source)
-  ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
-  step = ckpt.best_step() if which == 'best' else None
-  step = ckpt.latest_step() if step is None else step      # runs saved without metrics
-  if step is None:
-    raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '
-                            f'--config ... --workdir {workdir})')
-  state, _ = ckpt.restore(state, step)
-  ckpt.close()
-  return model, state.params, step
 
 
 def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: int = None):

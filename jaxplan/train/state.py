@@ -1,8 +1,12 @@
-"""Train state (a pytree: step, params, optimiser state, base RNG key) and the optimiser."""
+"""Train state (a pytree: step, params, optimiser state, base RNG key), the optimiser, and
+`build`: the model and a fresh state for a config (training and checkpoint loading share it)."""
 import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
+
+from jaxplan.data import pipeline
+from jaxplan.model import PlanningModel
 
 
 @flax.struct.dataclass
@@ -35,3 +39,22 @@ def create(params, tx: optax.GradientTransformation, seed: int) -> TrainState:
 def step_key(state: TrainState):
   """The RNG key of the current step: a pure function of (base key, step), so resume is exact."""
   return jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
+
+
+def resolve_steps(config, train_size: int):
+  """(num_steps, pretrain_steps), from steps or from epochs over `train_size` samples."""
+  t = config.train
+  if t.num_steps != -1:
+    return int(t.num_steps), int(t.pretrain_steps)
+  per_epoch = max(1, train_size // config.batch_size)
+  return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
+
+
+def build(config, source):
+  """(model, fresh TrainState, optimiser, num_steps, pretrain_steps) for `config` and the
+  training `source` (its first sample fixes the shapes)."""
+  num_steps, pretrain_steps = resolve_steps(config, len(source))
+  example = pipeline.to_batch(pipeline.stack([source[0]]))
+  model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
+  tx = make_optimizer(config.train, num_steps)
+  return model, create(params, tx, config.seed), tx, num_steps, pretrain_steps

@@ -102,3 +102,37 @@ def test_boundaries_and_stop_signs_survive_both_formats(real_scene, tmp_path):
     assert [s.lanes for s in back.stop_signs] == [s.lanes for s in sc.stop_signs]
     np.testing.assert_allclose([s.position for s in back.stop_signs],
                                [s.position for s in sc.stop_signs])
+
+
+@needs_real
+def test_speed_limit_is_the_routes_maximum_and_never_an_unknown_zero(real_scene):
+  """WOMD lanes may carry speed_limit_mph = 0 (unknown; one in the shared sample). The nearest
+  lane's limit used to become the EV's, so such a lane under the EV made it stop. Now the limit
+  is the maximum over the lanes on the route ahead, zeros ignored, with a documented default."""
+  import dataclasses
+  from jaxplan.data.features import prepare
+  cfg = FeatureConfig()
+  assert any(lane.speed_limit == 0 for lane in real_scene.lanes)
+  base = make_samples(real_scene, cfg)
+  assert all(s.speed_limit > 0 for s in base)
+  # the lane under the EV at the first window's current step gets an unknown limit of 0
+  prep = prepare(real_scene, cfg)
+  t = cfg.history - 1                                    # the first window
+  ev = real_scene.tracks[real_scene.sdc_index, t, :2]
+  g = prep.graph
+  under = g.lane_id[int(np.argmin(np.min(np.linalg.norm(g.points - ev, axis=-1), -1)))]
+  lanes = [dataclasses.replace(l, speed_limit=0.0) if l.id == under else l for l in real_scene.lanes]
+  zeroed = dataclasses.replace(real_scene, lanes=lanes)
+  got = make_samples(zeroed, cfg)[0].speed_limit
+  assert got > 5.0, got                                  # from the route's other lanes
+  # with every lane unknown, the default
+  none = dataclasses.replace(real_scene, lanes=[dataclasses.replace(l, speed_limit=0.0)
+                                                for l in real_scene.lanes])
+  assert make_samples(none, cfg)[0].speed_limit == pytest.approx(cfg.default_speed_limit)
+  # the maximum over the route ahead, not the lane under the EV: raise one lane far ahead
+  route = prep.route_line
+  far = route[np.argmin(np.abs(np.linalg.norm(route - ev, axis=1) - 60.0))]
+  far_id = g.lane_id[int(np.argmin(np.min(np.linalg.norm(g.points - far, axis=-1), -1)))]
+  fast = dataclasses.replace(real_scene, lanes=[
+      dataclasses.replace(l, speed_limit=30.0) if l.id == far_id else l for l in real_scene.lanes])
+  assert make_samples(fast, cfg)[0].speed_limit == pytest.approx(30.0)

@@ -9,7 +9,7 @@ from tests.data.scenes import scene_from_tracks, track
 FCFG = FeatureConfig()
 
 
-def perfect(batch):
+def perfect(batch, step=0):
   """A 'planner' that returns the logged EV future."""
   return np.asarray(batch.future[:, 0])
 
@@ -41,7 +41,7 @@ def _lead_vehicle_scene():
 
 
 def test_driving_straight_through_a_stopped_lead_vehicle_collides_at_the_right_step():
-  def straight(batch):
+  def straight(batch, step=0):
     b, t = batch.future.shape[0], batch.future.shape[2]
     k = np.arange(1, t + 1) * 0.1
     speed = np.hypot(batch.agents[:, 0, -1, 3], batch.agents[:, 0, -1, 4])
@@ -57,7 +57,7 @@ def test_driving_straight_through_a_stopped_lead_vehicle_collides_at_the_right_s
 
 
 def test_leaving_the_route_stops_the_episode():
-  def veer(batch):
+  def veer(batch, step=0):
     b, t = batch.future.shape[0], batch.future.shape[2]
     out = np.zeros((b, t, 4))
     out[:, :, 0] = 1.0

@@ -27,7 +27,7 @@ def test_idm_acceleration_matches_the_formula_by_hand():
   assert idm_accel(0.0, 10.0, 2.0, 0.0, c) == pytest.approx(0.0)    # standing at exactly s0
 
 
-def _stand_still(batch):
+def _stand_still(batch, step=0):
   b, t = batch.future.shape[0], batch.future.shape[2]
   return np.zeros((b, t, 4))
 

@@ -48,3 +48,66 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
                              out=str(tmp_path), model_params=(tiny['model'], tiny['params']))
   assert json.dumps(merged['closed_loop_idm']) == json.dumps(saved['closed_loop_idm'])  # same again
   assert json.loads(path.read_text())['open_loop']['ours']['marker'] == [1, 2, 3]
+
+
+class _NoPlanner:
+  """Stands in for PlanningModel.plan: returns zero plans (the planner itself is tested in
+  tests/planner); the rows' initial controls are what this test is about."""
+
+  @staticmethod
+  def wrap(model):
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxplan.model import PlanningModel
+    from jaxplan.planner import PlanResult
+
+    class Stub(PlanningModel):
+      def plan(self, params, batch, actions, settings, *, u0=None, sample_valid=None):
+        b, t = u0.shape[:2]
+        z = jnp.zeros((b,), bool)
+        return PlanResult(u0, jnp.zeros((b, t, 4)), z.astype(float), z, z[:, None]), None
+    return Stub(**{f.name: getattr(model, f.name) for f in dataclasses.fields(model)})
+
+
+def test_every_planning_row_starts_from_ours_initial_controls(tiny):
+  """oracle, ctrv and dipp differ from ours only in the futures the planner sees: the same
+  initial controls (the control MLP on the medoid sample's EV actions), never the log's."""
+  import jax
+  from jaxplan.eval import baselines
+  m, p, b = _NoPlanner.wrap(tiny['model']), tiny['params'], tiny['batch']
+  names = ('ours', 'dipp', 'ctrv', 'oracle', 'no_init', 'il')
+  key = jax.random.key(5)
+  inits = jax.jit(lambda p, bb: {n: baselines.METHODS[n](m, p, bb, key, 3, 2).init
+                                 for n in names})
+  got = inits(p, b)
+  ref = np.asarray(got['ours'])
+  assert np.abs(ref).max() > 0
+  for name in ('dipp', 'ctrv', 'oracle'):
+    np.testing.assert_allclose(np.asarray(got[name]), ref, rtol=1e-5, atol=1e-6, err_msg=name)
+  assert got['il'] is None and not np.asarray(got['no_init']).any()
+  # the logged EV future never reaches the initial controls (it did for the oracle)
+  moved = inits(p, b.replace(future=b.future.at[:, 0, :, :2].add(5.0)))
+  np.testing.assert_allclose(np.asarray(moved['oracle']), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_closed_loop_replans_with_a_fresh_key_at_every_step(tiny):
+  """The same observation at two steps is planned with different samples; at the same step, the
+  same plan (repeatable)."""
+  from jaxplan.eval import baselines, closed_loop as cl
+  import jax
+  fn = cl.model_plan_fn(tiny['model'], tiny['params'], baselines.METHODS['il'],
+                        jax.random.key(0), 3, 2)
+  b = tiny['batch']
+  p0, p0b, p1 = (np.asarray(fn(b, 0)), np.asarray(fn(b, 0)), np.asarray(fn(b, 1)))
+  np.testing.assert_array_equal(p0, p0b)
+  assert np.abs(p0 - p1).max() > 1e-3
+
+
+def test_fixed_weights_is_a_trained_model_not_a_test_time_swap(tiny):
+  import pytest
+  from jaxplan.eval.run import check_ablation
+  with pytest.raises(ValueError, match='learn_weights=False'):
+    check_ablation('fixed_weights')
+  check_ablation('swap_weights')

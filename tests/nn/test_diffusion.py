@@ -47,7 +47,8 @@ def test_one_ddim_step_equals_the_single_step_sampler():
   key = jax.random.PRNGKey(4)
   a = diffusion.ddim_sample(den, s, (2, 5, 7), key, num_steps=1)
   b = diffusion.single_step_sample(den, s, (2, 5, 7), key)
-  np.testing.assert_allclose(a, b, atol=1e-6)
+  # float32, |x0| <= 2: the scan body and the plain call may fuse the matmul differently
+  np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
   # different keys differ, the same key matches
   c = diffusion.ddim_sample(den, s, (2, 5, 7), jax.random.PRNGKey(5), num_steps=4)
   d = diffusion.ddim_sample(den, s, (2, 5, 7), jax.random.PRNGKey(5), num_steps=4)

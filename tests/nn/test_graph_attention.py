@@ -48,7 +48,7 @@ def test_permuting_nodes_permutes_outputs():
   layers = _layers(2)
   base = _run(layers, h, e, mask)
   out = _run(layers, h[perm], e[np.ix_(perm, perm)], mask[perm])
-  np.testing.assert_allclose(out, base[perm], atol=1e-5)
+  np.testing.assert_allclose(out, base[perm], rtol=1e-5, atol=1e-5)   # float32, sums reordered
 
 
 def test_edge_types_matter_and_padding_is_inert():

@@ -96,8 +96,10 @@ def test_structured_normal_equations_equal_dense_jacobian(terms):
         lambda v, a: make_residual_fn(cfg)(v.reshape(-1, 2), a))(u, (ctx, w))
     lin, nfn = make_structured_normal_fn(cfg)
     fast = nfn(u, (ctx, w, lin(ctx, w, 50, u.dtype)))
+  # float64; the structured and dense paths sum the same products in other orders: rounding of
+  # ~1e-16 relative to the largest entry per term summed (<= 2T = 100 terms) -> 1e-10 of it
   for d, f in zip(dense, fast):
-    np.testing.assert_allclose(f, d, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(f, d, rtol=1e-8, atol=1e-10 * max(1.0, float(np.abs(d).max())))
 
 
 def test_registry_refuses_duplicates_and_unknown_names():

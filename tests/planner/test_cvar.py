@@ -21,7 +21,8 @@ def test_top_k_mean_and_residuals_match_numpy_sort(m, delta):
   ref_mean = np.sort(gaps, -1)[:, ::-1][:, :k].mean(-1)
   np.testing.assert_allclose(top_k_mean(jnp.asarray(gaps), k), ref_mean, rtol=1e-6)
   res = top_k_residuals(jnp.asarray(gaps), delta, jnp.ones(m, bool))
-  assert res.shape == (10, k)
+  assert res.shape == (10,)                     # one row per key time: the top-k mean
+  np.testing.assert_allclose(res, ref_mean, rtol=1e-6)
   np.testing.assert_allclose(float(res.sum()), numpy_ref.cvar(gaps, delta, np.ones(m, bool)),
                              rtol=1e-5)
   # Padded samples (appended with huge gaps, marked invalid) never change the result.
@@ -57,3 +58,16 @@ def test_safety_sees_the_worst_sample_and_ignores_masked_agents():
   valid = np.ones(10, bool)
   valid[0] = False
   assert _safety(p, sample_valid=valid).sum() == 0
+
+
+@pytest.mark.parametrize('m,delta', [(1, 0.1), (5, 0.3), (10, 0.1), (10, 1.0), (20, 0.1),
+                                     (20, 0.5)])
+def test_identical_samples_give_the_same_safety_cost_for_any_m_and_delta(m, delta):
+  """CVaR of M copies of one future is that future's gap: the safety cost must not depend on M
+  or delta (rows of gap / k made it k-fold weaker: 10x at delta = 1, 2x at M = 20)."""
+  p = crossing_problem(num_samples=1, num_crossing=1)
+  ref = _safety(p, PlannerConfig(cvar_delta=0.1))
+  assert (ref ** 2).sum() > 0
+  q = dict(p, agents=np.repeat(p['agents'], m, axis=0))
+  got = _safety(q, PlannerConfig(cvar_delta=delta))
+  np.testing.assert_allclose((got ** 2).sum(), (ref ** 2).sum(), rtol=1e-5)

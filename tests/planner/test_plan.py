@@ -41,6 +41,12 @@ def test_cvar_yields_to_a_minority_crossing_sample_but_single_prediction_does_no
 
 
 def test_batched_plan_equals_per_scene_plans():
+  """vmap over the batch changes only the order of float operations (other vector widths on
+  other CPUs), never the plan. In float64 a reordering costs ~1e-16 relative per operation; 50
+  damped Gauss-Newton steps on systems with condition numbers up to ~1e6 amplify that to well
+  below 1e-9 of the controls' scale (6e-8 absolute was seen on an AMD EPYC), so 1e-6 relative
+  to the controls' scale is a bound with wide margin that a real batching bug (a scene reading
+  another's agents, a wrong mask) still breaks by orders of magnitude."""
   rng = np.random.default_rng(0)
   with jax.enable_x64(True):   # float64, so 50 iterations of rounding do not blur the check
     probs = [random_problem(rng, dtype=np.float64) for _ in range(3)]
@@ -48,7 +54,12 @@ def test_batched_plan_equals_per_scene_plans():
     res = _plan(stacked, W)
     for i, q in enumerate(probs):
       single = _plan(batch(q, 1), W)
-      np.testing.assert_allclose(res.controls[i], single.controls[0], atol=1e-8)
+      scale = float(np.abs(single.controls[0]).max())
+      assert scale > 0.1
+      np.testing.assert_allclose(res.controls[i], single.controls[0], rtol=1e-6,
+                                 atol=1e-6 * scale)
+    # the check can fail: another scene's plan is far outside that bound
+    assert np.abs(np.asarray(res.controls[0]) - np.asarray(res.controls[1])).max() > 1e-2
 
 
 def test_cost_non_increasing_on_smooth_lane_keeping():

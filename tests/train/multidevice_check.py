@@ -1,18 +1,33 @@
 """Run with XLA_FLAGS=--xla_force_host_platform_device_count=4: compares a data-parallel train
 step (batch sharded over 4 devices, state replicated) with the single-device step on the same
-global batch. Prints one JSON line: max differences per stage."""
+global batch. Prints one JSON line: max differences per stage.
+
+In float64: sharding only reorders float operations (the gradient all-reduce, per-device
+reductions), which costs ~1e-16 relative per operation, and the two programs then agree to far
+below 1e-8. In float32 the planner's discrete choices (the closest agent, the CVaR top-k) can
+flip on a 1-ulp difference at an untrained initialisation, which no tolerance derived from the
+algorithm can bound.
+"""
 import json
 import sys
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from jaxplan.data import pipeline
-from jaxplan.model import PlanningModel
-from jaxplan.train import sharding, state as state_lib
-from jaxplan.train.step import make_train_step
-from tests.train import tiny_config
+jax.config.update('jax_enable_x64', True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxplan.data import pipeline  # noqa: E402
+from jaxplan.model import PlanningModel  # noqa: E402
+from jaxplan.train import sharding, state as state_lib  # noqa: E402
+from jaxplan.train.step import make_train_step  # noqa: E402
+from tests.train import tiny_config  # noqa: E402
+
+
+def _f64(tree):
+  return jax.tree.map(lambda x: x.astype(np.float64) if np.issubdtype(x.dtype, np.floating)
+                      else x, tree)
 
 
 def main(cache_dir):
@@ -21,9 +36,10 @@ def main(cache_dir):
   cfg.input.cache_dir = cache_dir
   cfg.batch_size = 4
   src = pipeline.make_source(cfg, 'train', progress=False)
-  arrays = pipeline.stack([src[i % len(src)] for i in range(4)])
+  arrays = _f64(pipeline.stack([src[i % len(src)] for i in range(4)]))
   batch1 = jax.tree.map(jnp.asarray, pipeline.to_batch(arrays))
   model, params = PlanningModel.create(cfg, batch1, jax.random.key(0))
+  params = _f64(params)
   # Plain SGD: Adam's first step is lr * sign(g), which turns rounding in near-zero gradients
   # into full-size differences; SGD shows the gradient all-reduce itself.
   import optax
@@ -44,7 +60,8 @@ def main(cache_dir):
                 for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(state.params)))
     out[stage] = {'terms': {k: (float(m1[k]), float(m4[k])) for k in m1},
                   'loss_1': float(m1['loss']), 'loss_4': float(m4['loss']),
-                  'max_param_diff': dp, 'max_param_update': moved, 'batch_shards': shards}
+                  'max_param_diff': dp, 'max_param_update': moved, 'batch_shards': shards,
+                  'dtype': str(m4['loss'].dtype)}
   print(json.dumps(out))
 
 

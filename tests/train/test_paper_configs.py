@@ -7,8 +7,28 @@ import pytest
 
 from configs import av2, womd
 from jaxplan.train.config_check import ConfigError, check_config
-from jaxplan.train.loop import build, joint_options
+from jaxplan.train.loop import joint_options
+from jaxplan.train.state import build
 from jaxplan.train.step import make_train_step
+
+
+def _get(c, key):
+  for part in key.split('.'):
+    c = c[part]
+  return c
+
+
+@pytest.mark.parametrize('mod', [womd, av2])
+def test_paper_configs_differ_from_the_paper_exactly_where_they_say(mod):
+  """Every value the paper states is set, except the documented deviations (no CPU choice of
+  configs/default.py leaks in unlisted)."""
+  c = mod.get_config()
+  same = {k: _get(c, k) for k in womd.PAPER if k not in womd.DEVIATIONS}
+  assert same == {k: v for k, v in womd.PAPER.items() if k not in womd.DEVIATIONS}
+  for key in womd.DEVIATIONS:
+    assert key in womd.PAPER and _get(c, key) != womd.PAPER[key], key
+    assert key in womd.__doc__, key
+  assert 'womd.py' in av2.__doc__ and 'DEVIATIONS' in av2.__doc__
 
 
 def test_paper_configs_carry_the_paper_settings_and_need_data_dirs(tmp_path):

@@ -78,16 +78,13 @@ def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
   for stage, o in out.items():
     assert o['batch_shards'] == 4
     assert o['max_param_update'] > 1e-6                          # the step did something
-    for name in ('denoise_loss', 'prediction_loss'):             # network terms: to float32
-      if name in o['terms']:
-        np.testing.assert_allclose(*o['terms'][name], rtol=1e-5, err_msg=f'{stage} {name}')
-    # The planner's terms depend on discrete choices (the closest agent in the corridor, the
-    # CVaR top-k) that float32 reduction order can flip at an untrained initialisation; they
-    # and the updated parameters agree to about 1% (measured: 0.8% planning loss, 1.4% params).
-    rel = 1e-5 if stage == 'pretrain' else 2e-2
-    np.testing.assert_allclose(o['loss_4'], o['loss_1'], rtol=rel, err_msg=stage)
-    rel = 1e-3 if stage == 'pretrain' else 5e-2
-    assert o['max_param_diff'] <= rel * o['max_param_update'], (stage, o)
+    # float64 (see multidevice_check.py): only the order of operations differs, ~1e-16 per
+    # operation; a few reductions and 2 Gauss-Newton iterations stay far below these bounds
+    for name, (one, four) in o['terms'].items():
+      np.testing.assert_allclose(four, one, rtol=1e-8, atol=1e-10, err_msg=f'{stage} {name}')
+    np.testing.assert_allclose(o['loss_4'], o['loss_1'], rtol=1e-8, err_msg=stage)
+    assert o['max_param_diff'] <= 1e-6 * o['max_param_update'], (stage, o)
+    assert o['dtype'] == 'float64'
 
 
 def test_bad_config_and_missing_data_are_clear_errors(tiny_cache, tmp_path):

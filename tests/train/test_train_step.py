@@ -114,3 +114,48 @@ def test_without_planner_gradients_the_predictor_gets_none_from_the_planner(tiny
   assert cut['encoder'] == 0 and cut['denoiser'] == 0              # planner losses stop there
   assert cut['controls'] > 0 and cut['weights'] > 0                # ... but still train these
   assert through['encoder'] > 0 and through['denoiser'] > 0        # via the EV's actions
+
+
+def test_future_at_invalid_steps_reaches_neither_the_loss_nor_the_denoiser(tiny):
+  """Agents appear and vanish in real logs: whatever the padded future holds at invalid steps
+  must not change the DDPM targets x0, the noisy tokens built from them, or either loss."""
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  fv = np.array(b.future_valid)
+  fv[:, 1, 20:] = False                                      # agent 1 vanishes at step 20
+  fv[:, 2, :5] = False                                       # agent 2 appears at step 5
+  b = b.replace(future_valid=jnp.asarray(fv))
+  garbage = np.array(b.future)
+  garbage[~fv] = 1e3 * np.random.default_rng(0).normal(size=garbage[~fv].shape)
+  g = b.replace(future=jnp.asarray(garbage))
+  x0_b, mask_b = m.net.targets(b)
+  x0_g, mask_g = m.net.targets(g)
+  np.testing.assert_array_equal(mask_b, mask_g)
+  np.testing.assert_array_equal(x0_b, x0_g)                  # x0, hence x_k, is the same
+  assert not np.asarray(mask_b)[:, 2, :6].any() and np.asarray(mask_b)[:, 2, 6].any()
+  key = jax.random.key(3)
+  pre = jax.jit(lambda p, b: pretrain_loss(m, p, b, key)[0])
+  assert float(pre(p, b)) == float(pre(p, g))
+  from jaxplan.train import losses
+  pred = b.future + 0.5
+  assert float(losses.prediction_loss(pred, b.future, b.future_valid, b.agents_valid)) == \
+      float(losses.prediction_loss(pred, g.future, g.future_valid, g.agents_valid))
+
+
+def test_learn_weights_false_trains_with_constant_weights(tiny):
+  """Table V's "no learnable cost function" is a model trained with constant weights: the
+  planner sees config.planner.default_weights (+ the fixed ones) in training and evaluation."""
+  from jaxplan.model import PlanningModel
+  cfg = tiny['cfg'].copy_and_resolve_references()
+  cfg.train.learn_weights = False
+  model, params = PlanningModel.create(cfg, tiny['batch'], jax.random.key(0))
+  want = {**dict(cfg.planner.default_weights), **dict(cfg.planner.fixed_weights)}
+  got = {k: float(v) for k, v in model.weights(params).items()}
+  assert got == {k: want[k] for k in got} and set(got) == set(cfg.planner.terms)
+  learned = {k: float(v) for k, v in tiny['model'].weights(tiny['params']).items()}
+  # a learned-weight model at init differs from the defaults only by the MLP's random start
+  assert learned != got
+  # the planner's weights do not depend on the parameters: the weight MLP gets no gradient
+  g = jax.grad(lambda p: sum(model.weights(p).values()))(params)
+  assert _group_norms(g)['weights'] == 0
+  g = jax.grad(lambda p: sum(tiny['model'].weights(p).values()))(tiny['params'])
+  assert _group_norms(g)['weights'] > 0
