@@ -212,16 +212,10 @@ def paired_table(workdir, seed):
   a = read_csv(ours)
   cols = (('collision', 'collision pp', 100), ('collision_ahead', 'drove into pp', 100),
           ('plan_l2_5s', 'L2@5s m', 1), ('acc', 'acc m/s²', 1))
-  text = (f'## Paired differences from ours (seed {seed}, same windows)
-
-Row minus ours per '
+  text = (f'## Paired differences from ours (seed {seed}, same windows)\n\nRow minus ours per '
           'held-out window, mean ± 95% interval; an interval that contains 0 is no evidence of a '
-          'difference.
-
-| row | ' + ' | '.join(c[1] for c in cols) + ' | n |
-'
-          + '|---' * (len(cols) + 2) + '|
-')
+          'difference.\n\n| row | ' + ' | '.join(c[1] for c in cols) + ' | n |\n'
+          + '|---' * (len(cols) + 2) + '|\n')
   for row, folder, method in PAIRED_ROWS:
     wd = os.path.join(workdir, folder, f'seed{seed}') if folder else run_dir(workdir, 'default',
                                                                             seed)
