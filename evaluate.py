@@ -40,4 +40,5 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  from jaxplan.cli import flags_parser
+  app.run(main, flags_parser=flags_parser)

@@ -20,20 +20,23 @@ flags.mark_flags_as_required(['config', 'workdir'])
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)   # orbax logs every save at INFO
-  import jax
+  from jaxplan.train.sharding import initialize_distributed
   try:
-    jax.distributed.initialize()
-  except (ValueError, RuntimeError):
-    pass                          # a single process: nothing to coordinate
+    initialize_distributed()      # several processes only; a single one has nothing to set up
+  except RuntimeError as e:
+    print(f'error: {e}', file=sys.stderr)
+    sys.exit(2)
+  from jaxplan.data.shards import ShardError
   from jaxplan.train.config_check import ConfigError
   from jaxplan.train.loop import train_and_evaluate
   try:
     final, _ = train_and_evaluate(FLAGS.config, FLAGS.workdir)
-  except (ConfigError, FileNotFoundError) as e:
+  except (ConfigError, FileNotFoundError, ShardError, FloatingPointError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
   print('final validation: ' + ', '.join(f'{k} {v:.4g}' for k, v in final.items()))
 
 
 if __name__ == '__main__':
-  app.run(main)
+  from jaxplan.cli import flags_parser
+  app.run(main, flags_parser=flags_parser)

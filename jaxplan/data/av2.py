@@ -38,6 +38,8 @@ def load_av2(scenario_dir) -> Scene:
   missing = [c for c in COLUMNS if c not in table.schema.names]
   if missing:
     raise ValueError(f'{pq_files[0]}: missing column(s) {missing}')
+  if table.num_rows == 0:
+    raise ValueError(f'{pq_files[0]}: the scenario has no rows')
   cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS}
   steps = int(cols['num_timestamps'][0])
   ids = list(dict.fromkeys(cols['track_id']))       # first-seen order
@@ -49,6 +51,12 @@ def load_av2(scenario_dir) -> Scene:
   s = cols['timestep'].astype(int)
   if s.min() < 0 or s.max() >= steps:
     raise ValueError(f'{pq_files[0]}: timestep outside [0, {steps})')
+  flat = a * steps + s
+  uniq, count = np.unique(flat, return_counts=True)
+  if (count > 1).any():
+    dup = int(uniq[np.argmax(count > 1)])
+    raise ValueError(f'{pq_files[0]}: {int((count > 1).sum())} duplicate (track_id, timestep) '
+                     f'rows, e.g. track {ids[dup // steps]!r} at timestep {dup % steps}')
   kind = np.array([TYPES.get(str(o), UNSET) for o in cols['object_type']])
   size = np.array([SIZES[k] for k in kind])
   tracks[a, s, 0], tracks[a, s, 1] = cols['position_x'], cols['position_y']
@@ -57,10 +65,17 @@ def load_av2(scenario_dir) -> Scene:
   tracks[a, s, 5], tracks[a, s, 6], tracks[a, s, 7] = size[:, 0], size[:, 1], 1.5
   tracks[a, s, 8] = 1.0
   tracks[a, :, 9] = kind[:, None]
-  with open(map_files[0]) as f:
-    amap = json.load(f)
+  try:
+    with open(map_files[0]) as f:
+      amap = json.load(f)
+  except json.JSONDecodeError as e:
+    raise ValueError(f'{map_files[0]}: not a valid map JSON ({e})') from None
+  if not isinstance(amap, dict):
+    raise ValueError(f'{map_files[0]}: not a map archive (top level is {type(amap).__name__})')
   lanes = []
-  for seg in amap.get('lane_segments', {}).values():
+  for key, seg in amap.get('lane_segments', {}).items():
+    if not seg.get('centerline'):
+      raise ValueError(f'{map_files[0]}: lane segment {key} has no centerline')
     nb = lambda k: (int(seg[k]),) if seg.get(k) is not None else ()
     lanes.append(Lane(id=int(seg['id']),
                       polyline=np.array([(p['x'], p['y']) for p in seg['centerline']]).reshape(-1, 2),

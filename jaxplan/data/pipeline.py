@@ -22,6 +22,7 @@ import numpy as np
 
 from jaxplan.batch import FIELDS, Batch
 from jaxplan.data.features import FeatureConfig
+from jaxplan.data.shards import expected_shapes, load_arrays, load_checked
 
 
 class ShardSource:
@@ -31,7 +32,7 @@ class ShardSource:
   memory stays bounded for large converted datasets.
   """
 
-  def __init__(self, directory: str, cache_shards: int = 8):
+  def __init__(self, directory: str, cache_shards: int = 8, shapes: dict = None):
     self.directory = directory
     if not os.path.isdir(directory):
       raise FileNotFoundError(f'data directory {directory!r} does not exist (set input.train_dir '
@@ -39,21 +40,14 @@ class ShardSource:
     self.paths = sorted(glob.glob(os.path.join(directory, '*.npz')))
     if not self.paths:
       raise FileNotFoundError(f'data directory {directory!r} holds no .npz sample shards')
-    lengths = []
-    for p in self.paths:
-      with np.load(p) as z:
-        if 'speed_limit' not in z.files:
-          raise ValueError(f'{p}: not a sample shard (no speed_limit field)')
-        lengths.append(len(z['speed_limit']))
+    # every shard is checked once when the source opens (CRCs, shapes, finite where valid), so a
+    # bad file stops training before it starts, named, instead of mid-run or silently
+    lengths = _checked_lengths(directory, self.paths, shapes)
     self.offsets = np.concatenate([[0], np.cumsum(lengths)])
     self._load = functools.lru_cache(maxsize=cache_shards)(self._read)
 
   def _read(self, i):
-    with np.load(self.paths[i]) as z:
-      missing = [f for f in FIELDS if f not in z.files]
-      if missing:
-        raise ValueError(f'{self.paths[i]}: not a sample shard (missing {missing[:3]})')
-      return {f: z[f] for f in FIELDS}
+    return load_arrays(self.paths[i])
 
   def __len__(self):
     return int(self.offsets[-1])
@@ -93,16 +87,58 @@ def synthetic_pool(cfg, split: str, progress: bool = True) -> str:
   return out
 
 
+CHECKED = '.checked.json'   # per-directory record of shards already checked (name, size, mtime)
+
+
+def _checked_lengths(directory, paths, shapes):
+  """Sample counts of the shards, each checked by `load_checked` unless the directory's
+  CHECKED record has it with the same size, mtime and shapes (a re-opened folder costs nothing;
+  a changed file is checked again). The record is best effort: a read-only folder is checked
+  every time."""
+  record_path = os.path.join(directory, CHECKED)
+  try:
+    with open(record_path) as f:
+      record = json.load(f)
+  except (OSError, ValueError):
+    record = {}
+  want = repr(sorted(shapes.items())) if shapes else ''
+  lengths, changed = [], False
+  for p in paths:
+    st = os.stat(p)
+    key = os.path.basename(p)
+    entry = record.get(key)
+    if entry and entry[:3] == [st.st_size, st.st_mtime_ns, want]:
+      lengths.append(entry[3])
+      continue
+    n = len(load_checked(p, shapes)['speed_limit'])
+    record[key] = [st.st_size, st.st_mtime_ns, want, n]
+    lengths.append(n)
+    changed = True
+  if changed:
+    try:
+      tmp = record_path + '.partial'
+      with open(tmp, 'w') as f:
+        json.dump(record, f)
+      os.replace(tmp, record_path)
+    except OSError:
+      pass
+  return lengths
+
+
+def _shapes(cfg):
+  return expected_shapes(FeatureConfig.from_config(cfg.data))
+
+
 def make_source(cfg, split: str, progress: bool = True) -> ShardSource:
   """The random-access source of a split ('train' or 'val') as the config says."""
   inp = cfg.input
   if inp.source == 'synthetic':
-    return ShardSource(synthetic_pool(cfg, split, progress))
+    return ShardSource(synthetic_pool(cfg, split, progress), shapes=_shapes(cfg))
   if inp.source == 'shards':
     d = inp.train_dir if split == 'train' else inp.val_dir
     if not d:
       raise ValueError(f'input.source is "shards" but input.{split}_dir is empty')
-    return ShardSource(d)
+    return ShardSource(d, shapes=_shapes(cfg))
   raise ValueError(f'input.source must be "synthetic" or "shards", got {inp.source!r}')
 
 

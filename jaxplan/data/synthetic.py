@@ -95,6 +95,13 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
     warmup: seconds simulated before recording starts (so histories are already consistent).
     future_seed: None to continue the past's stream, or an int to re-draw the future.
   """
+  if layout is not None and layout not in LAYOUTS:
+    raise ValueError(f'synthetic: unknown layout {layout!r}; known: {sorted(LAYOUTS)}')
+  if not isinstance(seed, (int, np.integer)) or seed < 0:
+    raise ValueError(f'synthetic: seed must be an integer >= 0, got {seed!r}')
+  if not duration > (current_index + 1) * dt:
+    raise ValueError(f'synthetic: duration must be > (current_index + 1) * dt = '
+                     f'{(current_index + 1) * dt:.1f} s, got {duration}')
   rng = np.random.default_rng([seed, 0])
   weights = layout_weights or DEFAULT_LAYOUT_WEIGHTS
   for attempt in range(20):
@@ -146,6 +153,12 @@ def main(argv=None):
   ap.add_argument('--duration', type=float, default=9.1)
   ap.add_argument('--workers', type=int, default=os.cpu_count() or 1)
   args = ap.parse_args(argv)
+  if args.seed < 0:
+    ap.error(f'--seed must be >= 0, got {args.seed}')
+  if args.num < 1:
+    ap.error(f'--num must be >= 1, got {args.num}')
+  if not args.duration > 2.0:
+    ap.error(f'--duration must be > 2.0 s (20 steps of history), got {args.duration}')
   os.makedirs(args.out, exist_ok=True)
   jobs = [(args.seed + i, args.out, args.duration) for i in range(args.num)]
   if args.workers <= 1:

@@ -7,13 +7,19 @@ import numpy as np
 
 
 class MetricLogger:
-  def __init__(self, workdir: str, tensorboard: bool = True, enabled: bool = True):
+  """Appends to workdir/metrics.csv. `resume_step`: the step a resumed run restarts from; rows a
+  killed run logged after it (they are logged again) are dropped first, so no step repeats."""
+
+  def __init__(self, workdir: str, tensorboard: bool = True, enabled: bool = True,
+               resume_step: int = None):
     self.enabled = enabled
     self.path = os.path.join(workdir, 'metrics.csv')
     self.writer = None
     if not enabled:
       return
     os.makedirs(workdir, exist_ok=True)
+    if resume_step is not None and os.path.exists(self.path):
+      _truncate_after(self.path, resume_step)
     new = not os.path.exists(self.path)
     self._f = open(self.path, 'a', newline='')
     self._csv = csv.writer(self._f)
@@ -38,6 +44,18 @@ class MetricLogger:
       self._f.close()
       if self.writer is not None:
         self.writer.close()
+
+
+def _truncate_after(path: str, step: int):
+  with open(path, newline='') as f:
+    rows = list(csv.reader(f))
+  keep = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= step]
+  if len(keep) == len(rows):
+    return
+  tmp = path + '.tmp'
+  with open(tmp, 'w', newline='') as f:
+    csv.writer(f).writerows(keep)
+  os.replace(tmp, path)
 
 
 def read_metrics(path: str) -> dict:

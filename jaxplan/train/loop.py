@@ -11,13 +11,14 @@ import os
 import time
 
 import jax
+import numpy as np
 from tqdm import tqdm
 
 from jaxplan.data import pipeline
 from jaxplan.eval import open_loop
 from jaxplan.train import sharding
 from jaxplan.train.checkpoint import Checkpoints
-from jaxplan.train.config_check import check_config
+from jaxplan.train.config_check import ConfigError, check_config
 from jaxplan.train.logger import MetricLogger, plot_curves
 from jaxplan.train.state import build
 from jaxplan.train.step import make_train_step
@@ -36,6 +37,56 @@ def validate(eval_fn, params, source, config, key):
                                                  key, config.eval.max_batches))
 
 
+# Keys whose change makes a workdir's checkpoints another model (parameter shapes, the data's
+# shapes, what the weights mean): a run in that workdir with other values stops before writing.
+SHAPE_KEYS = ('predictor', 'data', 'planner.terms', 'planner.key_times', 'train.learn_weights',
+              'train.ev_only', 'seed')
+
+
+def _flat(d, prefix=''):
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(_flat(v, f'{prefix}{k}.'))
+    else:
+      out[f'{prefix}{k}'] = v
+  return out
+
+
+def check_workdir_config(config, workdir: str):
+  """Raises ConfigError naming every shape-relevant key (SHAPE_KEYS) whose value differs from the
+  config.json a previous run left in `workdir`; other keys (train.num_steps, logging, eval) may
+  change when a run is continued."""
+  path = os.path.join(workdir, 'config.json')
+  if not os.path.exists(path):
+    return
+  with open(path) as f:
+    old = _flat(json.load(f))
+  new = _flat(json.loads(config.to_json()))
+  relevant = lambda k: any(k == p or k.startswith(p + '.') for p in SHAPE_KEYS)
+  diff = sorted(k for k in set(old) | set(new) if relevant(k) and old.get(k) != new.get(k))
+  if diff:
+    raise ConfigError(f'{workdir} holds a run with another config: '
+                      + ', '.join(f'config.{k} {old.get(k)!r} there, {new.get(k)!r} now'
+                                  for k in diff)
+                      + ' (use another --workdir)')
+
+
+class NonFiniteError(FloatingPointError):
+  pass
+
+
+def check_finite(step: int, metrics: dict):
+  """Stops a run whose loss or gradient norm is not finite (NaN data, a diverging step), naming
+  the step and every loss term; the state of that step is never checkpointed."""
+  if all(np.isfinite(float(metrics[k])) for k in ('loss', 'grad_norm') if k in metrics):
+    return
+  terms = ', '.join(f'{k} {float(v):.4g}' for k, v in sorted(metrics.items()))
+  raise NonFiniteError(f'step {step}: non-finite loss or gradient ({terms}); stopped, this '
+                       'step is not checkpointed (the shards are checked when opened: look for '
+                       'a diverging configuration)')
+
+
 def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: int = None):
   """Trains per `config` in `workdir`; returns the final validation metrics (dict).
 
@@ -44,19 +95,34 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   """
   check_config(config)
   lead = jax.process_index() == 0
-  os.makedirs(workdir, exist_ok=True)
-  if lead:
-    with open(os.path.join(workdir, 'config.json'), 'w') as f:
-      f.write(config.to_json(indent=1))
+  check_workdir_config(config, workdir)        # before anything is written
   mesh = sharding.make_mesh()
   train_src = pipeline.make_source(config, 'train', progress=progress and lead)
   val_src = pipeline.make_source(config, 'val', progress=progress and lead)
   model, state, tx, num_steps, pretrain_steps = build(config, train_src)
   it = pipeline.train_iterator(train_src, config)
 
-  ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints,
-                     config.train.async_checkpoints)
+  ckpt_dir = os.path.join(workdir, 'checkpoints')
+  final_path = os.path.join(workdir, 'final_metrics.json')
   start = 0
+  if os.path.isdir(ckpt_dir):
+    ckpt = Checkpoints(ckpt_dir, config.train.keep_checkpoints, False)
+    latest = ckpt.latest_step()
+    if latest is not None and latest >= num_steps and os.path.exists(final_path):
+      with open(final_path) as f:
+        final = json.load(f)
+      state, _ = ckpt.restore(state)
+      ckpt.close()
+      if lead and progress:
+        print(f'{workdir}: finished at step {latest}; nothing to do and nothing written (to '
+              f'train on, raise --config.train.num_steps above {latest})')
+      return final, (model, state)
+    ckpt.close()
+  os.makedirs(workdir, exist_ok=True)
+  if lead:
+    with open(os.path.join(workdir, 'config.json'), 'w') as f:
+      f.write(config.to_json(indent=1))
+  ckpt = Checkpoints(ckpt_dir, config.train.keep_checkpoints, config.train.async_checkpoints)
   if ckpt.latest_step() is not None:
     state, data_state = ckpt.restore(state)
     it.set_state(data_state)
@@ -70,7 +136,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
                       donate_argnums=0) for s in ('pretrain', 'joint')}
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps)
   eval_key = jax.random.key(config.seed + 1)
-  log = MetricLogger(workdir, enabled=lead)
+  # a run restarting at step s logs steps > s (and step 0 when s = 0) again
+  log = MetricLogger(workdir, enabled=lead, resume_step=start if start else -1)
   val = {}
   if start == 0:
     val = validate(eval_fn, state.params, val_src, config, eval_key)
@@ -84,6 +151,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     batch = sharding.shard_batch(next(it), mesh)
     state, metrics = steps[stage](state, batch)
     step += 1
+    check_finite(step, jax.device_get(metrics))     # before anything of this step is saved
     bar.update()
     if step % config.train.log_every == 0 or step == num_steps:
       m = {k: float(v) for k, v in jax.device_get(metrics).items()}

@@ -36,3 +36,37 @@ def test_missing_map_file_is_named(tmp_path):
     shutil.copy(f, tmp_path)
   with pytest.raises(ValueError, match='expected one scenario_.*parquet and one log_map_archive'):
     load_av2(str(tmp_path))
+
+
+def _copy(tmp_path):
+  d = tmp_path / 'scn'
+  shutil.copytree(DIRS[0], d)
+  return d, glob.glob(str(d / '*.parquet'))[0], glob.glob(str(d / '*.json'))[0]
+
+
+def test_bad_av2_inputs_are_clear_errors_naming_the_file(tmp_path):
+  import json
+
+  import pyarrow.parquet as pq
+  d, parquet, mapf = _copy(tmp_path)
+  table = pq.read_table(parquet)
+  pq.write_table(table.slice(0, 0), parquet)                        # 0 rows
+  with pytest.raises(ValueError, match=f'{parquet}: the scenario has no rows'):
+    load_av2(str(d))
+  rows = table.slice(0, 5)
+  import pyarrow as pa
+  pq.write_table(pa.concat_tables([table, rows]), parquet)          # duplicate rows
+  with pytest.raises(ValueError, match=f'{parquet}: 5 duplicate .track_id, timestep. rows'):
+    load_av2(str(d))
+  pq.write_table(table, parquet)
+  text = open(mapf).read()
+  for bad in ('', text[:len(text) // 2]):                           # empty / truncated JSON
+    open(mapf, 'w').write(bad)
+    with pytest.raises(ValueError, match=f'{mapf}: not a valid map JSON'):
+      load_av2(str(d))
+  amap = json.loads(text)
+  lane = next(iter(amap['lane_segments']))
+  del amap['lane_segments'][lane]['centerline']
+  open(mapf, 'w').write(json.dumps(amap))
+  with pytest.raises(ValueError, match=f'{mapf}: lane segment {lane} has no centerline'):
+    load_av2(str(d))

@@ -62,3 +62,20 @@ def test_cli_writes_scene_files(tmp_path):
   from jaxplan.data.scene_io import load_scene
   back = load_scene(tmp_path / files[0])
   np.testing.assert_array_equal(back.tracks, generate_scene(5).tracks)
+
+
+def test_bad_generator_arguments_are_one_line_errors(tmp_path, capsys):
+  with pytest.raises(ValueError, match="unknown layout 'roundabout'; known: .*junction4"):
+    generate_scene(0, layout='roundabout')
+  with pytest.raises(ValueError, match='seed must be an integer >= 0'):
+    generate_scene(-5)
+  with pytest.raises(ValueError, match='duration must be >'):
+    generate_scene(0, duration=0.0)
+  for args, msg in ((['--seed', '-5'], '--seed must be >= 0'),
+                    (['--duration', '0'], '--duration must be > 2.0'),
+                    (['--num', '0'], '--num must be >= 1')):
+    with pytest.raises(SystemExit) as e:
+      synthetic_main(['--out', str(tmp_path)] + args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert msg in err and 'Traceback' not in err

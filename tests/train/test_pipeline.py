@@ -118,3 +118,68 @@ def test_checkpoints_keep_latest_and_best(tmp_path):
   np.testing.assert_array_equal(restored['w'], state['w'] + 4)
   assert data == {'next_index': 4}
   ck.close()
+
+
+def _copy_shard(tiny, tmp_path, name='a.npz'):
+  import shutil
+  d = tmp_path / 'shards'
+  d.mkdir(exist_ok=True)
+  shutil.copy(tiny['train_src'].paths[0], d / name)
+  return d, d / name
+
+
+def _shapes(tiny):
+  from jaxplan.data.features import FeatureConfig
+  from jaxplan.data.shards import expected_shapes
+  return expected_shapes(FeatureConfig.from_config(tiny['cfg'].data))
+
+
+def test_bad_shards_are_refused_at_open_naming_the_file(tiny, tmp_path):
+  """Truncated, corrupted inside, of another shape, or with NaN where valid: each stops the
+  source when it opens, with the file (and field / sample) named; NaN where masked is fine."""
+  from jaxplan.data.shards import ShardError
+  shapes = _shapes(tiny)
+  d, p = _copy_shard(tiny, tmp_path)
+  assert len(pipeline.ShardSource(str(d), shapes=shapes)) > 0
+  good = p.read_bytes()
+  p.write_bytes(good[:len(good) // 2])                            # truncated
+  with pytest.raises(ShardError, match=f'{p}: unreadable shard'):
+    pipeline.ShardSource(str(d), shapes=shapes)
+  bad = bytearray(good)                                           # a byte flipped inside
+  i = len(bad) // 3
+  bad[i] ^= 0xFF
+  p.write_bytes(bytes(bad))
+  with pytest.raises(ShardError, match=str(p)):
+    pipeline.ShardSource(str(d), shapes=shapes)
+  p.write_bytes(good)
+  arrays = dict(np.load(p))
+  np.savez(p, **{**arrays, 'agents': arrays['agents'][:, :, :5]})  # another history length
+  with pytest.raises(ShardError, match="field 'agents' has per-sample shape"):
+    pipeline.ShardSource(str(d), shapes=shapes)
+  nan = {**arrays, 'agents': arrays['agents'].copy()}
+  nan['agents'][0, 0, -1, 0] = np.nan                             # the EV, valid now
+  np.savez(p, **nan)
+  with pytest.raises(ShardError, match=r"non-finite 'agents' where valid \(sample 0"):
+    pipeline.ShardSource(str(d), shapes=shapes)
+  masked = {**arrays, 'agents': arrays['agents'].copy()}
+  pad = ~arrays['agents_valid']
+  masked['agents'][pad] = np.nan                                  # NaN only where invalid
+  np.savez(p, **masked)
+  assert len(pipeline.ShardSource(str(d), shapes=shapes)) == len(arrays['speed_limit'])
+
+
+def test_an_interrupted_write_leaves_no_file_the_reader_takes(tiny, tmp_path, monkeypatch):
+  from jaxplan.data import shards
+  d, p = _copy_shard(tiny, tmp_path)
+  samples = [read_shard(p)]
+
+  def boom(*a, **k):
+    raise KeyboardInterrupt
+  monkeypatch.setattr(np, 'savez_compressed', boom)
+  with pytest.raises(KeyboardInterrupt):
+    write_shard(d / 'b.npz', [type(samples[0])(**{f: getattr(samples[0], f)[0] for f in FIELDS})])
+  monkeypatch.undo()
+  left = sorted(x.name for x in d.iterdir())
+  assert 'b.npz' not in left and all(not n.endswith('.npz') or n == 'a.npz' for n in left), left
+  assert len(pipeline.ShardSource(str(d))) == len(read_shard(p).speed_limit)
+  assert shards.PARTIAL

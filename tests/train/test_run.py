@@ -64,6 +64,21 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
   fa = json.load(open(full / 'final_metrics.json'))
   fb = json.load(open(cut / 'final_metrics.json'))
   assert fa == fb
+  # the resumed run drops what the killed one logged after its checkpoint: no step repeats
+  import csv
+  keys = lambda d: [tuple(r[:3]) for r in list(csv.reader(open(d / 'metrics.csv')))[1:]]
+  assert len(set(keys(cut))) == len(keys(cut)) and set(keys(cut)) == set(keys(full))
+  # re-running a finished run says so and leaves every file as it was
+  before = {p: p.stat().st_mtime_ns for p in full.rglob('*') if p.is_file()}
+  r = subprocess.run(_train_cmd(full, tiny_cache), cwd=ROOT, env=_env(), capture_output=True,
+                     text=True, timeout=600)
+  assert r.returncode == 0 and 'finished at step 12' in r.stdout + r.stderr, r.stderr[-2000:]
+  assert json.load(open(full / 'final_metrics.json')) == fa
+  # a run with another model shape in the same workdir stops before writing, naming the key
+  r = subprocess.run(_train_cmd(full, tiny_cache, '--config.predictor.dim=8'), cwd=ROOT,
+                     env=_env(), capture_output=True, text=True, timeout=600)
+  assert r.returncode == 2 and 'config.predictor.dim 16 there, 8 now' in r.stderr, r.stderr[-2000:]
+  assert {p: p.stat().st_mtime_ns for p in full.rglob('*') if p.is_file()} == before
   assert (full / 'curves.png').stat().st_size > 1000 and (full / 'metrics.csv').exists()
   assert any(p.name.startswith('events') for p in (full / 'tensorboard').iterdir())
 
@@ -101,6 +116,28 @@ def test_bad_config_and_missing_data_are_clear_errors(tiny_cache, tmp_path):
                      cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
   assert r.returncode == 2 and 'missing' in r.stderr and 'does not exist' in r.stderr
   assert 'Traceback' not in r.stderr
+  # a typo in a config override: one line naming the key and the suggestion, nothing written
+  r = subprocess.run(_train_cmd(tmp_path / 'typo', tiny_cache, '--config.train.lerning_rate=1'),
+                     cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+  lines = r.stderr.strip().splitlines()
+  assert r.returncode == 2 and len(lines) == 1, r.stderr
+  assert "unknown config key 'lerning_rate'" in lines[0] and 'learning_rate' in lines[0]
+  assert not (tmp_path / 'typo').exists()
+
+
+def test_distributed_is_initialised_for_several_processes_only():
+  from jaxplan.train.sharding import initialize_distributed
+  calls = []
+
+  def fail():
+    calls.append(1)
+    raise ValueError('coordinator unreachable')
+  assert initialize_distributed({}, fail) is False and not calls          # single process
+  assert initialize_distributed({'SLURM_NTASKS': '1'}, fail) is False and not calls
+  with pytest.raises(RuntimeError, match='multi-process launch.*coordinator unreachable'):
+    initialize_distributed({'JAX_COORDINATOR_ADDRESS': '10.0.0.1:1234'}, fail)
+  assert calls == [1]
+  assert initialize_distributed({'SLURM_NTASKS': '4'}, lambda: None) is True
 
 
 def test_config_errors_name_the_key(tiny):

@@ -159,3 +159,13 @@ def test_learn_weights_false_trains_with_constant_weights(tiny):
   assert _group_norms(g)['weights'] == 0
   g = jax.grad(lambda p: sum(tiny['model'].weights(p).values()))(tiny['params'])
   assert _group_norms(g)['weights'] > 0
+
+
+def test_a_non_finite_step_stops_the_run_naming_its_terms():
+  from jaxplan.train.loop import NonFiniteError, check_finite
+  check_finite(3, {'loss': np.float32(1.0), 'grad_norm': np.float32(2.0)})
+  with pytest.raises(NonFiniteError, match='step 7: non-finite.*denoise_loss nan'):
+    check_finite(7, {'loss': np.float32(np.nan), 'grad_norm': np.float32(1.0),
+                     'denoise_loss': np.float32(np.nan)})
+  with pytest.raises(NonFiniteError, match='step 2'):
+    check_finite(2, {'loss': np.float32(1.0), 'grad_norm': np.float32(np.inf)})
