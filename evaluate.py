@@ -28,13 +28,14 @@ def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
   from jaxplan.eval.run import evaluate
+  from jaxplan.train.checkpoint import CheckpointError
   from jaxplan.train.config_check import ConfigError, check_config
   try:
     check_config(FLAGS.config)
     abl = [a for a in FLAGS.ablation.split(',') if a] or None
     evaluate(FLAGS.config, FLAGS.workdir, abl, FLAGS.closed_loop, FLAGS.out,
              checkpoint=FLAGS.checkpoint)
-  except (ConfigError, FileNotFoundError, ValueError) as e:
+  except (ConfigError, FileNotFoundError, ValueError, CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
 

@@ -27,11 +27,12 @@ def main(argv):
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
   from jaxplan.data.shards import ShardError
+  from jaxplan.train.checkpoint import CheckpointError
   from jaxplan.train.config_check import ConfigError
   from jaxplan.train.loop import train_and_evaluate
   try:
     final, _ = train_and_evaluate(FLAGS.config, FLAGS.workdir)
-  except (ConfigError, FileNotFoundError, ShardError, FloatingPointError) as e:
+  except (ConfigError, FileNotFoundError, ShardError, FloatingPointError, CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)
   print('final validation: ' + ', '.join(f'{k} {v:.4g}' for k, v in final.items()))

@@ -44,6 +44,7 @@ class Outcome(NamedTuple):
   predictions: Optional[jax.Array]   # [B, M, A, T, 5] predicted states or None
   converged: jax.Array               # [B] float (1 where the planner converged; 1 without one)
   init: Optional[jax.Array] = None   # [B, T, 2] the planner's initial controls (None: no planner)
+  ok: Optional[jax.Array] = None     # [B] bool: the planner's inputs were usable (PlanResult.ok)
 
 
 def _samples(model, params, batch, key, num_samples, ddim_steps):
@@ -105,7 +106,7 @@ def ours(model, params, batch, key, num_samples, ddim_steps):
   actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
   u0 = _ours_u0(model, params, actions, states, batch)
   res, _ = model.plan(params, batch, actions, model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 def no_init(model, params, batch, key, num_samples, ddim_steps):
@@ -113,7 +114,7 @@ def no_init(model, params, batch, key, num_samples, ddim_steps):
   b, _, _, t, _ = actions.shape
   u0 = jnp.zeros((b, t, 2))
   res, _ = model.plan(params, batch, actions, model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 def dipp(model, params, batch, key, num_samples, ddim_steps):
@@ -121,7 +122,7 @@ def dipp(model, params, batch, key, num_samples, ddim_steps):
   one = _medoid_actions(actions, states, batch)                        # [B, 1, A, T, 5]
   u0 = _ours_u0(model, params, actions, states, batch)
   res, _ = model.plan(params, batch, one, model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 def il(model, params, batch, key, num_samples, ddim_steps):
@@ -145,7 +146,7 @@ def ctrv_planner(model, params, batch, key, num_samples, ddim_steps):
   t = batch.future.shape[2]
   pred = ctrv(batch, t, model.planner.dt)[:, None]                     # [B, 1, A, T, 5]
   res = _plan_states(model, params, batch, pred, u0)
-  return Outcome(res.states, pred, res.converged.astype(jnp.float32), u0)
+  return Outcome(res.states, pred, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 def logged_future(batch):
@@ -166,7 +167,7 @@ def oracle(model, params, batch, key, num_samples, ddim_steps):
   u0 = _ours_u0(model, params, actions, states, batch)
   logged = logged_future(batch)
   res = _plan_states(model, params, batch, logged, u0)
-  return Outcome(res.states, logged, res.converged.astype(jnp.float32), u0)
+  return Outcome(res.states, logged, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,

@@ -39,12 +39,17 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
     res[name], res[name + '_valid'] = value.astype(jnp.float32), valid
 
   every = jnp.ones(plan.shape[0], bool)
+  # a scene the planner could not plan for (non-finite input of a valid entity, degenerate
+  # route) counts as a collision: never as collision-free
+  failed = jnp.zeros_like(every) if out.ok is None else ~out.ok
   hit, first = M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
                            batch.agents_size[:, 1:], sa_valid, 'box')
-  put('collision', hit, every)
+  put('collision', hit | failed, every)
   put('collision_step', first, every)
-  put('collision_ahead', M.collision_ahead(plan, batch.agents_size[:, 0], batch.future[:, 1:],
-                                           batch.agents_size[:, 1:], sa_valid), every)
+  put('collision_ahead', failed | M.collision_ahead(
+      plan, batch.agents_size[:, 0], batch.future[:, 1:], batch.agents_size[:, 1:], sa_valid),
+      every)
+  put('planner_failed', failed, every)
   put('collision_circle', M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
                                       batch.agents_size[:, 1:], sa_valid, 'circle')[0], every)
   put('off_route', M.off_route(plan[..., :2], batch.route), every)

@@ -2,14 +2,20 @@
 validation loss are kept; `restore` resumes exactly where the last finished save left off;
 `load_trained` gives evaluation a trained run's model and parameters."""
 import os
+import sys
 
 import jax
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
 
 
+class CheckpointError(RuntimeError):
+  pass
+
+
 class Checkpoints:
   def __init__(self, directory: str, keep: int, async_save: bool = True):
+    self.directory = os.path.abspath(directory)
     options = ocp.CheckpointManagerOptions(
         enable_async_checkpointing=async_save,
         best_fn=lambda m: m['val_loss'], best_mode='min',
@@ -31,14 +37,34 @@ class Checkpoints:
                                                     data=ocp.args.JsonSave(data_state)),
                       metrics={'val_loss': float(val_loss)})
 
-  def restore(self, abstract_state, step=None):
-    """(state, data_state) of `step` (default: the latest), shaped and sharded like
-    `abstract_state` (a pytree of arrays or ShapeDtypeStructs)."""
-    step = self.latest_step() if step is None else step
+  def restore(self, abstract_state, step=None, quarantine: bool = False):
+    """(state, data_state, step) of `step`, or by default of the newest intact checkpoint,
+    shaped and sharded like `abstract_state` (a pytree of arrays or ShapeDtypeStructs).
+
+    A damaged checkpoint (truncated data file, missing metadata) is skipped with a one-line
+    warning naming its step; with `quarantine` (training, which will save that step again) its
+    folder is renamed to <step>.damaged so it is never read again. No intact one:
+    CheckpointError, one line."""
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-    r = self.manager.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
-    return r.state, r.data
+    steps = [step] if step is not None else sorted(self.manager.all_steps(), reverse=True)
+    damaged = []
+    for s in steps:
+      try:
+        r = self.manager.restore(s, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
+      except Exception as e:  # noqa: BLE001 (orbax raises many kinds for a damaged step)
+        reason = ' '.join(str(e).split())[:160]
+        damaged.append(s)
+        print(f'warning: {self.directory}: checkpoint step {s} is damaged '
+              f'({type(e).__name__}: {reason}); trying an older one', file=sys.stderr)
+        if quarantine:
+          os.replace(os.path.join(self.directory, str(s)),
+                     os.path.join(self.directory, f'{s}.damaged'))
+        continue
+      if damaged and quarantine and hasattr(self.manager, 'reload'):
+        self.manager.reload()
+      return r.state, r.data, s
+    raise CheckpointError(f'{self.directory}: no intact checkpoint (damaged steps: {damaged})')
 
   def wait(self):
     self.manager.wait_until_finished()
@@ -59,6 +85,9 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
   if step is None:
     raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '
                             f'--config ... --workdir {workdir})')
-  state, _ = ckpt.restore(state, step)
+  if which == 'best':
+    state, _, step = ckpt.restore(state, step)
+  else:                                   # the newest intact one
+    state, _, step = ckpt.restore(state)
   ckpt.close()
   return model, state.params, step

@@ -111,7 +111,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     if latest is not None and latest >= num_steps and os.path.exists(final_path):
       with open(final_path) as f:
         final = json.load(f)
-      state, _ = ckpt.restore(state)
+      state, _, _ = ckpt.restore(state)
       ckpt.close()
       if lead and progress:
         print(f'{workdir}: finished at step {latest}; nothing to do and nothing written (to '
@@ -124,7 +124,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
       f.write(config.to_json(indent=1))
   ckpt = Checkpoints(ckpt_dir, config.train.keep_checkpoints, config.train.async_checkpoints)
   if ckpt.latest_step() is not None:
-    state, data_state = ckpt.restore(state)
+    state, data_state, _ = ckpt.restore(state, quarantine=True)
     it.set_state(data_state)
     start = int(state.step)
     if lead and progress:

@@ -134,3 +134,33 @@ def test_outputs_always_finite(seed, mode, keep):
   res = _plan(p, {k: jnp.float32(v) for k, v in w.items()})
   for arr in (res.controls, res.states, res.cost):
     assert np.all(np.isfinite(np.asarray(arr))), mode
+
+
+def test_plan_flags_every_scene_it_cannot_plan_for():
+  """ok (and converged) is False for a scene whose valid agent has a NaN size or future, whose
+  EV state or speed limit is NaN, or whose route has one distinct point; the other scenes of the
+  batch are unaffected, and check_plan_inputs names the field outside jit."""
+  from jaxplan.planner import check_plan_inputs
+  p = batch(crossing_problem(num_samples=4, num_crossing=1), 6)
+  p['agents_size'][1, 0, 0] = np.nan                  # valid agent 0: NaN length
+  p['agents'][2, 1, 0, 7, 1] = np.nan                 # valid agent 0, sample 1: NaN future
+  p['ev_state'][3, 3] = np.nan                        # NaN EV speed
+  p['speed_limit'][4] = np.nan
+  p['route'][5] = p['route'][5, :1]                   # every route point the same
+  p['agents'][0, :, 2] = np.nan                       # an invalid agent: NaN is fine there
+  res = _plan(p, W, iterations=3)
+  np.testing.assert_array_equal(np.asarray(res.ok), [True, False, False, False, False, False])
+  assert not np.asarray(res.converged[1:]).any()
+  assert np.isfinite(np.asarray(res.states[0])).all()
+  args = lambda q: (q['ev_state'], q['u0'], q['agents'], q['agents_size'], q['agents_valid'],
+                    q['route'], q['speed_limit'], q['ev_size'])
+  good = {k: v[:1] for k, v in p.items()}
+  check_plan_inputs(*args(good))
+  for i, msg in ((1, 'size of a valid agent'), (2, 'future of a valid agent'),
+                 (3, 'ev_state'), (4, 'speed_limit'), (5, 'fewer than two distinct points')):
+    with pytest.raises(ValueError, match=msg):
+      check_plan_inputs(*args({k: v[i:i + 1] for k, v in p.items()}))
+  with pytest.raises(ValueError, match='R >= 2'):
+    check_plan_inputs(*args(dict(good, route=good['route'][:, :1])))
+  with pytest.raises(ValueError, match='R >= 2'):
+    _plan(dict(good, route=good['route'][:, :1]), W, iterations=1)

@@ -114,9 +114,48 @@ def test_checkpoints_keep_latest_and_best(tmp_path):
   ck.wait()
   assert sorted(ck.manager.all_steps()) == [2, 4, 5]        # best (loss 1.0) + latest 2
   assert ck.best_step() == 2
-  restored, data = ck.restore(state, step=4)
+  restored, data, step = ck.restore(state, step=4)
   np.testing.assert_array_equal(restored['w'], state['w'] + 4)
-  assert data == {'next_index': 4}
+  assert data == {'next_index': 4} and step == 4
+  ck.close()
+
+
+@pytest.mark.parametrize('damage', ['truncate', 'metadata'])
+def test_a_damaged_latest_checkpoint_falls_back_to_the_newest_intact_one(tmp_path, capfd, damage):
+  import os
+  from jaxplan.train.checkpoint import CheckpointError
+  d = tmp_path / 'ck'
+  ck = Checkpoints(str(d), keep=3, async_save=False)
+  state = {'w': np.arange(300.0)}
+  for step in (1, 2, 3):
+    ck.save(step, {'w': state['w'] + step}, {'next_index': step}, float(step))
+  ck.wait()
+  ck.close()
+
+  def spoil(step):
+    files = [os.path.join(r, f) for r, _, fs in os.walk(d / str(step)) for f in fs]
+    if damage == 'metadata':
+      for f in files:
+        if os.path.basename(f) == '_METADATA':
+          os.remove(f)
+    else:                                          # the array data files of the state
+      for f in files:
+        if os.path.basename(os.path.dirname(f)) == 'd':
+          with open(f, 'r+b') as fh:
+            fh.truncate(os.path.getsize(f) // 3)
+  spoil(3)
+  ck = Checkpoints(str(d), keep=3, async_save=False)
+  restored, data, step = ck.restore(state)
+  assert step == 2 and data == {'next_index': 2}
+  np.testing.assert_array_equal(restored['w'], state['w'] + 2)
+  err = capfd.readouterr().err
+  assert 'checkpoint step 3 is damaged' in err and len(err.strip().splitlines()) == 1
+  ck.close()
+  spoil(2)
+  spoil(1)
+  ck = Checkpoints(str(d), keep=3, async_save=False)
+  with pytest.raises(CheckpointError, match=r'no intact checkpoint \(damaged steps: \[3, 2, 1\]'):
+    ck.restore(state)
   ck.close()
 
 
