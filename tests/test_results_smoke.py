@@ -18,7 +18,7 @@ def test_results_pipeline_smoke(tmp_path):
   r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
                       '--ablations', 'ours,dipp', '--workdir', str(tmp_path / 'w'),
                       '--out', str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
-                     timeout=900)
+                     timeout=1800)   # loaded 2-core CI: the run is ~4-8 min alone
   assert r.returncode == 0, r.stderr[-4000:]
   text = out.read_text()
   for needle in ('## Open loop (Table III): methods', '## Open loop (Table V): ablations',
