@@ -16,6 +16,9 @@ X, Y, HEADING, VX, VY, LENGTH, WIDTH, HEIGHT, VALID, TYPE = range(10)
 TRACK_CHANNELS = ('x', 'y', 'heading', 'vx', 'vy', 'length', 'width', 'height', 'valid', 'type')
 # Agent types (WOMD's numbering): 0 unset / other, 1 vehicle, 2 pedestrian, 3 cyclist.
 UNSET, VEHICLE, PEDESTRIAN, CYCLIST = 0, 1, 2, 3
+# m/s (25 mph): the urban speed limit assumed where a map carries none (AV2 maps; WOMD lanes whose
+# speed_limit_mph is 0)
+URBAN_SPEED_LIMIT = 25 * 0.44704
 
 
 def wrap_angle(a):

@@ -15,7 +15,7 @@ import os
 import numpy as np
 import pyarrow.parquet as pq
 
-from jaxplan.scene import CYCLIST, PEDESTRIAN, UNSET, VEHICLE, Lane, Scene
+from jaxplan.scene import CYCLIST, PEDESTRIAN, UNSET, URBAN_SPEED_LIMIT, VEHICLE, Lane, Scene
 
 TYPES = {'vehicle': VEHICLE, 'bus': VEHICLE, 'pedestrian': PEDESTRIAN, 'cyclist': CYCLIST,
          'motorcyclist': CYCLIST}
@@ -24,7 +24,7 @@ COLUMNS = ('track_id', 'object_type', 'timestep', 'position_x', 'position_y', 'h
            'velocity_x', 'velocity_y', 'scenario_id', 'num_timestamps')
 LANE_TYPES = {'VEHICLE': 2, 'BUS': 2, 'BIKE': 3}
 # AV2 maps carry no speed limits; urban 25 mph is assumed for every lane (documented choice).
-DEFAULT_SPEED_LIMIT = 25 * 0.44704
+DEFAULT_SPEED_LIMIT = URBAN_SPEED_LIMIT
 
 
 def load_av2(scenario_dir) -> Scene:

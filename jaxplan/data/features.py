@@ -11,7 +11,8 @@ from jaxplan.batch import Batch
 from jaxplan.data.lane_graph import build_lane_graph
 from jaxplan.data.layouts import resample
 from jaxplan.data.route import crop_route, route_polyline
-from jaxplan.scene import HEADING, LENGTH, TYPE, VEHICLE, VX, VY, WIDTH, X, Y, wrap_angle
+from jaxplan.scene import (HEADING, LENGTH, TYPE, URBAN_SPEED_LIMIT, VEHICLE, VX, VY, WIDTH, X, Y,
+                           wrap_angle)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +36,7 @@ class FeatureConfig:
   local_points: int = 100
   local_length: float = 50.0
   speed_lookahead: float = 100.0          # m of route ahead whose lanes set the speed limit
-  default_speed_limit: float = 25 * 0.44704   # m/s where no lane on the route has one (> 0)
+  default_speed_limit: float = URBAN_SPEED_LIMIT   # m/s where no lane on the route has one
 
   @classmethod
   def from_config(cls, data_cfg) -> 'FeatureConfig':

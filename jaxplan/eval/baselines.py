@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan import diffusion
-
 from jaxplan.planner import wrap_angle
 
 
@@ -171,4 +170,4 @@ def oracle(model, params, batch, key, num_samples, ddim_steps):
 
 
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,
-           'ctrv': ctrv_planner, 'no_init': no_init, 'swap_weights': ours, 'oracle': oracle}
+           'ctrv': ctrv_planner, 'no_init': no_init, 'oracle': oracle}

@@ -4,6 +4,6 @@ from jaxplan.planner.cvar import safety_gaps, top_k_mean, top_k_residuals
 from jaxplan.planner.dynamics import BicycleParams, bound_controls, rollout, wrap_angle
 from jaxplan.planner.frenet import Projection, project
 from jaxplan.planner.gauss_newton import Solution, SolveStats, solve
-from jaxplan.planner.plan import (PlanResult, check_plan_inputs, inputs_ok, make_residual_fn, plan,
+from jaxplan.planner.plan import (PlanResult, check_plan_inputs, input_checks, make_residual_fn, plan,
                                   solve_scene)
 from jaxplan.planner.problem import PlanContext, PlannerConfig, make_context

@@ -1,4 +1,5 @@
 """`plan`: the batched, jitted planner entry point, and the planner's cost assembly."""
+import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -20,57 +21,45 @@ class PlanResult(NamedTuple):
   ok: jax.Array = None  # [B] bool: every input of a valid entity finite, the route >= 2 points
 
 
-def route_ok(route, min_length: float = 1e-3):
-  """[...] bool: the route [..., R, 3] is finite and spans two distinct points (a route of one
-  point or of repeated points has no direction: every Frenet term would be 0)."""
-  finite = jnp.all(jnp.isfinite(route), axis=(-1, -2))
-  span = jnp.max(jnp.linalg.norm(route[..., :2] - route[..., :1, :2], axis=-1), axis=-1)
-  return finite & (span > min_length)
-
-
-def inputs_ok(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit, ev_size,
-              sample_valid):
-  """[B] bool: what `plan` promises to plan with: finite EV state, controls, speed limit and EV
-  size, a non-degenerate route, and for every valid agent in every valid sample a finite size
-  and future. Shapes as in `plan`."""
-  finite = lambda x, axes: jnp.all(jnp.isfinite(x), axis=axes)
-  ok = finite(ev_state, -1) & finite(u0, (-1, -2)) & jnp.isfinite(speed_limit)
-  ok &= finite(ev_size, -1) & route_ok(route)
-  agent_ok = finite(agents, (-1, -2))                                 # [B, M, N]
-  used = agents_valid[:, None, :] & sample_valid[:, :, None]
-  ok &= jnp.all(agent_ok | ~used, axis=(-1, -2))
-  ok &= jnp.all(finite(agents_size, -1) | ~agents_valid, axis=-1)
-  return ok
+def input_checks(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit, ev_size,
+                 sample_valid, xp=jnp) -> dict:
+  """What `plan` needs to plan a scene, as {what is wrong: [B] bool (True = fine)}: finite EV
+  state, controls, speed limit, EV size and route, a route spanning two distinct points (one
+  point, or one repeated, has no direction: every Frenet term would be 0), and a finite future
+  and size for every valid agent in every valid sample. Shapes as in `plan`; xp = jnp (inside
+  jit) or np."""
+  finite = lambda x, axes: xp.all(xp.isfinite(x), axis=axes)
+  used = agents_valid[:, None, :] & sample_valid[:, :, None]          # [B, M, N]
+  span = xp.max(xp.linalg.norm(route[..., :2] - route[..., :1, :2], axis=-1), axis=-1)
+  return {
+      'non-finite ev_state': finite(ev_state, -1),
+      'non-finite initial controls u0': finite(u0, (-1, -2)),
+      'non-finite speed_limit': xp.isfinite(speed_limit),
+      'non-finite ev_size': finite(ev_size, -1),
+      'non-finite route': finite(route, (-1, -2)),
+      'route has fewer than two distinct points': span > 1e-3,
+      'non-finite future of a valid agent': xp.all(finite(agents, (-1, -2)) | ~used,
+                                                    axis=(-1, -2)),
+      'non-finite size of a valid agent': xp.all(finite(agents_size, -1) | ~agents_valid, -1),
+  }
 
 
 def check_plan_inputs(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit,
                       ev_size, sample_valid=None):
-  """Checks `plan`'s inputs outside jit (numpy), raising ValueError that names the field and the
-  first bad scene / index. Inside jit, `plan` reports the same conditions as PlanResult.ok."""
-  ev_state, u0, agents, route = (np.asarray(x) for x in (ev_state, u0, agents, route))
-  agents_size, agents_valid = np.asarray(agents_size), np.asarray(agents_valid, bool)
-  speed_limit, ev_size = np.asarray(speed_limit), np.asarray(ev_size)
-  b, m = agents.shape[:2]
-  sample_valid = np.ones((b, m), bool) if sample_valid is None else np.asarray(sample_valid, bool)
+  """Checks `plan`'s inputs outside jit (numpy), raising ValueError that names what is wrong and
+  the first bad scene. Inside jit, `plan` reports the same `input_checks` as PlanResult.ok."""
+  route, agents = np.asarray(route), np.asarray(agents)
   if route.ndim != 3 or route.shape[1] < 2:
     raise ValueError(f'plan: route must be [B, R >= 2, 3], got shape {route.shape}')
-
-  def need(cond, what):
-    bad = np.argwhere(~np.asarray(cond))
+  b, m = agents.shape[:2]
+  sample_valid = np.ones((b, m), bool) if sample_valid is None else np.asarray(sample_valid, bool)
+  checks = input_checks(np.asarray(ev_state), np.asarray(u0), agents, np.asarray(agents_size),
+                        np.asarray(agents_valid, bool), route, np.asarray(speed_limit),
+                        np.asarray(ev_size), sample_valid, xp=np)
+  for what, ok in checks.items():
+    bad = np.flatnonzero(~ok)
     if bad.size:
-      raise ValueError(f'plan: {what} (scene/index {tuple(int(i) for i in bad[0])})')
-  need(np.isfinite(ev_state).all(-1), 'non-finite ev_state')
-  need(np.isfinite(u0).all((-1, -2)), 'non-finite initial controls u0')
-  need(np.isfinite(speed_limit), 'non-finite speed_limit')
-  need(np.isfinite(ev_size).all(-1), 'non-finite ev_size')
-  need(np.isfinite(route).all((-1, -2)), 'non-finite route')
-  span = np.max(np.linalg.norm(route[..., :2] - route[..., :1, :2], axis=-1), axis=-1)
-  need(span > 1e-3, 'route has fewer than two distinct points')
-  used = agents_valid[:, None, :] & sample_valid[:, :, None]
-  need(np.isfinite(agents).all((-1, -2)) | ~used, 'non-finite future of a valid agent '
-       '(scene, sample, agent)')
-  need(np.isfinite(agents_size).all(-1) | ~agents_valid, 'non-finite size of a valid agent '
-       '(scene, agent)')
+      raise ValueError(f'plan: {what} (scene {int(bad[0])})')
 
 
 def make_residual_fn(cfg: PlannerConfig, terms=None):
@@ -257,7 +246,8 @@ def plan(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit, we
 
   sol, states = jax.vmap(one)(ev_state, u0, agents, agents_size, agents_valid, route,
                               speed_limit, ev_size, sample_valid, stop_s)
-  ok = inputs_ok(ev_state, u0, agents, agents_size, jnp.asarray(agents_valid, bool), route,
-                 speed_limit, ev_size, jnp.asarray(sample_valid, bool))
-  ok &= jnp.all(jnp.isfinite(states), axis=(-1, -2))
+  checks = input_checks(ev_state, u0, agents, agents_size, jnp.asarray(agents_valid, bool),
+                        route, speed_limit, ev_size, jnp.asarray(sample_valid, bool))
+  ok = functools.reduce(jnp.logical_and, checks.values(),
+                        jnp.all(jnp.isfinite(states), axis=(-1, -2)))
   return PlanResult(sol.u, states, sol.cost, sol.converged & ok, sol.stats.cost, ok)

@@ -80,14 +80,10 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
   from jaxplan.train.state import build
   model, state, _, _, _ = build(config, source)
   ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
-  step = ckpt.best_step() if which == 'best' else None
-  step = ckpt.latest_step() if step is None else step      # runs saved without metrics
-  if step is None:
+  if ckpt.latest_step() is None:
     raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '
                             f'--config ... --workdir {workdir})')
-  if which == 'best':
-    state, _, step = ckpt.restore(state, step)
-  else:                                   # the newest intact one
-    state, _, step = ckpt.restore(state)
+  # 'best' falls back to the newest intact checkpoint for runs saved without metrics
+  state, _, step = ckpt.restore(state, ckpt.best_step() if which == 'best' else None)
   ckpt.close()
   return model, state.params, step

@@ -78,7 +78,9 @@ class NonFiniteError(FloatingPointError):
 
 def check_finite(step: int, metrics: dict):
   """Stops a run whose loss or gradient norm is not finite (NaN data, a diverging step), naming
-  the step and every loss term; the state of that step is never checkpointed."""
+  the step and every loss term; the state of that step is never checkpointed.
+  metrics: the step's metrics (device arrays or numbers)."""
+  metrics = jax.device_get(metrics)
   if all(np.isfinite(float(metrics[k])) for k in ('loss', 'grad_norm') if k in metrics):
     return
   terms = ', '.join(f'{k} {float(v):.4g}' for k, v in sorted(metrics.items()))
@@ -146,12 +148,15 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
              unit='step')
   t_last, n_last = time.perf_counter(), start
   step = start
+  pending = None
   while step < num_steps:
     stage = 'pretrain' if step < pretrain_steps else 'joint'
     batch = sharding.shard_batch(next(it), mesh)
     state, metrics = steps[stage](state, batch)
+    if pending is not None:   # the previous step's loss, read while this step runs (no stall)
+      check_finite(*pending)
     step += 1
-    check_finite(step, jax.device_get(metrics))     # before anything of this step is saved
+    pending = (step, metrics)
     bar.update()
     if step % config.train.log_every == 0 or step == num_steps:
       m = {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -161,7 +166,10 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
       t_last, n_last = now, step
       log.write(step, 'train', m)
       bar.set_postfix(stage=stage, loss=f"{m['loss']:.3f}", sps=f"{m['steps_per_s']:.1f}")
-    if step % config.train.eval_every == 0 or step == num_steps:
+    evaluate_now = step % config.train.eval_every == 0 or step == num_steps
+    if evaluate_now or step % config.train.checkpoint_every == 0:
+      check_finite(step, metrics)                   # never validate or save a non-finite step
+    if evaluate_now:
       val = validate(eval_fn, state.params, val_src, config, eval_key)
       log.write(step, 'val', val)
       bar.write(f'step {step}: ' + ', '.join(f'{k} {v:.3f}' for k, v in val.items()))
