@@ -94,13 +94,15 @@ def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
     assert o['batch_shards'] == 4
     assert o['max_param_update'] > 1e-6                          # the step did something
     # float64 (see multidevice_check.py): only the order of operations differs, ~1e-16 per
-    # operation. The gradients pass through ill-conditioned pieces (damped Gauss-Newton solves
-    # with condition numbers up to ~1e8, masked softmaxes, cancelling sums), which can amplify
-    # that to ~1e-8 relative; the bounds below leave two orders of magnitude on top. In float32
-    # the same check needed 2-5 % (discrete choices flipping on a 1-ulp difference).
+    # operation. The joint terms pass through two damped Gauss-Newton solves (condition numbers
+    # up to ~1e8) and the gradients through sums whose terms cancel, which amplify that to
+    # ~1e-8 .. 1e-7 relative (measured here: cost 3e-8, gradient norm 5e-8, parameters 8e-7 of
+    # the update). A sharding bug (a shard dropped, counted twice, a mean over the wrong size)
+    # moves them by O(1 / shards) = 25 %. The bounds sit between: two orders above rounding,
+    # four below a bug. In float32 the check needed 2-5 % (discrete choices flip on one ulp).
     for name, (one, four) in o['terms'].items():
-      np.testing.assert_allclose(four, one, rtol=1e-6, atol=1e-9, err_msg=f'{stage} {name}')
-    np.testing.assert_allclose(o['loss_4'], o['loss_1'], rtol=1e-6, err_msg=stage)
+      np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-9, err_msg=f'{stage} {name}')
+    np.testing.assert_allclose(o['loss_4'], o['loss_1'], rtol=1e-5, err_msg=stage)
     assert o['max_param_diff'] <= 1e-4 * o['max_param_update'], (stage, o)
     assert o['dtype'] == 'float64'
 
