@@ -172,6 +172,19 @@ def train_iterator(source, cfg, process_index=None, process_count=None):
   return iter(ds.to_iter_dataset())
 
 
+def batch_files(source, cfg, step: int) -> list:
+  """The shard files (and sample positions in them) of the global batch of training step
+  `step` (1-based) of `train_iterator` on `source`: the same shuffle, read as indices only.
+  Returns sorted 'file: samples [i, ...]' strings (for error messages)."""
+  order = grain.MapDataset.range(len(source)).shuffle(seed=cfg.input.shuffle_seed).repeat(None)
+  idx = np.asarray(order.batch(cfg.batch_size)[step - 1])
+  where = {}
+  for i in idx:
+    s = int(np.searchsorted(source.offsets, i, side='right')) - 1
+    where.setdefault(source.paths[s], []).append(int(i - source.offsets[s]))
+  return [f'{p}: samples {sorted(v)}' for p, v in sorted(where.items())]
+
+
 def eval_batches(source, batch_size: int, max_batches: int = -1):
   """Ordered batches of a split (the last one padded by repetition) with a validity mask.
 

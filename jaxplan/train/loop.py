@@ -6,6 +6,7 @@ minFDE over M DDIM samples, planning L2 of the test-setting planner) runs at ste
 `train.eval_every` steps and at the end; checkpoints every `train.checkpoint_every` steps and at
 the end. A workdir with a checkpoint resumes from it exactly (train state, RNG, data iterator).
 """
+import functools
 import json
 import os
 import time
@@ -76,17 +77,19 @@ class NonFiniteError(FloatingPointError):
   pass
 
 
-def check_finite(step: int, metrics: dict):
+def check_finite(step: int, metrics: dict, batch_files=None):
   """Stops a run whose loss or gradient norm is not finite (NaN data, a diverging step), naming
-  the step and every loss term; the state of that step is never checkpointed.
-  metrics: the step's metrics (device arrays or numbers)."""
+  the step, every loss term and the batch's source files; the state of that step is never
+  checkpointed. metrics: the step's metrics (device arrays or numbers); batch_files: optional
+  callable step -> list of 'file: samples [...]' (see `pipeline.batch_files`)."""
   metrics = jax.device_get(metrics)
   if all(np.isfinite(float(metrics[k])) for k in ('loss', 'grad_norm') if k in metrics):
     return
   terms = ', '.join(f'{k} {float(v):.4g}' for k, v in sorted(metrics.items()))
+  files = '; '.join(batch_files(step)) if batch_files is not None else 'unknown'
   raise NonFiniteError(f'step {step}: non-finite loss or gradient ({terms}); stopped, this '
-                       'step is not checkpointed (the shards are checked when opened: look for '
-                       'a diverging configuration)')
+                       f'step is not checkpointed; its batch came from {files} (the shards are '
+                       'checked when opened: look for a diverging configuration)')
 
 
 def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: int = None):
@@ -103,6 +106,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   val_src = pipeline.make_source(config, 'val', progress=progress and lead)
   model, state, tx, num_steps, pretrain_steps = build(config, train_src)
   it = pipeline.train_iterator(train_src, config)
+  files_of = functools.partial(pipeline.batch_files, train_src, config)
 
   ckpt_dir = os.path.join(workdir, 'checkpoints')
   final_path = os.path.join(workdir, 'final_metrics.json')
@@ -154,7 +158,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     batch = sharding.shard_batch(next(it), mesh)
     state, metrics = steps[stage](state, batch)
     if pending is not None:   # the previous step's loss, read while this step runs (no stall)
-      check_finite(*pending)
+      check_finite(*pending, batch_files=files_of)
     step += 1
     pending = (step, metrics)
     bar.update()
@@ -168,7 +172,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
       bar.set_postfix(stage=stage, loss=f"{m['loss']:.3f}", sps=f"{m['steps_per_s']:.1f}")
     evaluate_now = step % config.train.eval_every == 0 or step == num_steps
     if evaluate_now or step % config.train.checkpoint_every == 0:
-      check_finite(step, metrics)                   # never validate or save a non-finite step
+      check_finite(step, metrics, files_of)         # never validate or save a non-finite step
     if evaluate_now:
       val = validate(eval_fn, state.params, val_src, config, eval_key)
       log.write(step, 'val', val)

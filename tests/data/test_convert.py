@@ -1,10 +1,15 @@
 import glob
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
+from bench.reliability import child_pids, is_alive
 from jaxplan.batch import collate
 from jaxplan.data.convert import main as convert_main
 from jaxplan.data.features import FeatureConfig, make_samples
@@ -35,7 +40,8 @@ def test_real_data_converts_to_shards_shaped_like_synthetic(tmp_path, synthetic_
   assert json.load(open(out / 'summary.json'))['samples'] == 3
   again = convert_main(['--source', 'womd', '--input', os.path.join(REAL, 'waymo', '*.tfrecord'),
                         '--out', str(out)])
-  assert again['resumed'] == 1 and again['scenes'] == 0            # finished shards are skipped
+  assert again['run']['resumed'] == 2 and again['run']['scenes'] == 0   # both done: skipped
+  assert again['scenes'] == 1 and json.load(open(out / 'summary.json'))['samples'] == 3
   av = convert_main(['--source', 'av2', '--input', os.path.join(REAL, 'av2', '*'),
                      '--out', str(tmp_path / 'av2')])
   assert (av['scenes'], av['samples']) == (1, 5)
@@ -50,3 +56,66 @@ def test_synthetic_conversion_and_bad_input(tmp_path, synthetic_shapes):
   assert _shapes(b) == synthetic_shapes
   with pytest.raises(SystemExit):
     convert_main(['--source', 'womd', '--input', str(tmp_path / 'nothing*'), '--out', str(tmp_path)])
+
+
+def test_summary_accumulates_over_resumes_and_runs(tmp_path):
+  out = str(tmp_path / 'out')
+  first = convert_main(['--source', 'synthetic', '--num', '2', '--seed', '0', '--out', out])
+  again = convert_main(['--source', 'synthetic', '--num', '2', '--seed', '0', '--out', out])
+  assert again['run'] == {'inputs': 1, 'converted': 0, 'resumed': 1, 'scenes': 0, 'samples': 0}
+  assert (again['scenes'], again['samples']) == (first['scenes'], first['samples']) == (2, 6)
+  more = convert_main(['--source', 'synthetic', '--num', '1', '--seed', '5', '--out', out])
+  assert (more['run']['scenes'], more['scenes'], more['samples']) == (1, 3, 9)
+  on_disk = json.load(open(os.path.join(out, 'summary.json')))
+  assert (on_disk['inputs'], on_disk['scenes'], on_disk['samples']) == (2, 3, 9)
+
+
+def test_empty_input_is_reported_and_redone_once_it_changes(tmp_path):
+  empty = tmp_path / 'empty.tfrecord'
+  empty.write_bytes(b'')
+  out = str(tmp_path / 'out')
+  total = convert_main(['--source', 'womd', '--input', str(empty), '--out', out])
+  assert total['scenes'] == 0 and total['skipped'] == [f'{empty}: empty file (0 bytes)']
+  assert json.load(open(os.path.join(out, 'summary.json')))['skipped'] == total['skipped']
+  assert convert_main(['--source', 'womd', '--input', str(empty), '--out', out])['run'][
+      'resumed'] == 1
+  empty.write_bytes(b'\x00' * 5)                       # changed: converted again (and named)
+  total = convert_main(['--source', 'womd', '--input', str(empty), '--out', out])
+  assert total['run']['converted'] == 1 and 'truncated header' in total['skipped'][0]
+
+
+def test_unwritable_output_fails_before_parsing(tmp_path, monkeypatch, capsys):
+  from jaxplan.data import convert
+  blocker = tmp_path / 'a_file'
+  blocker.write_text('x')
+  parsed = []
+  monkeypatch.setattr(convert, 'convert_one', lambda job: parsed.append(job))
+  with pytest.raises(SystemExit) as e:
+    convert_main(['--source', 'synthetic', '--num', '1', '--out', str(blocker / 'out')])
+  err = capsys.readouterr().err.strip().splitlines()
+  assert e.value.code == 2 and not parsed
+  assert len(err) == 1 and 'cannot write to the output folder' in err[0] and 'a_file' in err[0]
+
+
+@pytest.mark.skipif(not os.path.isdir('/proc'), reason='needs /proc to find the pool workers')
+def test_sigterm_to_the_parent_stops_its_workers(tmp_path):
+  proc = subprocess.Popen([sys.executable, '-m', 'jaxplan.data.convert', '--source', 'synthetic',
+                           '--num', '2000', '--workers', '2', '--out', str(tmp_path / 'out')],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  deadline = time.time() + 120
+  workers = []
+  while len(workers) < 2 and time.time() < deadline and proc.poll() is None:
+    time.sleep(0.5)
+    workers = [k for k in child_pids(proc.pid)
+               if 'spawn_main' in open(f'/proc/{k}/cmdline').read()]
+  assert len(workers) == 2, 'the pool workers never started'
+  time.sleep(2)                                           # both are converting now
+  proc.send_signal(signal.SIGTERM)
+  assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+  deadline = time.time() + 20
+  while any(is_alive(w) for w in workers) and time.time() < deadline:
+    time.sleep(0.2)
+  survivors = [w for w in workers if is_alive(w)]
+  for w in survivors:                                     # never leave them running
+    os.kill(w, signal.SIGKILL)
+  assert not survivors, 'pool workers outlived their parent'

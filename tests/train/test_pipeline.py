@@ -86,6 +86,20 @@ def test_train_iterator_shuffles_by_seed_covers_epochs_and_resumes(tiny):
   assert [_ids(next(resumed)) for _ in range(3)] == expect
 
 
+def test_batch_files_name_the_shards_of_each_steps_batch(tiny):
+  src = _Src(10)
+  src.paths, src.offsets = ['a.npz', 'b.npz'], np.array([0, 4, 10])     # two shards: 4 + 6
+  cfg = _cfg(tiny, 3, seed=2)
+  it = pipeline.train_iterator(src, cfg)
+  for step in range(1, 6):                            # across an epoch boundary (10 / 3)
+    ids = _ids(next(it))
+    want = {}
+    for i in ids:
+      want.setdefault('a.npz' if i < 4 else 'b.npz', []).append(i if i < 4 else i - 4)
+    assert pipeline.batch_files(src, cfg, step) == [f'{p}: samples {sorted(v)}'
+                                                    for p, v in sorted(want.items())]
+
+
 def test_processes_read_disjoint_parts_of_the_same_global_batch(tiny):
   src = _Src(12)
   whole = pipeline.train_iterator(src, _cfg(tiny, 4), process_index=0, process_count=1)

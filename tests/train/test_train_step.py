@@ -167,5 +167,6 @@ def test_a_non_finite_step_stops_the_run_naming_its_terms():
   with pytest.raises(NonFiniteError, match='step 7: non-finite.*denoise_loss nan'):
     check_finite(7, {'loss': np.float32(np.nan), 'grad_norm': np.float32(1.0),
                      'denoise_loss': np.float32(np.nan)})
-  with pytest.raises(NonFiniteError, match='step 2'):
-    check_finite(2, {'loss': np.float32(1.0), 'grad_norm': np.float32(np.inf)})
+  with pytest.raises(NonFiniteError, match=r'step 2: .*batch came from x.npz: samples \[1\]'):
+    check_finite(2, {'loss': np.float32(1.0), 'grad_norm': np.float32(np.inf)},
+                 lambda step: [f'x.npz: samples [{step - 1}]'])
