@@ -1,9 +1,10 @@
 """Data speed and checks: scenes generated per second, samples built per second, and the
 multimodality / collision checks of the synthetic source.
 
-Run: python bench/data.py [--scenes 200]   -> bench/results/data.md
+Run: python bench/data.py [--scenes 200] [--collision_scenes 1000]   -> bench/results/data.md
 """
 import argparse
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -19,9 +20,15 @@ from jaxplan.data.features import FeatureConfig, make_samples  # noqa: E402
 from jaxplan.data.synthetic import generate_scene  # noqa: E402
 
 
+def _collides(seed):
+  return seed if sanity.ev_collision_steps(generate_scene(seed)) else None
+
+
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument('--scenes', type=int, default=200)
+  ap.add_argument('--collision_scenes', type=int, default=1000,
+                  help='seeds checked for a collision of the logged EV (all CPU cores)')
   ap.add_argument('--modes', type=int, default=60, help='junction scenes for the mode check')
   ap.add_argument('--out', default='bench/results/data.md')
   args = ap.parse_args()
@@ -62,6 +69,11 @@ def main():
   text += (f'\nOn these {args.scenes} scenes ({", ".join(f"{k} {v}" for k, v in sorted(layouts.items()))}): '
            f'EV collisions {coll}, agents overlapping at the first step {over}, max vehicle '
            f'|acc| {kin[:, 0].max():.2f} m/s^2, max |yaw rate| {kin[:, 1].max():.2f} rad/s.\n')
+  with mp.get_context('spawn').Pool(os.cpu_count() or 1) as pool:
+    bad = [s for s in pool.map(_collides, range(args.collision_scenes), chunksize=25)
+           if s is not None]
+  text += (f'\nLogged EV collisions over seeds 0..{args.collision_scenes - 1}: {len(bad)}'
+           + (f' (seeds {bad[:10]})' if bad else '') + '.\n')
   modes = []
   for seed in range(args.modes):
     past, m = sanity.future_endpoint_modes(seed, num_futures=6,

@@ -1,7 +1,16 @@
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+# One XLA compilation cache for the whole suite: both xdist workers and every train.py /
+# evaluate.py / bench subprocess compile the same programs (train steps, planners, evaluation),
+# which is most of the suite's time on 2 cores. A cached program is reused only for identical
+# HLO, compile options, devices and jax version, so no result can change; set before jax is
+# imported, and inherited by the subprocesses through the environment.
+os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.path.join(ROOT, '.jax_cache'))
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.5')
 
 import jax  # noqa: E402
 import jax.numpy as jnp

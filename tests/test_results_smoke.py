@@ -1,6 +1,8 @@
 """The results pipeline (bench/synthetic.py) at tiny size, so it cannot silently rot: one seed,
-two methods, both joint-stage recipes, the vanilla-IL network, closed loop with logged and
-reactive agents, the central-question tables and the real-data anecdotes."""
+two methods, one joint-stage recipe (the other is the same code with other values), the
+constant-weights run, closed loop with logged and reactive agents, the central-question tables
+and the real-data anecdotes. The vanilla-IL run (the ev_only pre-training that
+tests/train/test_train_step.py covers) is left out to save a training run."""
 import os
 import subprocess
 import sys
@@ -16,7 +18,8 @@ def test_results_pipeline_smoke(tmp_path):
   env = dict(os.environ, PYTHONPATH=ROOT)
   env.pop('XLA_FLAGS', None)
   r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
-                      '--ablations', 'ours,dipp', '--workdir', str(tmp_path / 'w'),
+                      '--ablations', 'ours,dipp', '--recipes', 'default', '--no_vanilla_il',
+                      '--workdir', str(tmp_path / 'w'),
                       '--out', str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
                      timeout=1800)   # loaded 2-core CI: the run is ~4-8 min alone
   assert r.returncode == 0, r.stderr[-4000:]
@@ -24,8 +27,8 @@ def test_results_pipeline_smoke(tmp_path):
   for needle in ('## Open loop (Table III): methods', '## Open loop (Table V): ablations',
                  '## Closed loop, log replay (Table IV)',
                  '## Closed loop, reactive agents (IDM', '| ours (M samples, CVaR) |',
-                 '| DIPP-style (one prediction: the medoid) |', '| Vanilla IL',
-                 'Recipe `diverse`', 'ours − dipp, all collisions (pp)', 'multimodal predictions',
+                 '| DIPP-style (one prediction: the medoid) |',
+                 'ours − dipp, all collisions (pp)', 'multimodal predictions',
                  'Closed loop (reactive agents), all collisions', '| step | seed 0 |',
                  '| no learnable cost function (trained with constant weights) |',
                  '## Paired differences from ours',

@@ -143,6 +143,9 @@ def _episode(log, sim, t0, stop, status, ahead=False):
          'collision_ahead': float(status == 'collision' and ahead),
          'off_route': float(status == 'off_route'),
          'steps': stop - t0, 'progress': float(steps.sum())}
+  vmin, has = M.min_speed(traj[None].astype(np.float32), np.ones((1, len(traj)), bool), log.dt)
+  out['min_speed'] = float(vmin[0]) if bool(has[0]) else float('nan')
+  out['reversing'] = float(out['min_speed'] < M.REVERSING_SPEED) if bool(has[0]) else float('nan')
   dyn = M.dynamics(traj[None, 1:].astype(np.float32), np.ones((1, stop - t0), bool), log.dt)
   hum = M.dynamics(logged[None, 1:, :3].astype(np.float32), log_ok[None, 1:], log.dt)
   for k in ('acc', 'jerk', 'lat_acc', 'lat_acc_curv'):
@@ -165,7 +168,8 @@ def _episode(log, sim, t0, stop, status, ahead=False):
 
 TABLE4 = (('Success %', 'success', 100.0), ('Collision %', 'collision', 100.0),
           ('Drove into %', 'collision_ahead', 100.0),
-          ('Off-route %', 'off_route', 100.0), ('Progress m', 'progress', 1.0),
+          ('Off-route %', 'off_route', 100.0), ('Reversing %', 'reversing', 100.0),
+          ('Progress m', 'progress', 1.0),
           ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
           ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@3s m', 'l2_3s', 1.0), ('L2@5s m', 'l2_5s', 1.0), ('L2@10s m', 'l2_10s', 1.0))
 

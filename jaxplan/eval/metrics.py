@@ -164,6 +164,24 @@ def dynamics(traj, valid, dt: float = 0.1):
   return out
 
 
+REVERSING_SPEED = -0.1   # m/s: a trajectory slower than this somewhere reverses
+
+
+def min_speed(traj, valid, dt: float = 0.1):
+  """The lowest forward speed of a trajectory, from positions only (so every method is judged
+  alike, as `dynamics`): the body-frame longitudinal velocity diff(xy) / dt . (cos, sin) of the
+  heading at the later step, negative where the trajectory moves backwards.
+
+  Args: traj [B, T, >=3] (x, y, heading), including the start where there is one; valid [B, T].
+  Returns: ([B] lowest speed over valid step pairs (m/s), [B] whether there was one).
+  """
+  vel = jnp.diff(traj[..., :2], axis=1) / dt                              # [B, T-1, 2]
+  th = traj[:, 1:, 2]
+  lon = vel[..., 0] * jnp.cos(th) + vel[..., 1] * jnp.sin(th)
+  ok = valid[:, 1:] & valid[:, :-1]
+  return jnp.where(ok, lon, jnp.inf).min(-1), ok.any(-1)
+
+
 def sample_diversity(samples_xy, final_valid):
   """How multimodal the predicted futures are: the largest, over agents valid at the final
   step, of the mean pairwise distance between the M samples' final positions. [B] (m).

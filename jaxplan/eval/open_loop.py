@@ -19,7 +19,7 @@ from jaxplan.model import PlanningModel
 
 # Table III of the paper, in its order: (column title, metric key, scale)
 TABLE3 = (('Collision %', 'collision', 100.0), ('Drove into %', 'collision_ahead', 100.0),
-          ('Off-route %', 'off_route', 100.0),
+          ('Off-route %', 'off_route', 100.0), ('Reversing %', 'reversing', 100.0),
           ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
           ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@1s m', 'plan_l2_1s', 1.0), ('L2@3s m', 'plan_l2_3s', 1.0),
           ('L2@5s m', 'plan_l2_5s', 1.0), ('minADE m', 'min_ade', 1.0),
@@ -55,6 +55,12 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
   put('off_route', M.off_route(plan[..., :2], batch.route), every)
   for k, (v, ok) in M.dynamics(plan, jnp.ones_like(ev_ok), model.planner.dt).items():
     put(k, v, ok)
+  # from the current pose (the EV frame's origin) through the plan
+  start = jnp.zeros_like(plan[:, :1, :3])
+  vmin, ok = M.min_speed(jnp.concatenate([start, plan[..., :3]], 1),
+                         jnp.ones((plan.shape[0], plan.shape[1] + 1), bool), model.planner.dt)
+  put('min_speed', vmin, ok)
+  put('reversing', vmin < M.REVERSING_SPEED, ok)
   for k, (v, ok) in M.dynamics(ev_gt, ev_ok, model.planner.dt).items():
     put('human_' + k, v, ok)
   for k, (v, ok) in M.planning_l2(plan[..., :2], ev_gt[..., :2], ev_ok).items():

@@ -38,9 +38,10 @@ def _collides(seed):
 
 
 @pytest.mark.slow
-def test_ev_log_has_no_collision_in_1000_scenes():
+def test_ev_log_has_no_collision_in_80_scenes():
+  """80 seeds the other tests do not use (bench/data.py checks 1000: ~10 CPU-minutes)."""
   with mp.get_context('spawn').Pool(os.cpu_count() or 1) as pool:
-    bad = [s for s in pool.map(_collides, range(1000), chunksize=25) if s is not None]
+    bad = [s for s in pool.map(_collides, range(5000, 5080), chunksize=10) if s is not None]
   assert bad == []
 
 

@@ -141,3 +141,20 @@ def test_sample_diversity():
   s = s.at[0, 2, 1, -1, 1].set(9.0)          # agent 1 (masked out): would give 6
   got = M.sample_diversity(s, jnp.asarray([[True, False]]))
   np.testing.assert_allclose(float(got[0]), 2.0, rtol=1e-6)
+
+
+def test_min_speed_is_negative_only_when_moving_backwards():
+  # forward 1 m per step, then 0.5 m back: 10, 10, -5 m/s; headings 0
+  fwd_back = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [1.5, 0, 0]], np.float32)
+  # facing -x and driving that way: forward at 10 m/s
+  facing_back = np.array([[0, 0, np.pi], [-1, 0, np.pi], [-2, 0, np.pi], [-3, 0, np.pi]],
+                         np.float32)
+  traj = jnp.asarray(np.stack([fwd_back, facing_back]))
+  valid = jnp.ones((2, 4), bool)
+  v, ok = M.min_speed(traj, valid, 0.1)
+  np.testing.assert_allclose(v, [-5.0, 10.0], rtol=1e-5)
+  assert np.asarray(ok).all() and float(v[0]) < M.REVERSING_SPEED < float(v[1])
+  v, ok = M.min_speed(traj, valid.at[0, 3].set(False), 0.1)     # the backward step is invalid
+  np.testing.assert_allclose(v[0], 10.0, rtol=1e-5)
+  v, ok = M.min_speed(traj, jnp.zeros((2, 4), bool).at[:, 0].set(True), 0.1)
+  assert not np.asarray(ok).any()
