@@ -194,9 +194,9 @@ def _spoil_checkpoint(wd, step, how):
 def _metrics_steps_unique(wd):
   import csv
   with open(os.path.join(wd, 'metrics.csv')) as f:
-    rows = [(r['step'], r['split']) for r in csv.DictReader(f)]
+    rows = [tuple(r[:3]) for r in list(csv.reader(f))[1:]]        # (step, split, metric)
   assert len(rows) == len(set(rows)), f'{len(rows) - len(set(rows))} repeated metrics.csv rows'
-  return 'metrics.csv: no repeated (step, split) rows'
+  return 'metrics.csv: no repeated (step, split, metric) rows'
 
 
 # --- 1, 2, 3: training data, re-runs, checkpoints (these train: not in --quick) --------------

@@ -3,6 +3,7 @@ validation loss are kept; `restore` resumes exactly where the last finished save
 `load_trained` gives evaluation a trained run's model and parameters."""
 import os
 import sys
+import threading
 
 import jax
 import orbax.checkpoint as ocp
@@ -37,6 +38,31 @@ class Checkpoints:
                                                     data=ocp.args.JsonSave(data_state)),
                       metrics={'val_loss': float(val_loss)})
 
+  @staticmethod
+  def _silence_stragglers():
+    """After a failed restore, orbax's reads still in flight finish on a closed asyncio loop
+    and each prints 'RuntimeError: Event loop is closed' (hundreds of tracebacks that bury
+    the one-line warning). Drops exactly those, for the rest of the process; every other
+    exception still reaches the previous hooks."""
+    if getattr(sys.excepthook, 'jaxplan_filter', False):
+      return
+    closed = lambda e: isinstance(e, RuntimeError) and str(e) == 'Event loop is closed'
+    old_sys, old_thread, old_unraisable = sys.excepthook, threading.excepthook, sys.unraisablehook
+
+    def sys_hook(kind, value, tb):
+      if not closed(value):
+        old_sys(kind, value, tb)
+
+    def thread_hook(args):
+      if not closed(args.exc_value):
+        old_thread(args)
+    def unraisable_hook(args):
+      if not closed(args.exc_value):
+        old_unraisable(args)
+    sys_hook.jaxplan_filter = True
+    sys.excepthook, threading.excepthook = sys_hook, thread_hook
+    sys.unraisablehook = unraisable_hook
+
   def restore(self, abstract_state, step=None, quarantine: bool = False):
     """(state, data_state, step) of `step`, or by default of the newest intact checkpoint,
     shaped and sharded like `abstract_state` (a pytree of arrays or ShapeDtypeStructs).
@@ -53,6 +79,7 @@ class Checkpoints:
         r = self.manager.restore(s, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
       except Exception as e:  # noqa: BLE001 (orbax raises many kinds for a damaged step)
+        self._silence_stragglers()
         reason = ' '.join(str(e).split())[:160]
         damaged.append(s)
         print(f'warning: {self.directory}: checkpoint step {s} is damaged '

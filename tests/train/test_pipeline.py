@@ -236,3 +236,23 @@ def test_an_interrupted_write_leaves_no_file_the_reader_takes(tiny, tmp_path, mo
   assert 'b.npz' not in left and all(not n.endswith('.npz') or n == 'a.npz' for n in left), left
   assert len(pipeline.ShardSource(str(d))) == len(read_shard(p).speed_limit)
   assert shards.PARTIAL
+
+
+def test_after_a_failed_restore_only_closed_loop_stragglers_are_silenced(monkeypatch, capsys):
+  """orbax's reads still in flight after a damaged restore each report 'Event loop is closed'
+  through sys.unraisablehook (hundreds of tracebacks, measured by bench/reliability.py); those
+  and only those are dropped."""
+  import sys
+  import types
+  seen = []
+  monkeypatch.setattr(sys, 'unraisablehook', lambda a: seen.append(str(a.exc_value)))
+  monkeypatch.setattr(sys, 'excepthook', lambda *a: seen.append(str(a[1])))
+  Checkpoints._silence_stragglers()
+  Checkpoints._silence_stragglers()                        # idempotent: one filter, not two
+  args = lambda e: types.SimpleNamespace(exc_value=e, exc_type=type(e), exc_traceback=None,
+                                         err_msg=None, object=None)
+  sys.unraisablehook(args(RuntimeError('Event loop is closed')))
+  sys.unraisablehook(args(RuntimeError('something else')))
+  sys.unraisablehook(args(ValueError('Event loop is closed')))
+  sys.excepthook(RuntimeError, RuntimeError('Event loop is closed'), None)
+  assert seen == ['something else', 'Event loop is closed']
