@@ -79,15 +79,16 @@ def snapshot(path):
 
 
 def first_line(stderr: str, stdout: str) -> str:
-  """What the user reads first: the 'error:' / 'warning:' line, a traceback as one line with
-  its length, else the first line printed (progress bars left out)."""
+  """What the user reads: a traceback as one line with its length, else the 'error:' line, else
+  the first 'warning:' line, else the first line printed (progress bars left out)."""
   lines = [ln.strip() for ln in stderr.replace('\r', '\n').splitlines()
            if ln.strip() and '%|' not in ln and 'it/s]' not in ln]
   if any(ln.startswith('Traceback') for ln in lines):
     return f'traceback ({len(lines)} lines): {lines[-1]}'
-  for ln in lines:
-    if ln.lower().startswith(('error', 'warning', 'fatal')) or ': error: ' in ln:
-      return ln
+  for prefixes in (('error', 'fatal'), ('warning',)):      # the error, else the first warning
+    for ln in lines:
+      if ln.lower().startswith(prefixes) or (prefixes[0] == 'error' and ': error: ' in ln):
+        return ln
   out = [ln.strip() for ln in stdout.splitlines() if ln.strip()]
   return (lines or out or [''])[0]
 

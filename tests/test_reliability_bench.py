@@ -16,3 +16,7 @@ def test_first_line_reports_tracebacks_and_argparse_errors():
   usage = 'usage: x.py [-h]\nx.py: error: --seed must be >= 0\n'
   assert reliability.first_line(usage, '') == 'x.py: error: --seed must be >= 0'
   assert reliability.first_line('', 'done\n') == 'done'
+  assert reliability.first_line('warning: step 3 damaged\nerror: none intact\n', '') == \
+      'error: none intact'
+  assert reliability.first_line('warning: step 3 damaged\n', 'resumed\n') == \
+      'warning: step 3 damaged'
