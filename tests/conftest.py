@@ -11,6 +11,13 @@ sys.path.insert(0, ROOT)
 # imported, and inherited by the subprocesses through the environment.
 os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.path.join(ROOT, '.jax_cache'))
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.5')
+# Compiling, not running, is most of the suite's time (tiny shapes, a few calls per program):
+# LLVM's optimisation level 0 halves XLA:CPU's compile time (the tiny joint step: 46 -> 26 s)
+# and runs ~2-4x slower. It changes code generation only, not the HLO, so results agree with
+# the default level to rounding, which every tolerance here already allows (CI and users run on
+# other CPUs). Subprocesses inherit it (tests.helpers.subprocess_env).
+SUITE_XLA_FLAGS = '--xla_backend_optimization_level=0'
+os.environ['XLA_FLAGS'] = SUITE_XLA_FLAGS
 
 import jax  # noqa: E402
 import jax.numpy as jnp

@@ -1,6 +1,20 @@
-"""Test fixtures: re-exports the planner's example problems, plus default weights."""
+"""Test fixtures: re-exports the planner's example problems, plus default weights, and the
+environment of the suite's subprocesses."""
+import os
+
 from jaxplan.planner.examples import batch, crossing_problem, curved_route, random_problem, straight_route  # noqa: F401
 
 
 WEIGHTS = dict(speed=1.0, acc=1.0, jerk=1.0, steer=1.0, steer_rate=1.0, lane_xy=2.0,
                lane_heading=10.0, red_light=10.0, safety=10.0)
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def subprocess_env(xla_flags: str = '', **kw) -> dict:
+  """The environment for a train.py / evaluate.py / bench subprocess: the repo on PYTHONPATH,
+  the suite's XLA flags (tests/conftest.py) plus `xla_flags`, any other variables from kw."""
+  from tests.conftest import SUITE_XLA_FLAGS
+  return dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=f'{SUITE_XLA_FLAGS} {xla_flags}'.strip(),
+              **kw)

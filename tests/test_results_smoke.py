@@ -9,14 +9,15 @@ import sys
 
 import pytest
 
+from tests.helpers import subprocess_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.mark.slow
 def test_results_pipeline_smoke(tmp_path):
   out = tmp_path / 'r.md'
-  env = dict(os.environ, PYTHONPATH=ROOT)
-  env.pop('XLA_FLAGS', None)
+  env = subprocess_env()
   r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
                       '--ablations', 'ours,dipp', '--recipes', 'default', '--no_vanilla_il',
                       '--workdir', str(tmp_path / 'w'),

@@ -11,6 +11,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
+from tests.helpers import subprocess_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
@@ -19,10 +21,8 @@ def _train_cmd(workdir, cache, *extra):
           '--workdir', str(workdir), f'--config.input.cache_dir={cache}', *extra]
 
 
-def _env(**kw):
-  env = dict(os.environ, PYTHONPATH=ROOT, **kw)
-  env.pop('XLA_FLAGS', None) if 'XLA_FLAGS' not in kw else None
-  return env
+def _env(xla_flags=''):
+  return subprocess_env(xla_flags)
 
 
 def _params(workdir, step):
@@ -39,8 +39,11 @@ def _leaves(tree):
 @pytest.mark.slow
 def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
   full, cut = tmp_path / 'full', tmp_path / 'cut'
-  p_full = subprocess.Popen(_train_cmd(full, tiny_cache), cwd=ROOT, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  # One run after the other: the first compiles every program, the others reuse them from the
+  # suite's compilation cache (on 2 cores, two concurrent cold compiles take longer than both).
+  r = subprocess.run(_train_cmd(full, tiny_cache), cwd=ROOT, env=_env(), capture_output=True,
+                     text=True, timeout=900)
+  assert r.returncode == 0, r.stderr[-3000:]
   p_cut = subprocess.Popen(_train_cmd(cut, tiny_cache), cwd=ROOT, env=_env(),
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   first = cut / 'checkpoints' / '4'
@@ -55,8 +58,6 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
                      text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   assert 'resumed from' in r.stdout + r.stderr
-  _, err = p_full.communicate(timeout=600)
-  assert p_full.returncode == 0, err[-3000:]
   a, b = _leaves(_params(full, 12)), _leaves(_params(cut, 12))
   assert len(a) == len(b) > 10
   for x, y in zip(a, b):
@@ -86,7 +87,7 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
 @pytest.mark.slow
 def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
   r = subprocess.run([sys.executable, 'tests/train/multidevice_check.py', tiny_cache], cwd=ROOT,
-                     env=_env(XLA_FLAGS='--xla_force_host_platform_device_count=4'),
+                     env=_env('--xla_force_host_platform_device_count=4'),
                      capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   out = json.loads(r.stdout.strip().splitlines()[-1])

@@ -20,29 +20,25 @@ def joint_step(tiny):
   return jax.jit(make_train_step(tiny['model'], tiny['tx'], 'joint', LW, 1e-3))
 
 
-def test_joint_gradients_reach_every_parameter_group(tiny):
-  m, p, b = tiny['model'], tiny['params'], tiny['batch']
-  (loss, metrics), g = jax.jit(jax.value_and_grad(
-      lambda p: joint_loss(m, p, b, jax.random.key(1), LW, 1e-3), has_aux=True))(p)
-  assert np.isfinite(float(loss))
-  assert set(metrics) >= {'prediction_loss', 'cost_loss', 'planning_loss', 'denoise_loss'}
-  norms = _group_norms(g)
-  assert all(np.isfinite(v) and v > 0 for v in norms.values()), norms
+@pytest.fixture(scope='module')
+def pretrain_value(tiny):
+  """pretrain_value(params, batch, key, ev_only) -> the pre-training loss (one compile each)."""
+  m = tiny['model']
+  return jax.jit(lambda p, b, k, ev_only: pretrain_loss(m, p, b, k, ev_only=ev_only)[0],
+                 static_argnums=3)
 
 
 def test_pretrain_gradients_only_reach_the_predictor(tiny):
   m, p, b = tiny['model'], tiny['params'], tiny['batch']
-  g = jax.grad(lambda p: pretrain_loss(m, p, b, jax.random.key(1))[0])(p)
+  g = jax.jit(jax.grad(lambda p: pretrain_loss(m, p, b, jax.random.key(1))[0]))(p)
   norms = _group_norms(g)
   assert norms['encoder'] > 0 and norms['denoiser'] > 0
   assert norms['controls'] == 0 and norms['weights'] == 0
 
 
-def test_ev_only_pretraining_ignores_the_surrounding_agents_futures(tiny):
-  m, p, b = tiny['model'], tiny['params'], tiny['batch']
-  f = jax.jit(lambda p, b, ev_only: pretrain_loss(m, p, b, jax.random.key(1), ev_only=ev_only)[0],
-              static_argnums=2)
-  loss = lambda b, ev_only: f(p, b, ev_only)
+def test_ev_only_pretraining_ignores_the_surrounding_agents_futures(tiny, pretrain_value):
+  p, b = tiny['params'], tiny['batch']
+  loss = lambda b, ev_only: pretrain_value(p, b, jax.random.key(1), ev_only)
   moved_agents = b.replace(future=b.future.at[:, 1:, :, :2].add(5.0))
   moved_ev = b.replace(future=b.future.at[:, 0, :, :2].add(5.0))
   base = float(loss(b, True))
@@ -59,6 +55,7 @@ def test_joint_steps_change_cost_weights_and_are_deterministic(tiny, joint_step)
   for _ in range(3):
     s, metrics = joint_step(s, tiny['batch'])
     assert np.isfinite(float(metrics['loss']))
+  assert set(metrics) >= {'prediction_loss', 'cost_loss', 'planning_loss', 'denoise_loss'}
   assert int(s.step) == 3
   w1 = {k: float(v) for k, v in m.weights(s.params).items()}
   assert any(abs(w1[k] - w0[k]) > 1e-6 for k in w0 if k not in ('safety', 'red_light'))
@@ -102,7 +99,10 @@ def test_the_fixed_weights_come_from_the_planner_config(tiny):
   assert float(tiny['model'].weights(tiny['params'])['safety']) == 10.0
 
 
-def test_without_planner_gradients_the_predictor_gets_none_from_the_planner(tiny):
+def test_planner_gradients_reach_every_group_and_can_be_cut_from_the_predictor(tiny):
+  """Through the planner's losses alone (prediction and denoising weights 0) every parameter
+  group gets a gradient (the predictor via the EV's actions); with those cut, the predictor gets
+  none from the planner."""
   m, p, b = tiny['model'], tiny['params'], tiny['batch']
   planner_only = {'prediction': 0.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 0.0}
 
@@ -113,10 +113,10 @@ def test_without_planner_gradients_the_predictor_gets_none_from_the_planner(tiny
   cut, through = _group_norms(grads(False)), _group_norms(grads(True))
   assert cut['encoder'] == 0 and cut['denoiser'] == 0              # planner losses stop there
   assert cut['controls'] > 0 and cut['weights'] > 0                # ... but still train these
-  assert through['encoder'] > 0 and through['denoiser'] > 0        # via the EV's actions
+  assert all(np.isfinite(v) and v > 0 for v in through.values()), through   # EV's actions
 
 
-def test_future_at_invalid_steps_reaches_neither_the_loss_nor_the_denoiser(tiny):
+def test_future_at_invalid_steps_reaches_neither_the_loss_nor_the_denoiser(tiny, pretrain_value):
   """Agents appear and vanish in real logs: whatever the padded future holds at invalid steps
   must not change the DDPM targets x0, the noisy tokens built from them, or either loss."""
   m, p, b = tiny['model'], tiny['params'], tiny['batch']
@@ -133,8 +133,7 @@ def test_future_at_invalid_steps_reaches_neither_the_loss_nor_the_denoiser(tiny)
   np.testing.assert_array_equal(x0_b, x0_g)                  # x0, hence x_k, is the same
   assert not np.asarray(mask_b)[:, 2, :6].any() and np.asarray(mask_b)[:, 2, 6].any()
   key = jax.random.key(3)
-  pre = jax.jit(lambda p, b: pretrain_loss(m, p, b, key)[0])
-  assert float(pre(p, b)) == float(pre(p, g))
+  assert float(pretrain_value(p, b, key, False)) == float(pretrain_value(p, g, key, False))
   from jaxplan.train import losses
   pred = b.future + 0.5
   assert float(losses.prediction_loss(pred, b.future, b.future_valid, b.agents_valid)) == \
