@@ -14,7 +14,22 @@ so gradients never vanish at a hard clamp. With one step dt (semi-implicit Euler
 
 Each recursion is a running sum, computed as a product with a lower-triangular matrix: one GEMM
 per channel, which vectorises far better under `jax.jacfwd`/`vmap` than a sequential scan.
-The speed is not clamped at zero (a clamp has no gradient); reversing is discouraged by the cost.
+
+**The speed does not go below zero** (much): the integrated speed w_t = v_0 + sum a dt drives a
+forward speed v_t = phi(w_t), phi(w) = w for w >= 0 and w / (1 - w / eps) below, which is C^1
+(phi'(0) = 1), increasing, and bounded below by -eps (`BicycleParams.reverse_eps`, 0.05 m/s).
+Why this model, not the alternatives:
+- a hard clamp max(v, 0) (DIPP's) has a zero gradient at every stopped step, so a plan that
+  stops can never learn to start again; phi' decays only polynomially, 1 / (1 - w / eps)^2;
+- a clamp applied inside the recursion (v_t = max(v_{t-1} + a dt, 0)) would stop at once when
+  braking ends, but makes each speed a product of the previous steps' gates: the running-sum
+  form (one GEMM per channel) and the closed-form Jacobian below are lost, and with them most
+  of the planner's speed;
+- a soft plus or sqrt-smoothed max moves the car at phi(0) > 0 when it should stand still.
+The price of the running-sum form: braking below zero builds a "hold" (w < 0) that must be
+driven back before the car moves again, like holding the brake. The costs see the commanded
+acceleration, so a plan gains nothing from it; a stopped EV behind a stopped lead vehicle
+(w slightly < 0, v ~ 0) is an ordinary, well-conditioned solution of the damped GN step.
 """
 from typing import NamedTuple
 
@@ -27,12 +42,20 @@ class BicycleParams(NamedTuple):
   wheelbase: float = 3.089  # m
   max_accel: float = 5.0   # m/s^2
   max_steer: float = 0.5   # rad
+  reverse_eps: float = 0.05  # m/s: the speed never drops below -reverse_eps (see above)
 
 
 def bound_controls(controls, params: BicycleParams):
   """Smoothly bounded physical controls. controls [..., T, 2] -> [..., T, 2]."""
   limits = jnp.asarray([params.max_accel, params.max_steer], controls.dtype)
   return limits * jnp.tanh(controls / limits)
+
+
+def forward_speed(w, eps: float):
+  """phi(w): w where w >= 0, w / (1 - w / eps) below (> -eps); and phi'(w). w [...]."""
+  neg = jnp.minimum(w, 0.0)
+  gate = 1.0 / (1.0 - neg / eps)
+  return jnp.maximum(w, 0.0) + neg * gate, gate * gate
 
 
 def _running_sum(x):
@@ -56,7 +79,7 @@ def rollout(state0, controls, params: BicycleParams = BicycleParams()):
   """
   phys = bound_controls(controls, params)
   dt = params.dt
-  v = state0[3] + _running_sum(phys[:, 0] * dt)
+  v, _ = forward_speed(state0[3] + _running_sum(phys[:, 0] * dt), params.reverse_eps)
   theta = state0[2] + _running_sum(v * jnp.tan(phys[:, 1]) / params.wheelbase * dt)
   x = state0[0] + _running_sum(v * jnp.cos(theta) * dt)
   y = state0[1] + _running_sum(v * jnp.sin(theta) * dt)
@@ -82,14 +105,15 @@ def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
   """The rollout and its exact Jacobian w.r.t. the raw controls, in closed form.
 
   Every channel is a running sum, so d(state_t)/d(u_s) is lower triangular in (t, s), and each
-  block is an outer difference of running sums (no matrix product):
-    dv_t/da_s  = [s<=t] dt g_a,s                                     (g = d bound / d u)
-    dth_t/da_s = [s<=t] dt g_a,s (K_t - K_{s-1}),   K = cumsum(tan(delta) / L dt)
+  block is an outer difference of running sums (no matrix product). With the speed gate
+  p_t = phi'(w_t) (see the module docstring) and kappa = tan(delta) / L dt:
+    dv_t/da_s  = [s<=t] dt g_a,s p_t                                 (g = d bound / d u)
+    dth_t/da_s = [s<=t] dt g_a,s (K_t - K_{s-1}),   K = cumsum(kappa p)
     dth_t/dd_s = [s<=t] h_s,                        h = v dt sec^2(delta) g_d / L
     dx_t/da_s  = [s<=t] dt g_a,s ((C_t - C_{s-1}) - (Q_t - Q_{s-1}) + K_{s-1} (S_t - S_{s-1}))
     dx_t/dd_s  = -[s<=t] h_s (S_t - S_{s-1})
-  with c = dt cos(th), q = dt v sin(th) K, S = cumsum(dt v sin(th)), C = cumsum(c), Q = cumsum(q);
-  y alike with (sin, -cos).
+  with c = dt cos(th) p, q = dt v sin(th) K, S = cumsum(dt v sin(th)), C = cumsum(c),
+  Q = cumsum(q); y alike with (sin, -cos).
 
   Args:
     state0: [4]; controls: [T, 2].
@@ -104,7 +128,7 @@ def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
   phys = limits * th_u
   gain = 1.0 - th_u * th_u                                          # [T, 2]
   a, delta = phys[:, 0], phys[:, 1]
-  v = state0[3] + _running_sum(a * dt)
+  v, gate = forward_speed(state0[3] + _running_sum(a * dt), params.reverse_eps)
   tan_d = jnp.tan(delta)
   kappa = tan_d / wb * dt
   theta = state0[2] + _running_sum(v * kappa)
@@ -118,16 +142,19 @@ def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
     cum = _running_sum(f)
     return cum[:, None] - (cum - f)[None, :]
   ga = dt * gain[:, 0]
-  k_excl = _excl_cumsum(kappa)
+  kg = kappa * gate
+  k_excl = _excl_cumsum(kg)
   h = v * dt * (1.0 + tan_d * tan_d) * gain[:, 1] / wb
   vs, vc = dt * v * sin_t, dt * v * cos_t
   s_out, c_out = outer(vs), outer(vc)
-  jv_a = lower * ga[None, :]
-  jth_a = lower * ga[None, :] * outer(kappa)
+  jv_a = lower * ga[None, :] * gate[:, None]
+  jth_a = lower * ga[None, :] * outer(kg)
   jth_d = lower * h[None, :]
-  k = _running_sum(kappa)
-  jx_a = lower * ga[None, :] * (outer(dt * cos_t) - outer(vs * k) + k_excl[None, :] * s_out)
-  jy_a = lower * ga[None, :] * (outer(dt * sin_t) + outer(vc * k) - k_excl[None, :] * c_out)
+  k = _running_sum(kg)
+  jx_a = lower * ga[None, :] * (outer(dt * cos_t * gate) - outer(vs * k)
+                                + k_excl[None, :] * s_out)
+  jy_a = lower * ga[None, :] * (outer(dt * sin_t * gate) + outer(vc * k)
+                                - k_excl[None, :] * c_out)
   jx_d = -lower * h[None, :] * s_out
   jy_d = lower * h[None, :] * c_out
   zeros = jnp.zeros_like(jv_a)

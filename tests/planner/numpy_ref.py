@@ -4,13 +4,14 @@ import math
 import numpy as np
 
 
-def rollout(state0, u, dt=0.1, wb=3.089, amax=5.0, dmax=0.5):
-  x, y, th, v = [float(s) for s in state0]
+def rollout(state0, u, dt=0.1, wb=3.089, amax=5.0, dmax=0.5, eps=0.05):
+  x, y, th, w = [float(s) for s in state0]
   out = []
   for a_raw, d_raw in np.asarray(u, np.float64):
     a = amax * math.tanh(a_raw / amax)
     d = dmax * math.tanh(d_raw / dmax)
-    v = v + a * dt
+    w = w + a * dt                                 # integrated speed; forward speed below
+    v = w if w >= 0 else w / (1 - w / eps)
     th = th + v * math.tan(d) / wb * dt
     x = x + v * math.cos(th) * dt
     y = y + v * math.sin(th) * dt

@@ -39,16 +39,35 @@ def test_constant_steer_gives_circle_of_known_radius():
 
 
 def test_rollout_matches_numpy_loop_and_jacobian_matches_autodiff():
+  """Driving, and braking through zero (the integrated speed goes negative, the forward speed
+  stays above -reverse_eps): states match a numpy loop, the closed-form Jacobian jacfwd."""
   rng = np.random.default_rng(0)
   with jax.enable_x64(True):
-    for _ in range(3):
-      u = rng.normal(size=(50, 2)) * [3.0, 0.4]
-      s0 = np.array([1.0, -2.0, 0.7, rng.uniform(0, 15)])
+    for brake in (0.0, 0.0, 0.0, -2.5, -4.0):
+      u = rng.normal(size=(50, 2)) * [3.0, 0.4] + [brake, 0.0]
+      s0 = np.array([1.0, -2.0, 0.7, rng.uniform(0, 15) if brake == 0 else rng.uniform(0, 4)])
       st, jac = rollout_jacobian(jnp.asarray(s0), jnp.asarray(u))
       np.testing.assert_allclose(st, numpy_ref.rollout(s0, u), atol=1e-10)
       np.testing.assert_allclose(rollout(jnp.asarray(s0), jnp.asarray(u)), st, atol=1e-10)
       ref = jax.jacfwd(rollout, 1)(jnp.asarray(s0), jnp.asarray(u))
       np.testing.assert_allclose(jac, ref, atol=1e-9)
+      if brake:
+        assert np.asarray(st)[:, 3].min() > -BicycleParams().reverse_eps
+        assert np.asarray(st)[:, 3].min() < 0.01                 # it really stopped
+
+
+def test_forward_speed_is_c1_bounded_below_and_keeps_a_gradient_at_a_stop():
+  from jaxplan.planner.dynamics import forward_speed
+  eps = 0.05
+  with jax.enable_x64(True):         # autodiff of w * gate cancels ~|w| / eps digits in float32
+    w = jnp.asarray([-100.0, -1.0, -eps, -1e-4, 0.0, 1e-4, 2.0], jnp.float64)
+    v, dv = forward_speed(w, eps)
+    auto = jax.vmap(jax.grad(lambda x: forward_speed(x, eps)[0]))(w)
+  np.testing.assert_allclose(v[4:], w[4:])                         # unchanged when driving
+  assert np.all(np.asarray(v) > -eps) and np.all(np.diff(np.asarray(v)) > 0)
+  np.testing.assert_allclose(dv, auto, rtol=1e-9)
+  np.testing.assert_allclose(dv[3:6], 1.0, atol=1e-2)              # continuous slope 1 at 0
+  assert float(dv[1]) == pytest.approx(1 / (1 + 1 / eps) ** 2)    # polynomial, not 0
 
 
 def test_controls_are_bounded_smoothly():

@@ -164,3 +164,66 @@ def test_plan_flags_every_scene_it_cannot_plan_for():
     check_plan_inputs(*args(dict(good, route=good['route'][:, :1])))
   with pytest.raises(ValueError, match='R >= 2'):
     _plan(dict(good, route=good['route'][:, :1]), W, iterations=1)
+
+
+def _forward_problem(rng, kind):
+  """A stopped or slow lead vehicle 8-25 m ahead in the EV lane (kind 0), an agent crossing the
+  lane ahead in some samples (1), or a red light 5-40 m ahead (2); EV speed 0-12 m/s."""
+  p = crossing_problem(num_samples=10, num_crossing=int(rng.integers(0, 11)),
+                       seed=int(rng.integers(1 << 30)))
+  t = 0.1 * np.arange(1, 51)
+  stop_s = np.float32(np.inf)
+  if kind == 0:
+    gap, v_lead = rng.uniform(8, 25), rng.uniform(0, 3) * (rng.random() < 0.7)
+    p['agents'][:, 0, :, 0] = gap + v_lead * t * rng.uniform(0.8, 1.2, (10, 1))
+    p['agents'][:, 0, :, 1:] = 0.0
+    p['agents_size'][0] = (4.5, 2.0)
+  elif kind == 1:
+    p['agents'][:, 0, :, 0] = rng.uniform(12, 40)
+  else:
+    p['agents_valid'][0] = False
+    stop_s = np.float32(rng.uniform(5, 40))
+  p['ev_state'][3] = rng.uniform(0, 12)
+  p['speed_limit'] = np.float32(rng.uniform(5, 15))
+  p['u0'] = (rng.normal(size=(50, 2)) * [2.0, 0.05]).astype(np.float32)
+  p['stop_s'] = stop_s
+  return p
+
+
+@functools.partial(jax.jit, static_argnames=('cfg',))
+def _plan_stop(p, weights, cfg):
+  return plan(p['ev_state'], p['u0'], p['agents'], p['agents_size'], p['agents_valid'],
+              p['route'], p['speed_limit'], weights, cfg=cfg, ev_size=p['ev_size'],
+              iterations=50, step_size=0.2, stop_s=p['stop_s'])
+
+
+STOP_BATCH = 250     # one compiled shape for the tests below
+
+
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_plans_never_reverse(seed):
+  """1000 problems in all (250 per example): slow or stopped lead vehicles, crossing agents
+  and red lights, from any speed; the old free-speed model planned down to -15 m/s here."""
+  rng = np.random.default_rng(seed)
+  ps = [_forward_problem(rng, i % 3) for i in range(STOP_BATCH)]
+  p = {k: np.stack([q[k] for q in ps]) for k in ps[0]}
+  cfg = PlannerConfig(terms=TERMS + ('red_light',))
+  res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']), cfg)
+  v = np.asarray(res.states[..., 3])
+  assert np.isfinite(v).all() and v.min() >= -0.05, v.min()
+
+
+def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped():
+  """Standstill is an ordinary solution: finite, ok, no creeping into the lead, no reversing."""
+  p = batch(crossing_problem(num_samples=10, num_crossing=0), STOP_BATCH)
+  p['ev_state'][:, 3] = 0.0
+  p['agents'][:, :, 0, :, 0] = 7.0                                  # stopped 7 m ahead
+  p['agents'][:, :, 0, :, 1:] = 0.0
+  p['agents_size'][:, 0] = (4.5, 2.0)
+  p['stop_s'] = np.full((STOP_BATCH,), np.inf, np.float32)
+  res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']),
+                   PlannerConfig(terms=TERMS + ('red_light',)))
+  v, x = np.asarray(res.states[0, :, 3]), np.asarray(res.states[0, :, 0])
+  assert bool(res.ok[0]) and np.isfinite(np.asarray(res.cost)).all()
+  assert v.min() >= -0.05 and x.max() < 7.0 - 4.5                  # never touches the lead
