@@ -17,7 +17,7 @@ main: $(STAMP)
 	$(BIN)/python main.py --out runs/main
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile   # 2 workers: the suite is mostly single-threaded
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal   # 2 workers: the suite is mostly single-threaded (compiles); worksteal balances the long tests
 
 bench: $(STAMP)
 	$(BIN)/python bench/planner.py

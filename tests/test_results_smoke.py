@@ -1,8 +1,8 @@
 """The results pipeline (bench/synthetic.py) at tiny size, so it cannot silently rot: one seed,
-two methods, one joint-stage recipe (the other is the same code with other values), the
-constant-weights run, closed loop with logged and reactive agents, the central-question tables
-and the real-data anecdotes. The vanilla-IL run (the ev_only pre-training that
-tests/train/test_train_step.py covers) is left out to save a training run."""
+two methods, one joint-stage recipe (the other is the same code with other values), closed loop
+with logged and reactive agents, the central-question tables and the real-data anecdotes. The
+vanilla-IL and constant-weights runs (the same driver with a config change each, the training
+paths covered by tests/train/test_train_step.py) are left out to save two training runs."""
 import os
 import subprocess
 import sys
@@ -20,6 +20,7 @@ def test_results_pipeline_smoke(tmp_path):
   env = subprocess_env()
   r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
                       '--ablations', 'ours,dipp', '--recipes', 'default', '--no_vanilla_il',
+                      '--no_fixed_weights',
                       '--workdir', str(tmp_path / 'w'),
                       '--out', str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
                      timeout=1800)   # loaded 2-core CI: the run is ~4-8 min alone
@@ -31,7 +32,6 @@ def test_results_pipeline_smoke(tmp_path):
                  '| DIPP-style (one prediction: the medoid) |',
                  'ours − dipp, all collisions (pp)', 'multimodal predictions',
                  'Closed loop (reactive agents), all collisions', '| step | seed 0 |',
-                 '| no learnable cost function (trained with constant weights) |',
                  '## Paired differences from ours',
                  'Every number below was made by code version', 'Known defects', '## Figures'):
     assert needle in text, needle

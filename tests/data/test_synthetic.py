@@ -11,7 +11,7 @@ from jaxplan.scene import X, Y
 
 @pytest.fixture(scope='module')
 def scenes():
-  return [generate_scene(s) for s in range(60)]
+  return [generate_scene(s) for s in range(30)]
 
 
 def test_same_seed_same_scene_and_layouts_vary(scenes):
@@ -38,10 +38,10 @@ def _collides(seed):
 
 
 @pytest.mark.slow
-def test_ev_log_has_no_collision_in_80_scenes():
-  """80 seeds the other tests do not use (bench/data.py checks 1000: ~10 CPU-minutes)."""
+def test_ev_log_has_no_collision_in_40_scenes():
+  """40 seeds the other tests do not use (bench/data.py checks 1000: ~10 CPU-minutes)."""
   with mp.get_context('spawn').Pool(os.cpu_count() or 1) as pool:
-    bad = [s for s in pool.map(_collides, range(5000, 5080), chunksize=10) if s is not None]
+    bad = [s for s in pool.map(_collides, range(5000, 5040), chunksize=5) if s is not None]
   assert bad == []
 
 

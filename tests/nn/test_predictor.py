@@ -115,33 +115,17 @@ def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets):
 @pytest.mark.slow
 def test_samples_cover_several_modes_on_junction_scenes():
   """After a short training run on junction scenes, the best of M = 10 samples ends clearly
-  closer to the truth than the average sample (minFDE well below meanFDE)."""
-  scenes = [generate_scene(s, layout='junction4' if s % 2 else 'tjunction') for s in range(40)]
-  samples = [x for sc in scenes for x in make_samples(sc, FeatureConfig())]
-  data = collate(samples)
-  cfg = dataclasses.replace(CFG, num_samples=10, ddim_steps=10, steps_per_token=2)
-  net, params = init(jax.random.PRNGKey(0), jax.tree_util.tree_map(lambda x: x[:16], data), cfg)
-  tx = optax.adam(2e-3)
-  opt = tx.init(params)
-
-  @jax.jit
-  def step(params, opt, idx, key):
-    b = jax.tree_util.tree_map(lambda x: x[idx], data)
-    loss, g = jax.value_and_grad(lambda p: net.loss(p, b, key)[0])(params)
-    upd, opt = tx.update(g, opt, params)
-    return optax.apply_updates(params, upd), opt, loss
-
-  rng = np.random.default_rng(0)
-  for i in range(400):
-    idx = jnp.asarray(rng.choice(data.batch_size, 16, replace=False))
-    params, opt, _ = step(params, opt, idx, jax.random.PRNGKey(i))
-  test = jax.tree_util.tree_map(lambda x: x[:32], data)
-  enc = jax.jit(net.encode)(params, test)
-  acts = jax.jit(lambda p, e, k: net.sample(p, e, k))(params, enc, jax.random.PRNGKey(7))
-  states = net.states(enc, acts)                                       # [B, M, A, T, 5]
-  fde = jnp.linalg.norm(states[:, :, :, -1, :2] - test.future[:, None, :, -1, :2], axis=-1)
-  valid = test.future_valid[:, :, -1] & test.agents_valid[:, :, -1]   # [B, A]
-  min_fde = float(jnp.sum(jnp.min(fde, 1) * valid) / jnp.sum(valid))
-  mean_fde = float(jnp.sum(jnp.mean(fde, 1) * valid) / jnp.sum(valid))
-  print(f"minFDE {min_fde:.2f} m, meanFDE {mean_fde:.2f} m over M=10 samples")
+  closer to the truth than the average sample (minFDE well below meanFDE). 400 training steps
+  are runtime-bound: run at XLA's default optimisation level (tests/nn/multimodality_check.py)."""
+  import json
+  import subprocess
+  import sys
+  from tests.helpers import ROOT, subprocess_env
+  env = subprocess_env()
+  env.pop('XLA_FLAGS')
+  r = subprocess.run([sys.executable, 'tests/nn/multimodality_check.py'], cwd=ROOT, env=env,
+                     capture_output=True, text=True, timeout=1200)
+  assert r.returncode == 0, r.stderr[-3000:]
+  out = json.loads(r.stdout.strip().splitlines()[-1])
+  min_fde, mean_fde = out['min_fde'], out['mean_fde']
   assert min_fde < 0.8 * mean_fde, (min_fde, mean_fde)   # measured: 11.7 vs 17.0 m

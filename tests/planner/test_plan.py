@@ -91,7 +91,7 @@ def test_gradients_match_central_finite_differences():
       return jnp.sum((r.states[0, :, 0] - target) ** 2) + jnp.sum(r.states[0, :, 1] ** 2)
 
     args = (jnp.asarray(p['u0']), jnp.asarray(p['agents']), w0)
-    grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
     f = jax.jit(loss)
     eps = 1e-6
     for i, g in enumerate(grads[:2]):

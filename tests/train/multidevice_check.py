@@ -47,7 +47,10 @@ def main(cache_dir):
   state = state_lib.create(params, tx, 0)
   mesh = sharding.make_mesh()
   out = {}
-  for stage in ('pretrain', 'joint'):
+  # the joint step contains the pre-training (DDPM) loss (train.loss_weights.denoise > 0), so it
+  # covers both stages' sharding
+  assert cfg.train.loss_weights.denoise > 0
+  for stage in ('joint',):
     step = jax.jit(make_train_step(model, tx, stage, dict(cfg.train.loss_weights),
                                    cfg.train.cost_scale))
     s1, m1 = step(jax.device_put(state, jax.devices()[0]), batch1)
