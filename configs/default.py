@@ -20,10 +20,16 @@ def get_planner_config() -> ml_collections.ConfigDict:
   # Residual terms, in order; each names an entry of jaxplan.planner.costs.COST_TERMS.
   p.terms = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading', 'safety')
   p.lane_stride = 2           # lane terms at every 2nd step (DIPP's odd steps)
-  p.key_times = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)  # 1-based future steps of the safety term
   p.cvar_delta = 0.1          # CVaR level: k = ceil(M * delta) worst samples
-  p.safety_margin = 5.0       # m, longitudinal eps = (L_ev + L_sa) / 2 + margin
-  p.lateral_margin = 0.5      # m, corridor half width = (W_ev + W_sa) / 2 + margin
+  # Safety gap model (jaxplan/planner/cvar.py): 'frenet' (the paper's: the closest agent ahead
+  # in the route corridor, at key_times) or 'circles' (every valid agent not behind the EV,
+  # DIPP's circle decomposition, every safety_stride-th step)
+  p.safety = 'frenet'
+  p.key_times = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)  # frenet: 1-based future steps
+  p.safety_margin = 5.0       # m, frenet: longitudinal eps = (L_ev + L_sa) / 2 + margin
+  p.lateral_margin = 0.5      # m, frenet: corridor half width = (W_ev + W_sa) / 2 + margin
+  p.safety_stride = 2         # circles: a row every 2nd step
+  p.circle_margin = 1.0       # m, circles: clearance wanted beyond (W_ev + W_sa) / sqrt(3.8)
   p.stop_margin = 3.0         # m, red-light residual starts this far before the stop line
   p.damping = 1e-4            # Levenberg damping added to J^T J (relative to its mean diagonal)
   # Weights never learned (collision and red light); the learned ones start at default_weights

@@ -1,5 +1,7 @@
-"""Oriented-box geometry shared by the data checks (numpy) and the metrics (jax.numpy): pass the
-array module as `xp`. One implementation of the separating-axis test for the whole project."""
+"""Vehicle geometry shared by the data checks (numpy), the metrics and the planner (jax.numpy):
+oriented boxes (pass the array module as `xp`; one separating-axis test for the whole project)
+and DIPP's circle decomposition."""
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -23,3 +25,17 @@ def boxes_overlap(a, b, xp=np):
   pb = xp.einsum('...kd,...jd->...kj', ax, b)
   sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
   return ~xp.any(sep, -1)
+
+
+def circle_centers(traj, size):
+  """DIPP's circle decomposition: up to 5 centres along the heading, [..., T, 5, 2] and a mask
+  [..., 5]: L < 4 -> 2 centres at +-(L - W)/2; 4 <= L < 8 -> 3 (centre too); L >= 8 -> 5
+  (also +-(L - W)/4). traj [..., T, >=3] (x, y, heading), size [..., 2] (length, width).
+  Circles of radius W / sqrt(3.8) at these centres cover the box (DIPP's collision test)."""
+  length, width = size[..., 0], size[..., 1]
+  off = (length - width)[..., None] * jnp.array([0.0, 0.5, -0.5, 0.25, -0.25])  # [..., 5]
+  always = jnp.ones_like(length, bool)
+  use = jnp.stack([length >= 4, always, always, length >= 8, length >= 8], -1)
+  h = traj[..., 2:3]
+  c = traj[..., None, :2] + off[..., None, :, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
+  return c, use

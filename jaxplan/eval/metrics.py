@@ -6,7 +6,7 @@ unless stated; where DIPP has a bug we say so and do what it meant.
 """
 import jax.numpy as jnp
 
-from jaxplan.geometry import box_corners, boxes_overlap
+from jaxplan.geometry import box_corners, boxes_overlap, circle_centers  # noqa: F401
 
 L2_STEPS = {'1s': 9, '3s': 29, '5s': 49}   # 0-based future indices (DIPP: error[9], [29], [49])
 
@@ -56,19 +56,6 @@ def _boxes(traj, size):
                      size[..., None, 1], xp=jnp)
 
 
-def circle_centers(traj, size):
-  """DIPP's circle decomposition: up to 5 centres along the heading, [..., T, 5, 2] and a mask
-  [..., 5]: L < 4 -> 2 centres at +-(L - W)/2; 4 <= L < 8 -> 3 (centre too); L >= 8 -> 5
-  (also +-(L - W)/4)."""
-  length, width = size[..., 0], size[..., 1]
-  off = (length - width)[..., None] * jnp.array([0.0, 0.5, -0.5, 0.25, -0.25])  # [..., 5]
-  use = jnp.stack([length >= 4, jnp.ones_like(length, bool), jnp.ones_like(length, bool),
-                   length >= 8, length >= 8], -1)
-  h = traj[..., 2:3]
-  c = traj[..., None, :2] + off[..., None, :, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
-  return c, use
-
-
 def _box_hits(plan, ev_size, agents, agents_size):
   """[B, N, T] oriented-box overlap of the planned EV with every agent at every step."""
   return boxes_overlap(_boxes(plan, ev_size)[:, None], _boxes(agents, agents_size), xp=jnp)
@@ -84,6 +71,31 @@ def collision_ahead(plan, ev_size, agents, agents_size, valid):
   d = agents[..., :2] - plan[:, None, :, :2]
   ahead = (d[..., 0] * jnp.cos(plan[:, None, :, 2]) + d[..., 1] * jnp.sin(plan[:, None, :, 2])) > 0
   return jnp.any(hit & ahead, (1, 2))
+
+
+def braking_plan(ev_state, num_steps: int, dt: float, max_decel: float):
+  """The EV braking at max_decel from its current state along its heading until it stops.
+
+  ev_state: [B, 4] (x, y, heading, v). Returns [B, T, 3] (x, y, heading) at steps 1..T."""
+  t = dt * jnp.arange(1, num_steps + 1)
+  v0 = jnp.maximum(ev_state[:, 3:4], 0.0)
+  tt = jnp.minimum(t[None], v0 / max_decel)                             # [B, T]
+  s = v0 * tt - 0.5 * max_decel * tt * tt
+  h = ev_state[:, 2:3]
+  return jnp.stack([ev_state[:, 0:1] + s * jnp.cos(h), ev_state[:, 1:2] + s * jnp.sin(h),
+                    jnp.broadcast_to(h, s.shape)], -1)
+
+
+def drove_into_avoidable(plan, ev_state, ev_size, agents, agents_size, valid, dt: float,
+                         max_decel: float):
+  """Drove-into collisions (`collision_ahead`) that braking could have avoided: those where
+  braking at max_decel from the first step does not drive into an agent. The rest were lost
+  before the plan began (an agent ahead already closer than the braking distance, or cutting
+  in too close). Rear collisions are never counted (not ahead). Shapes as in `collision`,
+  ev_state [B, 4]. Returns [B] bool."""
+  into = collision_ahead(plan, ev_size, agents, agents_size, valid)
+  brake = braking_plan(ev_state, plan.shape[1], dt, max_decel)
+  return into & ~collision_ahead(brake, ev_size, agents, agents_size, valid)
 
 
 def collision(plan, ev_size, agents, agents_size, valid, method: str = 'box'):

@@ -15,10 +15,11 @@ from tqdm import tqdm
 
 from jaxplan.data import pipeline
 from jaxplan.eval import baselines, metrics as M
-from jaxplan.model import PlanningModel
+from jaxplan.model import PlanningModel, ev_state
 
 # Table III of the paper, in its order: (column title, metric key, scale)
 TABLE3 = (('Collision %', 'collision', 100.0), ('Drove into %', 'collision_ahead', 100.0),
+          ('Avoidable into %', 'drove_into_avoidable', 100.0),
           ('Off-route %', 'off_route', 100.0), ('Reversing %', 'reversing', 100.0),
           ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),
           ('Lat acc v²κ m/s²', 'lat_acc_curv', 1.0), ('L2@1s m', 'plan_l2_1s', 1.0), ('L2@3s m', 'plan_l2_3s', 1.0),
@@ -49,6 +50,9 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
   put('collision_ahead', failed | M.collision_ahead(
       plan, batch.agents_size[:, 0], batch.future[:, 1:], batch.agents_size[:, 1:], sa_valid),
       every)
+  put('drove_into_avoidable', failed | M.drove_into_avoidable(
+      plan, ev_state(batch), batch.agents_size[:, 0], batch.future[:, 1:],
+      batch.agents_size[:, 1:], sa_valid, model.planner.dt, model.planner.max_accel), every)
   put('planner_failed', failed, every)
   put('collision_circle', M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
                                       batch.agents_size[:, 1:], sa_valid, 'circle')[0], every)

@@ -100,13 +100,18 @@ def red_light_residual(controls, states, ctx, cfg):
 
 
 def safety_residual(controls, states, ctx, cfg):
-  """Empirical-CVaR safety rows [K]: per key time the mean of the k worst gaps (see `cvar`)."""
+  """Empirical-CVaR safety rows [K]: per safety step the mean of the k worst gaps over the
+  samples; the gap model is cfg.safety (see `cvar`: 'frenet' at the key times, 'circles' every
+  safety_stride-th step)."""
   del controls
-  key_idx = tuple(t - 1 for t in cfg.key_times)
-  st = states[jnp.asarray(key_idx)]
-  proj = project(st[:, :2], ctx.route)
-  gaps = cvar.safety_gaps(st[:, :2], proj.s, proj.l, ctx, key_idx, cfg.lateral_margin,
-                          cfg.safety_margin)
+  idx = _safety_rows(cfg, states.shape[0], ctx.agents.shape[0])
+  st = states[jnp.asarray(idx)]
+  if cfg.safety == 'circles':
+    gaps = cvar.circle_gaps(st, ctx, idx, cfg.circle_margin)
+  else:
+    proj = project(st[:, :2], ctx.route)
+    gaps = cvar.safety_gaps(st[:, :2], proj.s, proj.l, ctx, idx, cfg.lateral_margin,
+                            cfg.safety_margin)
   return cvar.top_k_residuals(gaps, cfg.cvar_delta, ctx.sample_valid)
 
 
@@ -121,7 +126,9 @@ def _lane_rows(cfg, num_steps, num_samples):
 
 
 def _safety_rows(cfg, num_steps, num_samples):
-  del num_steps, num_samples
+  del num_samples
+  if cfg.safety == 'circles':
+    return tuple(range(cfg.safety_stride - 1, num_steps, cfg.safety_stride))
   return tuple(t - 1 for t in cfg.key_times)
 
 

@@ -1,15 +1,29 @@
 """Empirical CVaR over sampled futures: the safety residual of the paper.
 
-For each sample m and key time t, the *interacting agent* is the closest valid agent ahead of the
-EV in its corridor (Frenet frame of the route); its gap is d_gap = max(eps - d, 0) with
-eps = (L_ev + L_sa) / 2 + margin and d the EV-agent distance. Over the M samples, the k = ceil(M delta)
-largest gaps at each t are kept: the residual row of key time t is their mean
-(1/k) sum_{i<=k} d_gap^(i),t, and the cost is 1/2 sum_t w^2 row_t^2.
+Per sample m and time t a gap d_gap >= 0 (how far the plan intrudes on the agent it may hit);
+over the M samples, the k = ceil(M delta) largest gaps at each t are kept: the residual row of
+time t is their mean (1/k) sum_{i<=k} d_gap^(i),t, and the cost is 1/2 sum_t w^2 row_t^2.
+Two gap models (`PlannerConfig.safety`):
+
+- 'frenet' (the paper's, DIPP's): at 10 key times, the *interacting agent* is the closest valid
+  agent ahead of the EV in its corridor (|l_ev - l_sa| < (W_ev + W_sa) / 2 + lateral margin in
+  the route's Frenet frame); d_gap = max(eps - d, 0), eps = (L_ev + L_sa) / 2 + safety margin,
+  d the centre distance. Made for car following: an agent crossing, turning or oncoming a few
+  metres beside the route is never in the corridor, so the plan drives into it at junctions.
+- 'circles' (ours): every `safety_stride`-th step, every valid agent not behind the EV, by
+  DIPP's circle decomposition of both vehicles (the metric's own collision test):
+  d_gap = max over agents of max(r_ev + r_sa + margin - d_min, 0), d_min the closest pair of
+  circle centres and r = W / sqrt(3.8). It sees whatever the plan's positions come near, in
+  any direction, with a gradient that pushes the plan's nearest circle away from the agent's.
+  Agents behind the EV (centre behind its rear axle line) are left out: against a follower the
+  only remedy is to speed up, which the collision metric's "unavoidable" class covers.
 """
 import math
 
 import jax
 import jax.numpy as jnp
+
+from jaxplan.geometry import circle_centers
 
 
 def top_k_mean(values, k, valid=None):
@@ -83,3 +97,32 @@ def safety_gaps(ev_xy, ev_s, ev_l, ctx, key_idx, lateral_margin, safety_margin):
   eps = 0.5 * (ctx.ev_size[0] + length) + safety_margin
   any_inter = jnp.any(inter, -1)
   return jnp.where(any_inter, jax.nn.relu(eps - d), 0.0)
+
+
+def circle_gaps(ev_pose, ctx, step_idx, margin):
+  """Circle-decomposition gap to the most intruded-on agent, per sample and step.
+
+  Args:
+    ev_pose: [K, >=3] planned EV (x, y, heading) at the steps `step_idx` (K static indices).
+    ctx: PlanContext (agents [M, N, T, 3], ev_size, agents_size [N, 2], masks).
+    margin: m of clearance wanted beyond the circles' contact.
+
+  Returns:
+    gaps [K, M] >= 0; 0 for padded samples and where no valid agent ahead is within reach.
+  """
+  poses = ctx.agents[:, :, jnp.asarray(step_idx)]                            # [M, N, K, 3]
+  ce, ue = circle_centers(ev_pose[:, :3], ctx.ev_size)                      # [K, 5, 2], [5]
+  ca, ua = circle_centers(poses, ctx.agents_size)                           # [M,N,K,5,2], [N,5]
+  diff = ce[None, None, :, :, None] - ca[:, :, :, None]                     # [M,N,K,5,5,2]
+  dist = jnp.sqrt(jnp.sum(diff * diff, -1) + 1e-9)
+  pair = (ue[:, None] & ua[:, None, :])[None, :, None]                      # [1, N, 1, 5, 5]
+  d_min = jnp.moveaxis(jnp.min(jnp.where(pair, dist, jnp.inf), (-1, -2)), 2, 0)   # [K, M, N]
+  reach = (ctx.ev_size[1] + ctx.agents_size[:, 1]) / jnp.sqrt(3.8) + margin  # [N]
+  agents = jnp.moveaxis(poses, 2, 0)                                         # [K, M, N, 3]
+  heading = jax.lax.stop_gradient(ev_pose[:, None, None, 2])
+  rel = jax.lax.stop_gradient(agents[..., :2] - ev_pose[:, None, None, :2])
+  along = rel[..., 0] * jnp.cos(heading) + rel[..., 1] * jnp.sin(heading)   # [K, M, N]
+  counted = (ctx.agents_valid[None, None] & ctx.sample_valid[None, :, None]
+             & (along > -0.5 * ctx.ev_size[0]))
+  gap = jnp.where(counted, jax.nn.relu(reach - jnp.where(counted, d_min, 0.0)), 0.0)
+  return jnp.max(gap, -1)

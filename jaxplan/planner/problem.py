@@ -22,8 +22,11 @@ class PlannerConfig:
   lane_stride: int = 2
   key_times: tuple = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)
   cvar_delta: float = 0.1
-  safety_margin: float = 5.0
-  lateral_margin: float = 0.5
+  safety: str = 'frenet'         # gap model: 'frenet' (the paper's corridor) or 'circles'
+  safety_margin: float = 5.0     # frenet: m added to the half lengths
+  lateral_margin: float = 0.5    # frenet: m added to the half widths for the corridor test
+  safety_stride: int = 2         # circles: a row every safety_stride-th step
+  circle_margin: float = 1.0     # circles: m of clearance beyond the circles' contact
   stop_margin: float = 3.0
   damping: float = 1e-4
 
@@ -50,7 +53,9 @@ class PlannerConfig:
       if name not in COST_TERMS:
         raise ValueError(f'planner config: terms: unknown cost term {name!r}; '
                          f'known: {sorted(COST_TERMS)}')
-    for key in ('dt', 'wheelbase', 'max_accel', 'max_steer', 'lane_stride'):
+    if out.safety not in ('frenet', 'circles'):
+      raise ValueError(f"planner config: safety must be 'frenet' or 'circles', got {out.safety!r}")
+    for key in ('dt', 'wheelbase', 'max_accel', 'max_steer', 'lane_stride', 'safety_stride'):
       if not getattr(out, key) > 0:
         raise ValueError(f'planner config: {key} must be > 0, got {getattr(out, key)}')
     if not 0 < out.cvar_delta <= 1:

@@ -158,3 +158,23 @@ def test_min_speed_is_negative_only_when_moving_backwards():
   np.testing.assert_allclose(v[0], 10.0, rtol=1e-5)
   v, ok = M.min_speed(traj, jnp.zeros((2, 4), bool).at[:, 0].set(True), 0.1)
   assert not np.asarray(ok).any()
+
+
+def test_braking_plan_and_avoidable_drove_into_on_hand_solved_cases():
+  # braking at 5 m/s^2 from 10 m/s: stops after 2 s and 10 m, then stays
+  br = M.braking_plan(jnp.asarray([[0.0, 0.0, 0.0, 10.0]]), 50, 0.1, 5.0)
+  np.testing.assert_allclose(br[0, 9, 0], 10 * 1.0 - 2.5 * 1.0, atol=1e-5)    # s(1 s) = 7.5 m
+  np.testing.assert_allclose(br[0, 19:, 0], 10.0, atol=1e-5)
+  t = 0.1 * np.arange(1, 51)
+  plan = jnp.asarray(np.stack([10 * t, 0 * t, 0 * t], -1)[None], jnp.float32)   # keeps 10 m/s
+  ev = jnp.asarray([[0.0, 0.0, 0.0, 10.0]])
+  size = jnp.asarray([[4.0, 2.0]])
+  out = {}
+  for centre in (6.0, 40.0):                   # a stopped car 6 m (gap 2 m) or 40 m ahead
+    agents = jnp.asarray(np.tile([centre, 0.0, 0.0], (1, 1, 50, 1)), jnp.float32)
+    valid = jnp.ones((1, 1, 50), bool)
+    into = bool(M.collision_ahead(plan, size, agents, size[:, None], valid)[0])
+    avoid = bool(M.drove_into_avoidable(plan, ev, size, agents, size[:, None], valid, 0.1, 5.0)[0])
+    out[centre] = (into, avoid)
+  assert out[6.0] == (True, False)             # 2 m gap < 10 m braking distance: unavoidable
+  assert out[40.0] == (True, True)             # braking stops 26 m short of it: avoidable

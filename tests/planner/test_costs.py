@@ -83,10 +83,13 @@ def test_lane_xy_residual_norm_equals_xy_error_to_foot():
                              atol=5e-3)
 
 
-@pytest.mark.parametrize('terms', [tuple(costs.COST_TERMS), ('speed', 'lane_xy'), ('acc', 'safety')])
-def test_structured_normal_equations_equal_dense_jacobian(terms):
+@pytest.mark.parametrize('terms,safety', [(tuple(costs.COST_TERMS), 'frenet'),
+                                          (('speed', 'lane_xy'), 'frenet'),
+                                          (('acc', 'safety'), 'frenet'),
+                                          (('acc', 'speed', 'safety'), 'circles')])
+def test_structured_normal_equations_equal_dense_jacobian(terms, safety):
   rng = np.random.default_rng(4)
-  cfg = PlannerConfig(terms=terms)
+  cfg = PlannerConfig(terms=terms, safety=safety)
   with jax.enable_x64(True):
     p = random_problem(rng, dtype=np.float64)
     ctx = _ctx(p, cfg, stop_s=20.0)

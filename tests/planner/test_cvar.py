@@ -71,3 +71,83 @@ def test_identical_samples_give_the_same_safety_cost_for_any_m_and_delta(m, delt
   q = dict(p, agents=np.repeat(p['agents'], m, axis=0))
   got = _safety(q, PlannerConfig(cvar_delta=delta))
   np.testing.assert_allclose((got ** 2).sum(), (ref ** 2).sum(), rtol=1e-5)
+
+
+def _circle_gap_numpy(ev, ev_size, agent, size, margin):
+  """Brute force: DIPP's circles of both vehicles, the closest pair of centres."""
+  def centres(pose, sz):
+    length, width = sz
+    offs = [0.0, 0.5, -0.5, 0.25, -0.25]
+    use = [length >= 4, True, True, length >= 8, length >= 8]
+    d = np.array([np.cos(pose[2]), np.sin(pose[2])])
+    return [pose[:2] + o * (length - width) * d for o, u in zip(offs, use) if u]
+  d = min(np.linalg.norm(a - b) for a in centres(ev, ev_size) for b in centres(agent, size))
+  behind = np.dot(agent[:2] - ev[:2], [np.cos(ev[2]), np.sin(ev[2])]) <= -0.5 * ev_size[0]
+  return 0.0 if behind else max((ev_size[1] + size[1]) / np.sqrt(3.8) + margin - d, 0.0)
+
+
+def test_circle_gaps_match_a_brute_force_reference_and_respect_masks():
+  from jaxplan.planner.cvar import circle_gaps
+  rng = np.random.default_rng(5)
+  m, n, t = 3, 4, 6
+  agents = np.zeros((m, n, t, 3), np.float32)
+  agents[..., :2] = rng.uniform(-6, 6, (m, n, t, 2))
+  agents[..., 2] = rng.uniform(-np.pi, np.pi, (m, n, t))
+  sizes = np.array([[4.5, 2.0], [9.0, 2.5], [2.0, 1.0], [5.0, 2.0]], np.float32)
+  valid = np.array([True, True, True, False])
+  ev_size = np.array([4.8, 2.0], np.float32)
+  cfg = PlannerConfig(safety='circles')
+  ctx = make_context(np.zeros(4, np.float32), ev_size, np.stack(
+      [np.linspace(-20, 80, 50), np.zeros(50), np.zeros(50)], -1).astype(np.float32), 10.0,
+      agents, sizes, valid, cfg, sample_valid=np.array([True, True, False]))
+  idx = (1, 3, 5)
+  ev = np.c_[rng.uniform(-2, 2, (3, 2)), rng.uniform(-0.5, 0.5, 3)].astype(np.float32)
+  got = np.asarray(circle_gaps(jnp.asarray(ev), ctx, idx, 1.0))            # [K, M]
+  want = np.zeros((3, m))
+  for k, step in enumerate(idx):
+    for s in range(2):                                     # sample 2 is padding: gap 0
+      want[k, s] = max(_circle_gap_numpy(ev[k], ev_size, agents[s, j, step], sizes[j], 1.0)
+                       for j in range(n) if valid[j])
+  assert want.max() > 0.5 and (want == 0).any()            # both cases occur
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def _junction_crossing(speed=10.0):
+  """EV at 10 m/s on a straight route; one car crosses the route at 12 m/s at x = 35 m at
+  t = 3.5 s (when the EV would be there), perpendicular: its centre is in the Frenet corridor
+  only between the key times 3 s and 4 s."""
+  t = 0.1 * np.arange(1, 51)
+  agents = np.zeros((1, 2, 50, 3), np.float32)
+  agents[0, 0, :, 0] = 35.0
+  agents[0, 0, :, 1] = 12.0 * (t - 3.5)
+  agents[0, 0, :, 2] = np.pi / 2
+  return dict(ev_state=np.array([0.0, 0.0, 0.0, speed], np.float32),
+              u0=np.zeros((50, 2), np.float32), agents=agents,
+              agents_size=np.array([[4.5, 2.0], [0.0, 0.0]], np.float32),
+              agents_valid=np.array([True, False]),
+              route=np.stack([np.linspace(-20, 130, 301), np.zeros(301), np.zeros(301)],
+                             -1).astype(np.float32),
+              speed_limit=np.float32(speed), ev_size=np.array([4.8, 2.0], np.float32))
+
+
+def test_circles_see_a_car_crossing_between_key_times_which_the_frenet_corridor_misses():
+  import dataclasses
+  import jax
+  from jaxplan.eval import metrics as M
+  from jaxplan.planner import plan
+  from tests.helpers import WEIGHTS, batch
+  p = batch(_junction_crossing(), 1)
+  w = {k: jnp.asarray(v) for k, v in WEIGHTS.items() if k != 'red_light'}
+  w['safety'] = 50.0
+  out = {}
+  for safety in ('frenet', 'circles'):
+    cfg = dataclasses.replace(PlannerConfig(), safety=safety)
+    r = jax.jit(lambda q: plan(q['ev_state'], q['u0'], q['agents'], q['agents_size'],
+                               q['agents_valid'], q['route'], q['speed_limit'], w, cfg=cfg,
+                               ev_size=q['ev_size'], iterations=50, step_size=0.2, tol=1e-2))(p)
+    hit, _ = M.collision(r.states, jnp.asarray(p['ev_size']), jnp.asarray(p['agents'][:, 0]),
+                         jnp.asarray(p['agents_size']), jnp.asarray(p['agents_valid'])[:, :, None]
+                         & jnp.ones((1, 1, 50), bool), 'box')
+    out[safety] = (bool(hit[0]), float(r.states[0, 34, 0]))
+  assert out['frenet'][0], out            # the paper's corridor never sees it: drives into it
+  assert not out['circles'][0], out       # ours yields (or clears the crossing in time)

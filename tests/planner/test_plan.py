@@ -197,25 +197,29 @@ def _plan_stop(p, weights, cfg):
               iterations=50, step_size=0.2, stop_s=p['stop_s'])
 
 
-STOP_BATCH = 250     # one compiled shape for the tests below
+STOP_BATCH = 125     # one compiled shape per gap model for the tests below
 
 
 @settings(max_examples=4, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_plans_never_reverse(seed):
-  """1000 problems in all (250 per example): slow or stopped lead vehicles, crossing agents
-  and red lights, from any speed; the old free-speed model planned down to -15 m/s here."""
+  """1000 problems in all (250 per example, half per gap model): slow or stopped lead
+  vehicles, crossing agents and red lights, from any speed; the old free-speed model planned
+  down to -15 m/s here."""
   rng = np.random.default_rng(seed)
-  ps = [_forward_problem(rng, i % 3) for i in range(STOP_BATCH)]
-  p = {k: np.stack([q[k] for q in ps]) for k in ps[0]}
-  cfg = PlannerConfig(terms=TERMS + ('red_light',))
-  res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']), cfg)
-  v = np.asarray(res.states[..., 3])
-  assert np.isfinite(v).all() and v.min() >= -0.05, v.min()
+  for safety in ('frenet', 'circles'):
+    ps = [_forward_problem(rng, i % 3) for i in range(STOP_BATCH)]
+    p = {k: np.stack([q[k] for q in ps]) for k in ps[0]}
+    cfg = PlannerConfig(terms=TERMS + ('red_light',), safety=safety)
+    res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']), cfg)
+    v = np.asarray(res.states[..., 3])
+    assert np.isfinite(v).all() and v.min() >= -0.05, (safety, v.min())
 
 
-def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped():
-  """Standstill is an ordinary solution: finite, ok, no creeping into the lead, no reversing."""
+@pytest.mark.parametrize('safety', ['frenet', 'circles'])
+def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped(safety):
+  """Standstill is an ordinary solution for both gap models: finite, ok, no creeping into the
+  lead, no reversing."""
   p = batch(crossing_problem(num_samples=10, num_crossing=0), STOP_BATCH)
   p['ev_state'][:, 3] = 0.0
   p['agents'][:, :, 0, :, 0] = 7.0                                  # stopped 7 m ahead
@@ -223,7 +227,7 @@ def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped():
   p['agents_size'][:, 0] = (4.5, 2.0)
   p['stop_s'] = np.full((STOP_BATCH,), np.inf, np.float32)
   res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']),
-                   PlannerConfig(terms=TERMS + ('red_light',)))
+                   PlannerConfig(terms=TERMS + ('red_light',), safety=safety))
   v, x = np.asarray(res.states[0, :, 3]), np.asarray(res.states[0, :, 0])
   assert bool(res.ok[0]) and np.isfinite(np.asarray(res.cost)).all()
   assert v.min() >= -0.05 and x.max() < 7.0 - 4.5                  # never touches the lead
