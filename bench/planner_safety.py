@@ -85,14 +85,15 @@ def seen_gaps(planner, plan, batch, logged):
                        batch.agents_valid[:, 1:, -1], batch.route, batch.agents_size[:, 0]), idx
 
 
-def evaluate_row(model, params, batch, key, init: str):
-  """Per-window outcome of one bench row on one batch (jit me)."""
+def learned_u0(model, params, batch, key):
+  """ours' initial controls [B, T, 2]: the control MLP on the medoid of M = 10 samples."""
+  actions, states = baselines._samples(model, params, batch, key, 10, 10)
+  return baselines._ours_u0(model, params, actions, states, batch)
+
+
+def evaluate_row(model, params, batch, u0):
+  """Per-window outcome of one bench row on one batch from initial controls u0 (jit me)."""
   logged = baselines.logged_future(batch)
-  if init == 'zero':
-    u0 = jnp.zeros(batch.future.shape[:1] + (batch.future.shape[2], 2))
-  else:
-    actions, states = baselines._samples(model, params, batch, key, 10, 10)
-    u0 = baselines._ours_u0(model, params, actions, states, batch)
   res = baselines._plan_states(model, params, batch, logged, u0)
   plan = res.states
   ev0 = ev_state(batch)
@@ -142,13 +143,18 @@ def classify(r) -> list:
 
 def run_rows(model, params, src, rows, batch_size, key):
   results = {}
-  batches = list(pipeline.eval_batches(src, batch_size))
+  batches = [(jax.tree.map(jnp.asarray, pipeline.to_batch(a)), v)
+             for a, v in pipeline.eval_batches(src, batch_size)]
+  sample = jax.jit(lambda p, b: learned_u0(model, p, b, key))
+  u0 = {'learned': [sample(params, b) for b, _ in tqdm(batches, desc='initial controls')]}
+  u0['zero'] = [jnp.zeros_like(u) for u in u0['learned']]
   for safety, init, weights, sw in rows:
     m = variant(model, safety, weights, sw, CONFIG)
-    fn = jax.jit(lambda p, b, k, m=m: evaluate_row(m, p, b, k, init))
+    fn = jax.jit(lambda p, b, u, m=m: evaluate_row(m, p, b, u))
     acc = collections.defaultdict(list)
-    for arrays, valid in tqdm(batches, desc=f'{safety} {init} {weights} w={sw:g}', leave=False):
-      out = jax.device_get(fn(params, jax.tree.map(jnp.asarray, pipeline.to_batch(arrays)), key))
+    for (batch, valid), u in tqdm(list(zip(batches, u0[init])),
+                                  desc=f'{safety} {init} {weights} w={sw:g}', leave=False):
+      out = jax.device_get(fn(params, batch, u))
       for k, v in out.items():
         acc[k].append(np.asarray(v)[np.asarray(valid)])
     results[(safety, init, weights, sw)] = {k: np.concatenate(v) for k, v in acc.items()}

@@ -58,6 +58,13 @@ def forward_speed(w, eps: float):
   return jnp.maximum(w, 0.0) + neg * gate, gate * gate
 
 
+def speed_gate(state0, controls, params: BicycleParams = BicycleParams()):
+  """phi'(w_t) [T]: d v_t / d w_t of the forward speed (1 while driving, < 1 below zero), the
+  factor the speed rows' closed-form Jacobian needs. state0 [4], controls [T, 2] raw."""
+  a = bound_controls(controls, params)[:, 0]
+  return forward_speed(state0[3] + _running_sum(a * params.dt), params.reverse_eps)[1]
+
+
 def _running_sum(x):
   """Cumulative sum over the leading (time) axis as a lower-triangular product. x [T, ...]."""
   t = x.shape[0]

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxplan.planner.costs import get_terms
-from jaxplan.planner.dynamics import rollout, rollout_jacobian
+from jaxplan.planner.dynamics import rollout, rollout_jacobian, speed_gate
 from jaxplan.planner.gauss_newton import Solution, solve
 from jaxplan.planner.problem import PlanContext, PlannerConfig, make_context
 
@@ -110,7 +110,9 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
     return jac, b, jac.T @ jac
 
   def _speed_rows(u, states, ctx, weights):
-    """Rows that read only v: J[r, (s, a)] = p_r dt g_s [s <= t_r] (dv_t / da_s of the rollout).
+    """Rows that read only v: J[r, (s, a)] = p_r f_t dt g_s [s <= t_r] (dv_t / da_s of the
+    rollout; f_t = phi'(w_t) the forward-speed gate, `dynamics.speed_gate`), so with p_r f_t
+    for p_r:
 
     So (J^T J)[s, s'] = dt^2 g_s g_s' sum_{t >= max(s, s')} c_t with c_t = sum_{r at t} p_r^2,
     and (J^T r)[s] = dt g_s sum_{t >= s} q_t with q_t = sum_{r at t} p_r r_r: O(T^2), no GEMM.
@@ -118,8 +120,9 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
     t_len = u.shape[0]
     r_v, jvp_fn = jax.linearize(lambda v: group_res('speed', u, states.at[:, 3].set(v), ctx,
                                                     weights), states[:, 3])
-    p_v = jvp_fn(jnp.ones((t_len,), u.dtype))                       # [rows]
     steps = sum((t.steps(cfg, t_len, ctx.agents.shape[0]) for t in groups['speed'].values()), ())
+    gate = speed_gate(ctx.ev_state, u, cfg.bicycle)[np.asarray(steps, np.int64)]
+    p_v = jvp_fn(jnp.ones((t_len,), u.dtype)) * gate                # [rows]
     onehot = jnp.asarray(np.eye(t_len)[np.asarray(steps, np.int64)], u.dtype)   # [rows, T]
     c = onehot.T @ (p_v * p_v)
     q = onehot.T @ (p_v * r_v)

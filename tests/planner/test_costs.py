@@ -83,15 +83,18 @@ def test_lane_xy_residual_norm_equals_xy_error_to_foot():
                              atol=5e-3)
 
 
-@pytest.mark.parametrize('terms,safety', [(tuple(costs.COST_TERMS), 'frenet'),
-                                          (('speed', 'lane_xy'), 'frenet'),
-                                          (('acc', 'safety'), 'frenet'),
-                                          (('acc', 'speed', 'safety'), 'circles')])
-def test_structured_normal_equations_equal_dense_jacobian(terms, safety):
+@pytest.mark.parametrize('terms,safety,brake', [(tuple(costs.COST_TERMS), 'frenet', 0.0),
+                                                (('speed', 'lane_xy'), 'frenet', 0.0),
+                                                (('speed', 'lane_xy'), 'frenet', -3.0),
+                                                (('acc', 'safety'), 'frenet', 0.0),
+                                                (('acc', 'speed', 'safety'), 'circles', -3.0)])
+def test_structured_normal_equations_equal_dense_jacobian(terms, safety, brake):
+  """brake < 0: the plan brakes through zero speed (the forward-speed gate < 1)."""
   rng = np.random.default_rng(4)
   cfg = PlannerConfig(terms=terms, safety=safety)
   with jax.enable_x64(True):
     p = random_problem(rng, dtype=np.float64)
+    p['u0'][:, 0] += brake
     ctx = _ctx(p, cfg, stop_s=20.0)
     w = {k: v * 1.3 for k, v in WEIGHTS.items()}
     u = jnp.asarray(p['u0']).reshape(-1)
