@@ -40,7 +40,7 @@ def test_results_pipeline_smoke(tmp_path):
     assert '| womd | 0 |' not in text and '| av2 | 0 |' not in text     # windows were converted
   assert (tmp_path / 'synthetic' / 'fig5_scenarios.png').exists()
   minutes = text.split('Training minutes on this machine: ')[1].split('.\n')[0]
-  assert '–' not in minutes and 'fixed_weights/0' in minutes, minutes
+  assert '–' not in minutes and 'default/0' in minutes, minutes
 
 
 def test_cached_runs_are_reused_only_by_the_code_and_config_that_made_them(tmp_path, monkeypatch):
