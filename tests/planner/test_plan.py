@@ -221,8 +221,8 @@ def test_plans_never_reverse(seed):
     'hinge is inactive at the first linearisation (no overlap yet), so the first GN steps '
     'toward the speed limit tunnel through the lead; the frenet eps (L + 5 m) is active there'))])
 def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped(safety):
-  """Standstill is an ordinary solution for both gap models: finite, ok, no creeping into the
-  lead, no reversing."""
+  """Standstill is an ordinary solution: finite, ok, no creeping into the lead, no reversing
+  (the circles gap model does not pass yet: see the xfail reason)."""
   p = batch(crossing_problem(num_samples=10, num_crossing=0), STOP_BATCH)
   p['ev_state'][:, 3] = 0.0
   p['agents'][:, :, 0, :, 0] = 7.0                                  # stopped 7 m ahead
