@@ -42,10 +42,10 @@ def plan_fn(iterations, step_size, tol, cfg=CFG):
   return f
 
 
-def train_fwd_bwd(p, w):
+def train_fwd_bwd(p, w, cfg=CFG):
   def loss(u0, agents, w):
     r = plan(p['ev_state'], u0, agents, p['agents_size'], p['agents_valid'], p['route'],
-             p['speed_limit'], w, cfg=CFG, ev_size=p['ev_size'], iterations=2, step_size=0.4)
+             p['speed_limit'], w, cfg=cfg, ev_size=p['ev_size'], iterations=2, step_size=0.4)
     return jnp.mean(r.states[..., :2] ** 2)
   return jax.grad(loss, argnums=(0, 1, 2))(p['u0'], p['agents'], w)
 
@@ -114,6 +114,21 @@ def main():
   text += (f'\nTrain setting forward + backward (grads w.r.t. u0, SA samples and weights), B=32, '
            f'M=10: {med * 1e3:.1f} ms per call, **{med * 1e3 / 32:.3f} ms per plan** '
            f'(compile {c:.1f} s).\n')
+
+  # The two safety gap models (planner.safety): the paper's corridor at 10 key times vs circles
+  # against every agent every 2nd step (25 rows).
+  gap_rows = []
+  for safety in ('frenet', 'circles'):
+    cfg = PlannerConfig(safety=safety)
+    for b in (1, 32):
+      p = problems(b, 10)
+      _, med, _ = time_jitted(plan_fn(50, 0.2, 1e-2, cfg), p, w)
+      _, fb, _ = time_jitted(functools.partial(train_fwd_bwd, cfg=cfg), p, w)
+      gap_rows.append((safety, b, f'{med * 1e3 / b:.3f}', f'{fb * 1e3 / b:.3f}'))
+      print(gap_rows[-1], flush=True)
+  text += ('\n## Safety gap models (M = 10)\n\n`frenet`: the paper\'s corridor, 10 rows; '
+           '`circles`: every agent, every 2nd step (25 rows), DIPP\'s circle decomposition.\n\n')
+  text += table(('safety', 'B', 'test (50 it) ms / plan', 'train fwd + bwd ms / plan'), gap_rows)
 
   # Side by side with optimistix on the identical residual function.
   cmp_rows = []
