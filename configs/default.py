@@ -26,8 +26,10 @@ def get_planner_config() -> ml_collections.ConfigDict:
   # DIPP's circle decomposition, every safety_stride-th step)
   p.safety = 'frenet'
   p.key_times = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)  # frenet: 1-based future steps
-  p.safety_margin = 5.0       # m, frenet: longitudinal eps = (L_ev + L_sa) / 2 + margin
-  p.lateral_margin = 0.5      # m, frenet: corridor half width = (W_ev + W_sa) / 2 + margin
+  # m, longitudinal eps = (L_ev + L_sa) / 2 + margin: frenet, and circles for agents ahead in
+  # the EV's own path (the following distance; the gap is the larger of that and the circles')
+  p.safety_margin = 5.0
+  p.lateral_margin = 0.5      # m, corridor / in-path half width = (W_ev + W_sa) / 2 + margin
   p.safety_stride = 2         # circles: a row every 2nd step
   p.circle_margin = 1.0       # m, circles: clearance wanted beyond (W_ev + W_sa) / sqrt(3.8)
   p.stop_margin = 3.0         # m, red-light residual starts this far before the stop line

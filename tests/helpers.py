@@ -18,3 +18,24 @@ def subprocess_env(xla_flags: str = '', **kw) -> dict:
   from tests.conftest import SUITE_XLA_FLAGS
   return dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=f'{SUITE_XLA_FLAGS} {xla_flags}'.strip(),
               **kw)
+
+
+def jit_for_runtime(fn, static_argnames=()):
+  """jax.jit for the few tests whose time is running, not compiling (large batches, many
+  iterations): compiled at XLA's full backend optimisation (level 3), not the suite's level 0
+  (tests/conftest.py), ~2.5x faster to run and ~1.3x slower to compile. One executable per
+  (static arguments, shapes, dtypes); static arguments are passed by keyword."""
+  import jax
+  import numpy as np
+  jitted = jax.jit(fn, static_argnames=static_argnames)
+  compiled = {}
+
+  def call(*args, **kwargs):
+    static = tuple(sorted((k, kwargs.pop(k)) for k in static_argnames if k in kwargs))
+    leaves, tree = jax.tree.flatten((args, kwargs))
+    key = (static, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
+    if key not in compiled:
+      compiled[key] = jitted.lower(*args, **kwargs, **dict(static)).compile(
+          compiler_options={'xla_backend_optimization_level': 3})
+    return compiled[key](*args, **kwargs)
+  return call

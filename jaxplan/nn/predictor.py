@@ -192,8 +192,10 @@ def init(key, batch, cfg: PredictorConfig):
   """Builds the networks for batches shaped like `batch`; returns (Predictor, params)."""
   _, a, h, _ = batch.agents.shape
   t = batch.future.shape[2]
-  net = PredictorNet(cfg, a, h, t, rngs=nnx.Rngs(params=key))
-  graphdef, params = nnx.split(net)
+  build = lambda k: nnx.split(PredictorNet(cfg, a, h, t, rngs=nnx.Rngs(params=k)))
+  # One compiled program: built eagerly, every initialiser op compiles on its own (~100
+  # tiny XLA programs, ~10 s per process on 2 CPU cores); the values are the same.
+  graphdef, params = jax.jit(build)(key)
   return Predictor(graphdef, cfg, t), params
 
 

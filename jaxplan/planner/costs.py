@@ -107,7 +107,8 @@ def safety_residual(controls, states, ctx, cfg):
   idx = _safety_rows(cfg, states.shape[0], ctx.agents.shape[0])
   st = states[jnp.asarray(idx)]
   if cfg.safety == 'circles':
-    gaps = cvar.circle_gaps(st, ctx, idx, cfg.circle_margin)
+    gaps = cvar.circle_gaps(st, ctx, idx, cfg.circle_margin, cfg.safety_margin,
+                            cfg.lateral_margin)
   else:
     proj = project(st[:, :2], ctx.route)
     gaps = cvar.safety_gaps(st[:, :2], proj.s, proj.l, ctx, idx, cfg.lateral_margin,

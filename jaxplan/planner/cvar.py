@@ -16,7 +16,9 @@ Two gap models (`PlannerConfig.safety`):
   circle centres and r = W / sqrt(3.8). It sees whatever the plan's positions come near, in
   any direction, with a gradient that pushes the plan's nearest circle away from the agent's.
   Agents behind the EV (centre behind its rear axle line) are left out: against a follower the
-  only remedy is to speed up, which the collision metric's "unavoidable" class covers.
+  only remedy is to speed up, which the collision metric's "unavoidable" class covers. An agent
+  ahead in the EV's own path also gets the frenet term's following distance (the gap is the
+  larger of the two), so a plan that starts still behind a stopped lead sees it at once.
 """
 import math
 
@@ -99,13 +101,20 @@ def safety_gaps(ev_xy, ev_s, ev_l, ctx, key_idx, lateral_margin, safety_margin):
   return jnp.where(any_inter, jax.nn.relu(eps - d), 0.0)
 
 
-def circle_gaps(ev_pose, ctx, step_idx, margin):
+def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_margin=0.5):
   """Circle-decomposition gap to the most intruded-on agent, per sample and step.
 
   Args:
     ev_pose: [K, >=3] planned EV (x, y, heading) at the steps `step_idx` (K static indices).
     ctx: PlanContext (agents [M, N, T, 3], ev_size, agents_size [N, 2], masks).
     margin: m of clearance wanted beyond the circles' contact.
+    follow_margin: optional m: for an agent ahead in the EV's path (centre ahead of the EV's
+      centre, |lateral offset| < (W_ev + W_sa) / 2 + lateral_margin, in the planned EV's own
+      frame) the gap is at least (L_ev + L_sa) / 2 + follow_margin - its distance along the
+      EV's heading (the frenet term's following distance; heading held constant in the
+      gradient, so it asks to brake, not to swerve). Without it a plan that starts still behind a stopped
+      lead sees no gap at its first linearisation (the circles are > margin apart), steps
+      toward the speed limit and ends up through the lead, where the circles push it on.
 
   Returns:
     gaps [K, M] >= 0; 0 for padded samples and where no valid agent ahead is within reach.
@@ -113,16 +122,35 @@ def circle_gaps(ev_pose, ctx, step_idx, margin):
   poses = ctx.agents[:, :, jnp.asarray(step_idx)]                            # [M, N, K, 3]
   ce, ue = circle_centers(ev_pose[:, :3], ctx.ev_size)                      # [K, 5, 2], [5]
   ca, ua = circle_centers(poses, ctx.agents_size)                           # [M,N,K,5,2], [N,5]
-  diff = ce[None, None, :, :, None] - ca[:, :, :, None]                     # [M,N,K,5,5,2]
-  dist = jnp.sqrt(jnp.sum(diff * diff, -1) + 1e-9)
+  # The closest pair is picked without gradient over all 5 x 5 pairs; only its distance is
+  # differentiated (the same value and, away from ties, the same gradient as a min over all
+  # pairs, with 1/25 of the tangent work: this runs under 4 forward-mode passes per iteration).
+  sg = jax.lax.stop_gradient
+  diff = sg(ce)[None, None, :, :, None] - sg(ca)[:, :, :, None]              # [M,N,K,5,5,2]
   pair = (ue[:, None] & ua[:, None, :])[None, :, None]                      # [1, N, 1, 5, 5]
-  d_min = jnp.moveaxis(jnp.min(jnp.where(pair, dist, jnp.inf), (-1, -2)), 2, 0)   # [K, M, N]
+  d2 = jnp.where(pair, jnp.sum(diff * diff, -1), jnp.inf)
+  best = jnp.argmin(d2.reshape(d2.shape[:3] + (25,)), -1)                   # [M, N, K]
+  pick_ev = jax.nn.one_hot(best // 5, 5, dtype=ce.dtype)                     # [M, N, K, 5]
+  pick_sa = jax.nn.one_hot(best % 5, 5, dtype=ca.dtype)
+  gap_xy = (jnp.einsum('mnkc,kcd->mnkd', pick_ev, ce)
+            - jnp.einsum('mnkc,mnkcd->mnkd', pick_sa, ca))
+  d_min = jnp.moveaxis(jnp.sqrt(jnp.sum(gap_xy * gap_xy, -1) + 1e-9), 2, 0)     # [K, M, N]
   reach = (ctx.ev_size[1] + ctx.agents_size[:, 1]) / jnp.sqrt(3.8) + margin  # [N]
   agents = jnp.moveaxis(poses, 2, 0)                                         # [K, M, N, 3]
-  heading = jax.lax.stop_gradient(ev_pose[:, None, None, 2])
-  rel = jax.lax.stop_gradient(agents[..., :2] - ev_pose[:, None, None, :2])
+  heading = sg(ev_pose[:, None, None, 2])
+  rel = sg(agents[..., :2] - ev_pose[:, None, None, :2])
   along = rel[..., 0] * jnp.cos(heading) + rel[..., 1] * jnp.sin(heading)   # [K, M, N]
   counted = (ctx.agents_valid[None, None] & ctx.sample_valid[None, :, None]
              & (along > -0.5 * ctx.ev_size[0]))
-  gap = jnp.where(counted, jax.nn.relu(reach - jnp.where(counted, d_min, 0.0)), 0.0)
-  return jnp.max(gap, -1)
+  gap = jax.nn.relu(reach - jnp.where(counted, d_min, 0.0))
+  if follow_margin is not None:
+    lateral = rel[..., 1] * jnp.cos(heading) - rel[..., 0] * jnp.sin(heading)
+    in_path = counted & (along > 0) & (jnp.abs(lateral) < 0.5 * (
+        ctx.ev_size[1] + ctx.agents_size[:, 1]) + lateral_margin)
+    # longitudinal distance, differentiated through the EV's and the agent's positions only:
+    # the following gap asks to brake, not to swerve (the circles handle the sides)
+    centre = agents[..., :2] - ev_pose[:, None, None, :2]
+    ahead = centre[..., 0] * jnp.cos(heading) + centre[..., 1] * jnp.sin(heading)   # [K, M, N]
+    eps = 0.5 * (ctx.ev_size[0] + ctx.agents_size[:, 0]) + follow_margin
+    gap = jnp.maximum(gap, jnp.where(in_path, jax.nn.relu(eps - ahead), 0.0))
+  return jnp.max(jnp.where(counted, gap, 0.0), -1)

@@ -23,8 +23,8 @@ class PlannerConfig:
   key_times: tuple = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)
   cvar_delta: float = 0.1
   safety: str = 'frenet'         # gap model: 'frenet' (the paper's corridor) or 'circles'
-  safety_margin: float = 5.0     # frenet: m added to the half lengths
-  lateral_margin: float = 0.5    # frenet: m added to the half widths for the corridor test
+  safety_margin: float = 5.0     # m added to the half lengths (frenet; circles: agents in path)
+  lateral_margin: float = 0.5    # m added to the half widths for the corridor / in-path test
   safety_stride: int = 2         # circles: a row every safety_stride-th step
   circle_margin: float = 1.0     # circles: m of clearance beyond the circles' contact
   stop_margin: float = 3.0

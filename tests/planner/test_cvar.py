@@ -1,5 +1,7 @@
+import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -73,8 +75,11 @@ def test_identical_samples_give_the_same_safety_cost_for_any_m_and_delta(m, delt
   np.testing.assert_allclose((got ** 2).sum(), (ref ** 2).sum(), rtol=1e-5)
 
 
-def _circle_gap_numpy(ev, ev_size, agent, size, margin):
-  """Brute force: DIPP's circles of both vehicles, the closest pair of centres."""
+def _circle_gap_numpy(ev, ev_size, agent, size, margin, follow=None, lateral_margin=0.5,
+                      along_heading=None):
+  """Brute force: DIPP's circles of both vehicles, the closest pair of centres; with `follow`,
+  at least the following-distance gap for an agent ahead in the EV's path, its distance along
+  `along_heading` (default the EV's: the gradient holds the heading, see circle_gaps)."""
   def centres(pose, sz):
     length, width = sz
     offs = [0.0, 0.5, -0.5, 0.25, -0.25]
@@ -82,11 +87,22 @@ def _circle_gap_numpy(ev, ev_size, agent, size, margin):
     d = np.array([np.cos(pose[2]), np.sin(pose[2])])
     return [pose[:2] + o * (length - width) * d for o, u in zip(offs, use) if u]
   d = min(np.linalg.norm(a - b) for a in centres(ev, ev_size) for b in centres(agent, size))
-  behind = np.dot(agent[:2] - ev[:2], [np.cos(ev[2]), np.sin(ev[2])]) <= -0.5 * ev_size[0]
-  return 0.0 if behind else max((ev_size[1] + size[1]) / np.sqrt(3.8) + margin - d, 0.0)
+  rel = agent[:2] - ev[:2]
+  along = np.dot(rel, [np.cos(ev[2]), np.sin(ev[2])])
+  lateral = np.dot(rel, [-np.sin(ev[2]), np.cos(ev[2])])
+  if along <= -0.5 * ev_size[0]:
+    return 0.0
+  gap = max((ev_size[1] + size[1]) / np.sqrt(3.8) + margin - d, 0.0)
+  if follow is not None and along > 0 and abs(lateral) < (ev_size[1] + size[1]) / 2 + lateral_margin:
+    h = ev[2] if along_heading is None else along_heading
+    ahead = np.dot(rel, [np.cos(h), np.sin(h)])
+    gap = max(gap, (ev_size[0] + size[0]) / 2 + follow - ahead)
+  return gap
 
 
-def test_circle_gaps_match_a_brute_force_reference_and_respect_masks():
+@pytest.mark.parametrize('follow', [None, 5.0])
+def test_circle_gaps_match_a_brute_force_reference_and_respect_masks(follow):
+  """Plain circles, and with the following distance for agents ahead in the EV's path."""
   from jaxplan.planner.cvar import circle_gaps
   rng = np.random.default_rng(5)
   m, n, t = 3, 4, 6
@@ -102,14 +118,51 @@ def test_circle_gaps_match_a_brute_force_reference_and_respect_masks():
       agents, sizes, valid, cfg, sample_valid=np.array([True, True, False]))
   idx = (1, 3, 5)
   ev = np.c_[rng.uniform(-2, 2, (3, 2)), rng.uniform(-0.5, 0.5, 3)].astype(np.float32)
-  got = np.asarray(circle_gaps(jnp.asarray(ev), ctx, idx, 1.0))            # [K, M]
+  gaps_fn = jax.jit(circle_gaps, static_argnums=(2, 3, 4))                 # one program, not
+  got = np.asarray(gaps_fn(jnp.asarray(ev), ctx, idx, 1.0, follow))        # op by op; [K, M]
   want = np.zeros((3, m))
   for k, step in enumerate(idx):
     for s in range(2):                                     # sample 2 is padding: gap 0
-      want[k, s] = max(_circle_gap_numpy(ev[k], ev_size, agents[s, j, step], sizes[j], 1.0)
-                       for j in range(n) if valid[j])
+      want[k, s] = max(_circle_gap_numpy(ev[k], ev_size, agents[s, j, step], sizes[j], 1.0,
+                                         follow) for j in range(n) if valid[j])
   assert want.max() > 0.5 and (want == 0).any()            # both cases occur
+  if follow is not None:                                   # the in-path term decides somewhere
+    plain = np.asarray(gaps_fn(jnp.asarray(ev), ctx, idx, 1.0, None))
+    assert (want > plain + 0.5).any()
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+  # Gradients w.r.t. the plan and the predictions (only the closest pair is differentiated):
+  # central differences of the brute-force reference in float64. Random poses sit away from
+  # ties and hinge kinks, where both sides are smooth: the error is O(h^2) ~ 1e-10.
+  def ref_total(ev_, ag_):
+    return sum(max(_circle_gap_numpy(ev_[k], ev_size, ag_[s, j, step], sizes[j], 1.0, follow,
+                                     along_heading=ev[k, 2])
+                   for j in range(n) if valid[j]) for k, step in enumerate(idx) for s in range(2))
+  with jax.enable_x64(True):
+    ag64 = agents.astype(np.float64)
+    ctx64 = make_context(np.zeros(4), ev_size.astype(np.float64), np.stack(
+        [np.linspace(-20, 80, 50), np.zeros(50), np.zeros(50)], -1), 10.0, ag64,
+        sizes.astype(np.float64), valid, cfg, sample_valid=np.array([True, True, False]))
+    total = lambda e, a: jnp.sum(circle_gaps(e, dataclasses.replace(ctx64, agents=a), idx, 1.0,
+                                             follow))
+    g_ev, g_ag = jax.jit(jax.grad(total, (0, 1)))(jnp.asarray(ev, jnp.float64), jnp.asarray(ag64))
+  h = 1e-6
+  ev64 = ev.astype(np.float64)
+  used = np.zeros(ag64.shape, bool)                     # real samples, valid agents, used steps
+  used[:2, valid, np.asarray(idx)[:, None]] = True
+  assert not np.asarray(g_ag)[~used].any()              # padding, invalid agents, other steps
+  for which, grad, entries in ((0, g_ev, list(np.ndindex(ev.shape))),
+                               (1, g_ag, list(zip(*np.nonzero(used))))):
+    base = (ev64, ag64)[which]
+    fd = np.zeros(len(entries))
+    for e, i in enumerate(entries):
+      up, dn = base.copy(), base.copy()
+      up[i] += h
+      dn[i] -= h
+      args = ((up, ag64), (dn, ag64)) if which == 0 else ((ev64, up), (ev64, dn))
+      fd[e] = (ref_total(*args[0]) - ref_total(*args[1])) / (2 * h)
+    assert np.abs(fd).max() > 0.1                            # the check has something to see
+    np.testing.assert_allclose(np.asarray(grad)[tuple(np.array(entries).T)], fd, atol=1e-5)
 
 
 def _junction_crossing(speed=10.0):

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from jaxplan.planner import PlannerConfig, plan
-from tests.helpers import WEIGHTS, batch, crossing_problem, random_problem
+from tests.helpers import WEIGHTS, batch, crossing_problem, jit_for_runtime, random_problem
 
 TERMS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading', 'safety')
 CFG = PlannerConfig(terms=TERMS)
@@ -190,8 +190,9 @@ def _forward_problem(rng, kind):
   return p
 
 
-@functools.partial(jax.jit, static_argnames=('cfg',))
+@functools.partial(jit_for_runtime, static_argnames=('cfg',))
 def _plan_stop(p, weights, cfg):
+  """125 problems x 10 samples x 50 iterations: bound by running, not compiling."""
   return plan(p['ev_state'], p['u0'], p['agents'], p['agents_size'], p['agents_valid'],
               p['route'], p['speed_limit'], weights, cfg=cfg, ev_size=p['ev_size'],
               iterations=50, step_size=0.2, stop_s=p['stop_s'])
@@ -211,18 +212,16 @@ def test_plans_never_reverse(seed):
     ps = [_forward_problem(rng, i % 3) for i in range(STOP_BATCH)]
     p = {k: np.stack([q[k] for q in ps]) for k in ps[0]}
     cfg = PlannerConfig(terms=TERMS + ('red_light',), safety=safety)
-    res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']), cfg)
+    res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']), cfg=cfg)
     v = np.asarray(res.states[..., 3])
     assert np.isfinite(v).all() and v.min() >= -0.05, (safety, v.min())
 
 
-@pytest.mark.parametrize('safety', ['frenet', pytest.param('circles', marks=pytest.mark.xfail(
-    strict=True, reason='known defect (#14): from a standstill 7 m behind the lead the circle '
-    'hinge is inactive at the first linearisation (no overlap yet), so the first GN steps '
-    'toward the speed limit tunnel through the lead; the frenet eps (L + 5 m) is active there'))])
+@pytest.mark.parametrize('safety', ['frenet', 'circles'])
 def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped(safety):
-  """Standstill is an ordinary solution: finite, ok, no creeping into the lead, no reversing
-  (the circles gap model does not pass yet: see the xfail reason)."""
+  """Standstill is an ordinary solution: finite, ok, no creeping into the lead, no reversing.
+  (With plain circles the hinge is inactive at the first linearisation, 7 m behind the lead, and
+  the plan drove through it: the in-path following distance of `circle_gaps` fixed that.)"""
   p = batch(crossing_problem(num_samples=10, num_crossing=0), STOP_BATCH)
   p['ev_state'][:, 3] = 0.0
   p['agents'][:, :, 0, :, 0] = 7.0                                  # stopped 7 m ahead
@@ -230,7 +229,7 @@ def test_a_stopped_ev_behind_a_stopped_lead_vehicle_stays_stopped(safety):
   p['agents_size'][:, 0] = (4.5, 2.0)
   p['stop_s'] = np.full((STOP_BATCH,), np.inf, np.float32)
   res = _plan_stop(p, dict(W, red_light=WEIGHTS['red_light']),
-                   PlannerConfig(terms=TERMS + ('red_light',), safety=safety))
+                   cfg=PlannerConfig(terms=TERMS + ('red_light',), safety=safety))
   v, x = np.asarray(res.states[0, :, 3]), np.asarray(res.states[0, :, 0])
   assert bool(res.ok[0]) and np.isfinite(np.asarray(res.cost)).all()
   assert v.min() >= -0.05 and x.max() < 7.0 - 4.5                  # never touches the lead
