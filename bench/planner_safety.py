@@ -87,7 +87,7 @@ def seen_gaps(planner, plan, batch, logged):
 
 def learned_u0(model, params, batch, key):
   """ours' initial controls [B, T, 2]: the control MLP on the medoid of M = 10 samples."""
-  actions, states = baselines._samples(model, params, batch, key, 10, 10)
+  actions, states = baselines.sample_futures(model, params, batch, key, 10, 10)
   return baselines._ours_u0(model, params, actions, states, batch)
 
 

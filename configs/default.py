@@ -155,6 +155,11 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.num_samples = 10          # M
   e.ddim_steps = 20
   e.max_batches = -1          # -1: the whole split
+  # Synthetic data only: the predicted distribution against J true draws of the future
+  # (jaxplan/eval/distribution.py, jaxplan/data/redraws.py) for the first window of the first
+  # true_draw_scenes val scenes (<= 0: every scene); true_draws = 0 turns it off
+  e.true_draws = 10
+  e.true_draw_scenes = 12
   # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS)
   e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
   # closed loop on held-out synthetic scenes, generated longer than the training windows

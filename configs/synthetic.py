@@ -28,6 +28,7 @@ def get_config(size: str = 'full'):
     c.eval.num_samples = 3
     c.eval.ddim_steps = 2
     c.eval.figures = 1
+    c.eval.true_draws = 2
     c.eval.closed_loop.num_scenes = 1
     c.eval.closed_loop.horizon = 0.3
     c.eval.closed_loop.duration = 9.1
@@ -46,5 +47,6 @@ def get_config(size: str = 'full'):
   c.train.eval_every = 1000
   c.train.checkpoint_every = 500
   c.eval.batch_size = 30
+  c.eval.true_draw_scenes = 40  # every held-out scene's first window (10 draws each, cached)
   c.eval.closed_loop.num_scenes = 12
   return c

@@ -46,7 +46,8 @@ class Outcome(NamedTuple):
   ok: Optional[jax.Array] = None     # [B] bool: the planner's inputs were usable (PlanResult.ok)
 
 
-def _samples(model, params, batch, key, num_samples, ddim_steps):
+def sample_futures(model, params, batch, key, num_samples, ddim_steps):
+  """The predictor's M DDIM samples: (actions [B, M, A, T, 5], states [B, M, A, T, 5])."""
   net = model.net
   enc = net.encode(params, batch)
   actions = net.sample(params, enc, key, num_samples=num_samples, num_steps=ddim_steps)
@@ -102,14 +103,14 @@ def _ours_u0(model, params, actions, states, batch):
 
 
 def ours(model, params, batch, key, num_samples, ddim_steps):
-  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   u0 = _ours_u0(model, params, actions, states, batch)
   res, _ = model.plan(params, batch, actions, model.test, u0=u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 def no_init(model, params, batch, key, num_samples, ddim_steps):
-  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   b, _, _, t, _ = actions.shape
   u0 = jnp.zeros((b, t, 2))
   res, _ = model.plan(params, batch, actions, model.test, u0=u0)
@@ -117,7 +118,7 @@ def no_init(model, params, batch, key, num_samples, ddim_steps):
 
 
 def dipp(model, params, batch, key, num_samples, ddim_steps):
-  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   one = _medoid_actions(actions, states, batch)                        # [B, 1, A, T, 5]
   u0 = _ours_u0(model, params, actions, states, batch)
   res, _ = model.plan(params, batch, one, model.test, u0=u0)
@@ -125,12 +126,12 @@ def dipp(model, params, batch, key, num_samples, ddim_steps):
 
 
 def il(model, params, batch, key, num_samples, ddim_steps):
-  _, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  _, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   return Outcome(states[:, 0, 0], states, jnp.ones(states.shape[0]))
 
 
 def il_prediction(model, params, batch, key, num_samples, ddim_steps):
-  _, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  _, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   valid = batch.future_valid[:, 1:] & batch.agents_valid[:, 1:, -1:]
   err = jnp.linalg.norm(states[:, :, 1:, :, :2] - batch.future[:, None, 1:, :, :2], axis=-1)
   err = (err * valid[:, None]).sum((-1, -2))                           # [B, M]
@@ -140,7 +141,7 @@ def il_prediction(model, params, batch, key, num_samples, ddim_steps):
 
 
 def ctrv_planner(model, params, batch, key, num_samples, ddim_steps):
-  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   u0 = _ours_u0(model, params, actions, states, batch)           # the learned initial controls
   t = batch.future.shape[2]
   pred = ctrv(batch, t, model.planner.dt)[:, None]                     # [B, 1, A, T, 5]
@@ -162,7 +163,7 @@ def oracle(model, params, batch, key, num_samples, ddim_steps):
   """The planner against the logged future as its single prediction (uses the ground truth: an
   upper bound on what better prediction can give this planner and cost), from ours' initial
   controls."""
-  actions, states = _samples(model, params, batch, key, num_samples, ddim_steps)
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   u0 = _ours_u0(model, params, actions, states, batch)
   logged = logged_future(batch)
   res = _plan_states(model, params, batch, logged, u0)

@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxplan.data import pipeline
 from jaxplan.data.features import FeatureConfig
-from jaxplan.eval import baselines, closed_loop as cl, open_loop as ol
+from jaxplan.eval import baselines, closed_loop as cl, distribution as dist_lib, open_loop as ol
 from jaxplan.eval.reactive import IDMConfig
 from jaxplan.model import PlanningModel, constant_weights
 
@@ -56,6 +56,26 @@ def resolve(config, model: PlanningModel, name: str):
     model = dataclasses.replace(model, planner=dataclasses.replace(model.planner,
                                                                    cvar_delta=delta))
   return model, method, m or config.eval.num_samples
+
+
+def true_distribution(config, model, params, src, key, progress: bool = False):
+  """The model's M samples against config.eval.true_draws true draws of the future on the val
+  split's first windows (`jaxplan.eval.distribution`): name -> (mean, 95% half-width, n), plus
+  'diversity_ratio'; None where the source is not synthetic or true_draws is 0."""
+  e = config.eval
+  if config.input.source != 'synthetic' or e.true_draws <= 0:
+    return None
+  from jaxplan.data import redraws as redraws_lib
+  red = redraws_lib.split_redraws(config, 'val', src.directory, e.true_draw_scenes,
+                                  e.true_draws, workers=config.input.workers, progress=progress)
+  redraws_lib.check_against_source(red, src)
+  fn = dist_lib.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
+  rows = dist_lib.run_split(fn, params, src, red, jax.random.fold_in(key, 1), e.batch_size,
+                            progress)
+  ci = ol.confidence(rows)
+  ci['diversity_ratio'] = (dist_lib.diversity_ratio({k: v[0] for k, v in ci.items()}),
+                           float('nan'), ci['diversity_true'][2])
+  return ci
 
 
 def closed_loop_scenes(config):
@@ -102,6 +122,14 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     f.write(f'# Open loop ({len(src)} held-out samples, checkpoint step {step})\n\n' + table3)
   if progress:
     print('\nOpen loop (Table III; mean ± 95% CI)\n' + table3)
+  truth = true_distribution(config, model, params, src, key, progress)
+  if truth is not None:
+    res['true_distribution'] = truth
+    table = dist_lib.table(truth)
+    with open(os.path.join(out, 'true_distribution.md'), 'w') as f:
+      f.write('# The predicted distribution against the true one\n\n' + table)
+    if progress:
+      print('\nPredicted vs true distribution (mean ± 95% CI)\n' + table)
 
   episodes = {}
   if closed_loop:
@@ -114,7 +142,7 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
                             res.get('scenes', []))
   with open(os.path.join(out, 'results.json'), 'w') as f:
     json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'closed_loop_idm',
-                                   'speed')}, f, indent=1)
+                                   'speed', 'true_distribution') if k in res}, f, indent=1)
   return res
 
 

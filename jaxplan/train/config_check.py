@@ -70,6 +70,8 @@ def check_config(config, num_devices: int = None):
   _need(e.batch_size > 0, 'eval.batch_size', 'must be > 0', e.batch_size)
   _need(e.num_samples >= 1, 'eval.num_samples', 'must be >= 1', e.num_samples)
   _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
+  _need(e.get('true_draws', 0) == 0 or e.true_draws >= 2, 'eval.true_draws',
+        'must be 0 (off) or >= 2', e.get('true_draws', 0))
   for name, fn in (('predictor', lambda: PredictorConfig.from_config(config.predictor)),
                    ('planner', lambda: PlannerConfig.from_config(config.planner)),
                    ('planner.train', lambda: SolverSettings.from_config(config.planner.train)),

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxplan.data import pipeline
-from jaxplan.eval import open_loop
+from jaxplan.eval import distribution, open_loop
 from jaxplan.train import sharding
 from jaxplan.train.checkpoint import Checkpoints
 from jaxplan.train.config_check import ConfigError, check_config
@@ -32,10 +32,32 @@ def joint_options(config) -> dict:
               planner_grad_to_ev=bool(t.planner_grad_to_ev), ev_only=bool(t.ev_only))
 
 
-def validate(eval_fn, params, source, config, key):
-  """Mean validation metrics over the whole val split (or eval.max_batches batches)."""
-  return open_loop.aggregate(open_loop.run_split(eval_fn, params, source, config.eval.batch_size,
-                                                 key, config.eval.max_batches))
+def validate(eval_fn, params, source, config, key, truth=None):
+  """Mean validation metrics over the whole val split (or eval.max_batches batches); with
+  truth = (fn, Redraws) (synthetic data) also the predicted-vs-true distribution metrics
+  (`jaxplan.eval.distribution`), prefixed 'true_'."""
+  out = open_loop.aggregate(open_loop.run_split(eval_fn, params, source, config.eval.batch_size,
+                                                key, config.eval.max_batches))
+  if truth is not None:
+    fn, red = truth
+    means = open_loop.aggregate(distribution.run_split(fn, params, source, red,
+                                                       jax.random.fold_in(key, 1),
+                                                       config.eval.batch_size))
+    means['diversity_ratio'] = distribution.diversity_ratio(means)
+    out.update({'true_' + k: v for k, v in means.items()})
+  return out
+
+
+def true_draws(config, model, source, progress: bool = False):
+  """(fn, Redraws) for `validate` on synthetic data with config.eval.true_draws > 0, else None."""
+  e = config.eval
+  if config.input.source != 'synthetic' or e.true_draws <= 0:
+    return None
+  from jaxplan.data import redraws
+  red = redraws.split_redraws(config, 'val', source.directory, e.true_draw_scenes, e.true_draws,
+                              workers=config.input.workers, progress=progress)
+  redraws.check_against_source(red, source)
+  return distribution.make_evaluate_fn(model, e.num_samples, e.ddim_steps), red
 
 
 # Keys whose change makes a workdir's checkpoints another model (parameter shapes, the data's
@@ -142,11 +164,12 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
                       donate_argnums=0) for s in ('pretrain', 'joint')}
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps)
   eval_key = jax.random.key(config.seed + 1)
+  truth = true_draws(config, model, val_src, progress and lead)
   # a run restarting at step s logs steps > s (and step 0 when s = 0) again
   log = MetricLogger(workdir, enabled=lead, resume_step=start if start else -1)
   val = {}
   if start == 0:
-    val = validate(eval_fn, state.params, val_src, config, eval_key)
+    val = validate(eval_fn, state.params, val_src, config, eval_key, truth)
     log.write(0, 'val', val)
   bar = tqdm(total=num_steps, initial=start, desc='train', disable=not (progress and lead),
              unit='step')
@@ -174,7 +197,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     if evaluate_now or step % config.train.checkpoint_every == 0:
       check_finite(step, metrics, files_of)         # never validate or save a non-finite step
     if evaluate_now:
-      val = validate(eval_fn, state.params, val_src, config, eval_key)
+      val = validate(eval_fn, state.params, val_src, config, eval_key, truth)
       log.write(step, 'val', val)
       bar.write(f'step {step}: ' + ', '.join(f'{k} {v:.3f}' for k, v in val.items()))
     if step % config.train.checkpoint_every == 0 or step == num_steps:

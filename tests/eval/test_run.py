@@ -36,6 +36,11 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   assert res['closed_loop_idm']['ours']['success'][2] == 1
   assert 'reactive agents (IDM)' in (tmp_path / 'closed_loop_idm.md').read_text()
   assert res['speed']['open_loop/ours'] > 0
+  # synthetic data: the samples against true draws of the future, one window per val scene
+  truth = res['true_distribution']
+  assert truth['coverage'][2] == min(cfg.input.val_scenes, cfg.eval.true_draw_scenes)
+  assert 0 <= truth['coverage'][0] <= 1 and truth['energy_score'][0] > 0
+  assert 'Energy score m' in (tmp_path / 'true_distribution.md').read_text()
 
   # re-running only the reactive part (e.g. after a simulator change) restores it and leaves
   # the open-loop results alone

@@ -15,4 +15,6 @@ def get_config():
   c.eval.batch_size = 2
   c.eval.num_samples = 2
   c.eval.max_batches = 1
+  c.eval.true_draws = 2
+  c.eval.true_draw_scenes = 2
   return c

@@ -1,0 +1,124 @@
+"""True re-draws of the future for held-out synthetic windows, cached with the split.
+
+`generate_scene(seed, current_index=t, future_seed=j)` keeps the past of the log
+`generate_scene(seed)` up to step t (the same random stream drives both until then) and draws
+every decision after t again: J such draws are J samples of the true conditional distribution
+of the future given the window's past. The window at the generator's `current_index` of each of
+the split's first `num_scenes` scenes gets `num_draws` draws, featurised exactly like the split
+(same agents, same EV frame: both are fixed by the past), and checked against the split's own
+sample (identical history, or an error naming the scene).
+
+The cache file sits in the split's pool folder; its key covers the draw counts, the feature and
+generator configs and the generator's source code, so a changed generator never reuses old draws.
+"""
+import hashlib
+import json
+import multiprocessing as mp
+import os
+from typing import NamedTuple
+
+import numpy as np
+from tqdm import tqdm
+
+from jaxplan.data.features import FeatureConfig, make_sample, prepare, window_indices
+from jaxplan.data.synthetic import generate_scene
+
+_GENERATOR_FILES = ('synthetic.py', 'traffic.py', 'layouts.py', 'features.py', 'route.py',
+                    'lane_graph.py')
+
+
+class Redraws(NamedTuple):
+  index: np.ndarray          # [S] sample index of the window in the split's source
+  future: np.ndarray         # [S, J, A, T, 5] true draws of the window's future (EV frame)
+  future_valid: np.ndarray   # [S, J, A, T]
+  history: np.ndarray        # [S, A, H, 5] the window's past (to check it against the source)
+
+
+def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dict):
+  """(window step t, log sample, future [J, A, T, 5], future_valid [J, A, T]) for the window at
+  the generator's current_index of scene `seed`. synthetic: duration, current_index, warmup."""
+  kw = dict(duration=synthetic['duration'], warmup=synthetic['warmup'])
+  t = int(synthetic['current_index'])
+  log = generate_scene(seed, current_index=t, **kw)
+  prep = prepare(log, fcfg)
+  ref = make_sample(log, t, fcfg, prep, local_map=False)
+  fut, ok = [], []
+  for j in range(num_draws):
+    s = make_sample(generate_scene(seed, current_index=t, future_seed=j, **kw), t, fcfg, prep,
+                    local_map=False)
+    if not (np.array_equal(s.agents, ref.agents) and np.array_equal(s.agents_valid,
+                                                                    ref.agents_valid)):
+      raise RuntimeError(f'synthetic scene {seed}: future draw {j} changed the past of the '
+                         f'window at step {t} (the generator must keep it)')
+    fut.append(s.future)
+    ok.append(s.future_valid)
+  return t, ref, np.stack(fut).astype(np.float32), np.stack(ok)
+
+
+def _one(args):
+  seed, fcfg, num_draws, synthetic = args
+  return scene_redraws(seed, fcfg, num_draws, synthetic)
+
+
+def _key(cfg, split, num_scenes, num_draws) -> str:
+  here = os.path.dirname(os.path.abspath(__file__))
+  src = hashlib.sha1()
+  for name in _GENERATOR_FILES:
+    with open(os.path.join(here, name), 'rb') as f:
+      src.update(f.read())
+  key = json.dumps({'split': split, 'scenes': num_scenes, 'draws': num_draws,
+                    'features': repr(FeatureConfig.from_config(cfg.data)),
+                    'synthetic': dict(cfg.data.synthetic), 'source': src.hexdigest()},
+                   sort_keys=True)
+  return hashlib.sha1(key.encode()).hexdigest()[:10]
+
+
+def split_redraws(cfg, split: str, pool_dir: str, num_scenes: int, num_draws: int,
+                  workers: int = 1, progress: bool = True) -> Redraws:
+  """J true draws for the first window of the split's first `num_scenes` scenes; generated once
+  into pool_dir and reused (see the module docstring for the key)."""
+  if num_draws < 2:
+    raise ValueError(f'eval.true_draws must be >= 2 to describe a distribution, got {num_draws}')
+  inp = cfg.input
+  n, first = ((inp.train_scenes, inp.scene_seed) if split == 'train'
+              else (inp.val_scenes, inp.val_seed))
+  num_scenes = n if num_scenes <= 0 else min(num_scenes, n)
+  path = os.path.join(pool_dir, f'redraws-{_key(cfg, split, num_scenes, num_draws)}.npz')
+  if os.path.exists(path):
+    with np.load(path) as z:
+      return Redraws(**{k: z[k] for k in Redraws._fields})
+  fcfg = FeatureConfig.from_config(cfg.data)
+  synthetic = dict(cfg.data.synthetic)
+  jobs = [(first + i, fcfg, num_draws, synthetic) for i in range(num_scenes)]
+  if workers > 1:
+    with mp.get_context('spawn').Pool(workers) as pool:
+      out = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc=f'true draws ({split})',
+                      unit='scene', disable=not progress))
+  else:
+    out = [_one(j) for j in tqdm(jobs, desc=f'true draws ({split})', unit='scene',
+                                 disable=not progress)]
+  # every scene of a split has the same duration, so the same number of windows before it
+  per_scene = len(window_indices(generate_scene(first, duration=synthetic['duration'],
+                                                warmup=synthetic['warmup']), fcfg))
+  first_t = fcfg.history - 1
+  offsets = [(t - first_t) // fcfg.window_stride for t, *_ in out]
+  red = Redraws(index=np.array([i * per_scene + o for i, o in enumerate(offsets)], np.int64),
+                future=np.stack([o[2] for o in out]), future_valid=np.stack([o[3] for o in out]),
+                history=np.stack([o[1].agents for o in out]).astype(np.float32))
+  tmp = f'{path}.{os.getpid()}.partial.npz'     # several processes may write it at once
+  np.savez_compressed(tmp, **red._asdict())
+  os.replace(tmp, path)
+  return red
+
+
+def check_against_source(red: Redraws, source, atol: float = 1e-4):
+  """Raises ValueError if a window's history in `source` is not the one the draws were made for
+  (a source built from other seeds or features)."""
+  for i, idx in enumerate(red.index):
+    if idx >= len(source):
+      raise ValueError(f'true draws: window {i} is sample {idx}, but the split has '
+                       f'{len(source)} samples')
+    got = np.asarray(source[int(idx)]['agents'], np.float32)
+    if got.shape != red.history[i].shape or not np.allclose(got, red.history[i], atol=atol):
+      raise ValueError(f'true draws: the history of sample {idx} differs from the one its '
+                       f'draws were made for (window {i}); the split and the draws disagree')
