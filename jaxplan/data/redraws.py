@@ -8,7 +8,7 @@ the split's first `num_scenes` scenes gets `num_draws` draws, featurised exactly
 (same agents, same EV frame: both are fixed by the past), and checked against the split's own
 sample (identical history, or an error naming the scene).
 
-The cache file sits in the split's pool folder; its key covers the draw counts, the feature and
+The cache file sits beside the split's pool folder; its key covers the draw counts, the feature and
 generator configs and the generator's source code, so a changed generator never reuses old draws.
 """
 import hashlib
@@ -75,15 +75,18 @@ def _key(cfg, split, num_scenes, num_draws) -> str:
 
 def split_redraws(cfg, split: str, pool_dir: str, num_scenes: int, num_draws: int,
                   workers: int = 1, progress: bool = True) -> Redraws:
-  """J true draws for the first window of the split's first `num_scenes` scenes; generated once
-  into pool_dir and reused (see the module docstring for the key)."""
+  """J true draws for the first window of the split's first `num_scenes` scenes (<= 0: all);
+  generated once into pool_dir/../redraws/ and reused (see the module docstring for the key)."""
   if num_draws < 2:
     raise ValueError(f'eval.true_draws must be >= 2 to describe a distribution, got {num_draws}')
   inp = cfg.input
   n, first = ((inp.train_scenes, inp.scene_seed) if split == 'train'
               else (inp.val_scenes, inp.val_seed))
   num_scenes = n if num_scenes <= 0 else min(num_scenes, n)
-  path = os.path.join(pool_dir, f'redraws-{_key(cfg, split, num_scenes, num_draws)}.npz')
+  # beside the split's folder, not in it (every .npz there is read as a sample shard)
+  folder = os.path.join(os.path.dirname(os.path.normpath(pool_dir)), 'redraws')
+  os.makedirs(folder, exist_ok=True)
+  path = os.path.join(folder, f'{split}-{_key(cfg, split, num_scenes, num_draws)}.npz')
   if os.path.exists(path):
     with np.load(path) as z:
       return Redraws(**{k: z[k] for k in Redraws._fields})

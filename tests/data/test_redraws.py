@@ -32,7 +32,11 @@ def test_draws_keep_the_past_and_redraw_the_future(tiny, red):
   np.testing.assert_array_equal(again.future, red.future)
   other = redraws.split_redraws(cfg, 'val', tiny['val_src'].directory, 1, 2, progress=False)
   assert other.future.shape[:2] == (1, 2)
-  assert len([f for f in os.listdir(tiny['val_src'].directory) if f.startswith('redraws-')]) == 2
+  folder = os.path.join(os.path.dirname(tiny['val_src'].directory), 'redraws')
+  assert len([f for f in os.listdir(folder) if f.startswith('val-')]) == 2
+  # nothing was added to the split itself: it still opens as the same source
+  from jaxplan.data.pipeline import ShardSource
+  assert len(ShardSource(tiny['val_src'].directory)) == len(tiny['val_src'])
   np.testing.assert_array_equal(other.future[0, :2], red.future[0, :2])   # same seeds, same draws
 
 

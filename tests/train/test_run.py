@@ -12,6 +12,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from tests.helpers import subprocess_env
+from tests.train import tiny_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -37,7 +38,7 @@ def _leaves(tree):
 
 
 @pytest.mark.slow
-def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
+def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys):
   full, cut = tmp_path / 'full', tmp_path / 'cut'
   # One run after the other: the first compiles every program, the others reuse them from the
   # suite's compilation cache (on 2 cores, two concurrent cold compiles take longer than both).
@@ -69,16 +70,20 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path):
   import csv
   keys = lambda d: [tuple(r[:3]) for r in list(csv.reader(open(d / 'metrics.csv')))[1:]]
   assert len(set(keys(cut))) == len(keys(cut)) and set(keys(cut)) == set(keys(full))
-  # re-running a finished run says so and leaves every file as it was
+  # re-running a finished run says so and leaves every file as it was; a run with another
+  # model shape in the same workdir stops before writing, naming the key (both in-process: the
+  # CLI's exit codes for these errors are test_bad_config_and_missing_data_are_clear_errors')
+  from jaxplan.train.config_check import ConfigError
+  from jaxplan.train.loop import train_and_evaluate
   before = {p: p.stat().st_mtime_ns for p in full.rglob('*') if p.is_file()}
-  r = subprocess.run(_train_cmd(full, tiny_cache), cwd=ROOT, env=_env(), capture_output=True,
-                     text=True, timeout=600)
-  assert r.returncode == 0 and 'finished at step 12' in r.stdout + r.stderr, r.stderr[-2000:]
-  assert json.load(open(full / 'final_metrics.json')) == fa
-  # a run with another model shape in the same workdir stops before writing, naming the key
-  r = subprocess.run(_train_cmd(full, tiny_cache, '--config.predictor.dim=8'), cwd=ROOT,
-                     env=_env(), capture_output=True, text=True, timeout=600)
-  assert r.returncode == 2 and 'config.predictor.dim 16 there, 8 now' in r.stderr, r.stderr[-2000:]
+  cfg = tiny_config.get_config()
+  cfg.input.cache_dir = tiny_cache
+  again, _ = train_and_evaluate(cfg, str(full), progress=True)
+  assert 'finished at step 12' in capsys.readouterr().out
+  assert json.loads(json.dumps(again)) == fa
+  cfg.predictor.dim = 8
+  with pytest.raises(ConfigError, match='config.predictor.dim 16 there, 8 now'):
+    train_and_evaluate(cfg, str(full), progress=False)
   assert {p: p.stat().st_mtime_ns for p in full.rglob('*') if p.is_file()} == before
   assert (full / 'curves.png').stat().st_size > 1000 and (full / 'metrics.csv').exists()
   assert any(p.name.startswith('events') for p in (full / 'tensorboard').iterdir())
