@@ -35,8 +35,9 @@ class Redraws(NamedTuple):
 
 
 def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dict):
-  """(window step t, log sample, future [J, A, T, 5], future_valid [J, A, T]) for the window at
-  the generator's current_index of scene `seed`. synthetic: duration, current_index, warmup."""
+  """(window step t, log sample, future [J, A, T, 5], future_valid [J, A, T], windows in the
+  scene) for the window at the generator's current_index of scene `seed`. synthetic: duration,
+  current_index, warmup."""
   kw = dict(duration=synthetic['duration'], warmup=synthetic['warmup'])
   t = int(synthetic['current_index'])
   log = generate_scene(seed, current_index=t, **kw)
@@ -52,7 +53,7 @@ def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dic
                          f'window at step {t} (the generator must keep it)')
     fut.append(s.future)
     ok.append(s.future_valid)
-  return t, ref, np.stack(fut).astype(np.float32), np.stack(ok)
+  return t, ref, np.stack(fut).astype(np.float32), np.stack(ok), len(window_indices(log, fcfg))
 
 
 def _one(args):
@@ -101,10 +102,9 @@ def split_redraws(cfg, split: str, pool_dir: str, num_scenes: int, num_draws: in
     out = [_one(j) for j in tqdm(jobs, desc=f'true draws ({split})', unit='scene',
                                  disable=not progress)]
   # every scene of a split has the same duration, so the same number of windows before it
-  per_scene = len(window_indices(generate_scene(first, duration=synthetic['duration'],
-                                                warmup=synthetic['warmup']), fcfg))
+  per_scene = out[0][4]
   first_t = fcfg.history - 1
-  offsets = [(t - first_t) // fcfg.window_stride for t, *_ in out]
+  offsets = [(o[0] - first_t) // fcfg.window_stride for o in out]
   red = Redraws(index=np.array([i * per_scene + o for i, o in enumerate(offsets)], np.int64),
                 future=np.stack([o[2] for o in out]), future_valid=np.stack([o[3] for o in out]),
                 history=np.stack([o[1].agents for o in out]).astype(np.float32))
