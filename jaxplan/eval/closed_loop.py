@@ -187,8 +187,11 @@ def confidence(episodes) -> dict:
 
 
 @functools.lru_cache(maxsize=64)
-def _jitted_plan(model, method_fn, num_samples, ddim_steps):
-  return jax.jit(lambda p, b, k: method_fn(model, p, b, k, num_samples, ddim_steps).plan)
+def jitted_method(model, method_fn, num_samples, ddim_steps):
+  """jax.jit of a jaxplan.eval.baselines method: (params, batch, key) -> its Outcome; cached
+  per (model, method, M, steps), so the closed loop and the figures of an evaluation (same
+  batch shape) run one compiled program."""
+  return jax.jit(lambda p, b, k: method_fn(model, p, b, k, num_samples, ddim_steps))
 
 
 def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
@@ -196,6 +199,6 @@ def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
   jaxplan.eval.baselines method, with the key fold_in(key, step): every re-plan draws fresh
   samples (one fixed key would re-use the same noise at every step), and a run is repeatable."""
   import jax.numpy as jnp
-  f = _jitted_plan(model, method_fn, num_samples, ddim_steps)
+  f = jitted_method(model, method_fn, num_samples, ddim_steps)
   return lambda batch, step: f(params, jax.tree.map(jnp.asarray, batch),
-                               jax.random.fold_in(key, step))
+                               jax.random.fold_in(key, step)).plan

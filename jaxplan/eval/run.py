@@ -9,6 +9,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxplan.data import pipeline
@@ -226,8 +227,8 @@ def _figures(config, model, params, src, key, out, episodes, scenes):
   if n:
     arrays = pipeline.stack([src[i] for i in range(n)])
     batch = pipeline.to_batch(arrays)
-    o = jax.jit(lambda p, b: baselines.ours(model, p, b, key, config.eval.num_samples,
-                                            config.eval.ddim_steps))(params, batch)
+    o = cl.jitted_method(model, baselines.ours, config.eval.num_samples,
+                         config.eval.ddim_steps)(params, jax.tree.map(jnp.asarray, batch), key)
     paths.append(figures.scenario_grid(batch, np.asarray(o.plan), np.asarray(o.predictions),
                                        os.path.join(out, 'fig5_scenarios.png')))
   if episodes and scenes:

@@ -26,9 +26,13 @@ def learning_rate_schedule(cfg, num_steps: int):
 
 
 def make_optimizer(cfg, num_steps: int) -> optax.GradientTransformation:
-  """Clip by global norm, then Adam on the warm-up + cosine schedule (paper: clip 5, lr 5e-4)."""
-  return optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
-                     optax.adam(learning_rate_schedule(cfg, num_steps)))
+  """Clip by global norm, then Adam on the warm-up + cosine schedule (paper: clip 5, lr 5e-4).
+
+  On the parameters raveled into one vector (optax.flatten): the same update, but one fused
+  elementwise program instead of ~10 operations per parameter array (a third of the joint
+  step's operations were the optimiser's; tracing and compiling it took ~10 % longer)."""
+  return optax.flatten(optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
+                                   optax.adam(learning_rate_schedule(cfg, num_steps))))
 
 
 def create(params, tx: optax.GradientTransformation, seed: int) -> TrainState:

@@ -14,7 +14,7 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   cfg.eval.closed_loop.num_scenes = 1
   cfg.eval.closed_loop.horizon = 0.5
   cfg.eval.closed_loop.duration = 9.1
-  cfg.eval.figures = 2
+  cfg.eval.figures = 1         # the closed loop's batch shape: one compiled program for both
   cfg.eval.closed_loop.ablations = ('ours',)
   cfg.eval.closed_loop.reactive = ('ours',)
   res = evaluate(cfg, str(tmp_path), ablations=('ours', 'il_prediction'), out=str(tmp_path),

@@ -27,7 +27,7 @@ def main(num_scenes=40, steps=400):
   opt = tx.init(params)
 
   @jax.jit
-  def step(params, opt, idx, key):
+  def step(params, opt, data, idx, key):      # data an argument: a closed-over array is a constant
     b = jax.tree_util.tree_map(lambda x: x[idx], data)
     loss, g = jax.value_and_grad(lambda p: net.loss(p, b, key)[0])(params)
     upd, opt = tx.update(g, opt, params)
@@ -36,7 +36,7 @@ def main(num_scenes=40, steps=400):
   rng = np.random.default_rng(0)
   for i in range(steps):
     idx = jnp.asarray(rng.choice(data.batch_size, 16, replace=False))
-    params, opt, _ = step(params, opt, idx, jax.random.PRNGKey(i))
+    params, opt, _ = step(params, opt, data, idx, jax.random.PRNGKey(i))
   test = jax.tree_util.tree_map(lambda x: x[:32], data)
   enc = jax.jit(net.encode)(params, test)
   acts = jax.jit(lambda p, e, k: net.sample(p, e, k))(params, enc, jax.random.PRNGKey(7))

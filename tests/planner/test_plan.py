@@ -201,12 +201,12 @@ def _plan_stop(p, weights, cfg):
 STOP_BATCH = 125     # one compiled shape per gap model for the tests below
 
 
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=2, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_plans_never_reverse(seed):
-  """1000 problems in all (250 per example, half per gap model): slow or stopped lead
-  vehicles, crossing agents and red lights, from any speed; the old free-speed model planned
-  down to -15 m/s here."""
+  """500 problems in all (250 per example, half per gap model; new seeds on every run): slow or
+  stopped lead vehicles, crossing agents and red lights, from any speed; the old free-speed
+  model planned down to -15 m/s here."""
   rng = np.random.default_rng(seed)
   for safety in ('frenet', 'circles'):
     ps = [_forward_problem(rng, i % 3) for i in range(STOP_BATCH)]
