@@ -121,6 +121,9 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.warmup_steps = 50         # linear warm-up (paper: 2000), then cosine decay to end_lr_factor
   t.end_lr_factor = 0.05
   t.clip_norm = 5.0           # global-norm gradient clipping
+  # Exponential moving average of the weights, used by validation and evaluation (0: none, the
+  # paper; jaxplan.train.state.ema_update)
+  t.ema_decay = 0.0
   # Joint-stage loss: prediction * L_pred + cost * L_cost + planning * L_plan (+ denoise * DDPM).
   # The paper has no DDPM term in the joint stage (denoise = 0 in configs/womd.py); the CPU
   # default keeps it so the short pre-training does not drift away from multi-step sampling.

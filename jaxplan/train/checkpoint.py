@@ -104,7 +104,7 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
   """(model, params, step) of a trained run: its latest checkpoint (the end of training, the
   default: 'best' by validation loss can be a pre-training checkpoint whose control MLP and
   cost weights were never trained) or 'best'."""
-  from jaxplan.train.state import build
+  from jaxplan.train.state import build, eval_params
   model, state, _, _, _ = build(config, source)
   ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
   if ckpt.latest_step() is None:
@@ -113,4 +113,4 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
   # 'best' falls back to the newest intact checkpoint for runs saved without metrics
   state, _, step = ckpt.restore(state, ckpt.best_step() if which == 'best' else None)
   ckpt.close()
-  return model, state.params, step
+  return model, eval_params(state), step

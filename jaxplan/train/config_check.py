@@ -48,6 +48,8 @@ def check_config(config, num_devices: int = None):
   _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)
   _need(t.cost_scale > 0, 'train.cost_scale', 'must be > 0', t.cost_scale)
   _need(t.clip_norm > 0, 'train.clip_norm', 'must be > 0', t.clip_norm)
+  _need(0 <= t.ema_decay < 1, 'train.ema_decay', 'must be in [0, 1) (0: no moving average)',
+        t.ema_decay)
   for k in ('log_every', 'eval_every', 'checkpoint_every', 'keep_checkpoints'):
     _need(t[k] >= 1, f'train.{k}', 'must be >= 1', t[k])
   for k, v in t.loss_weights.items():

@@ -21,7 +21,7 @@ from jaxplan.train import sharding
 from jaxplan.train.checkpoint import Checkpoints
 from jaxplan.train.config_check import ConfigError, check_config
 from jaxplan.train.logger import MetricLogger, plot_curves
-from jaxplan.train.state import build
+from jaxplan.train.state import build, eval_params
 from jaxplan.train.step import make_train_step
 
 
@@ -160,7 +160,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   state = sharding.replicate(state, mesh)
 
   steps = {s: jax.jit(make_train_step(model, tx, s, dict(config.train.loss_weights),
-                                      config.train.cost_scale, **joint_options(config)),
+                                      config.train.cost_scale, config.train.ema_decay,
+                                      **joint_options(config)),
                       donate_argnums=0) for s in ('pretrain', 'joint')}
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps)
   eval_key = jax.random.key(config.seed + 1)
@@ -169,7 +170,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   log = MetricLogger(workdir, enabled=lead, resume_step=start if start else -1)
   val = {}
   if start == 0:
-    val = validate(eval_fn, state.params, val_src, config, eval_key, truth)
+    val = validate(eval_fn, eval_params(state), val_src, config, eval_key, truth)
     log.write(0, 'val', val)
   bar = tqdm(total=num_steps, initial=start, desc='train', disable=not (progress and lead),
              unit='step')
@@ -197,7 +198,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     if evaluate_now or step % config.train.checkpoint_every == 0:
       check_finite(step, metrics, files_of)         # never validate or save a non-finite step
     if evaluate_now:
-      val = validate(eval_fn, state.params, val_src, config, eval_key, truth)
+      val = validate(eval_fn, eval_params(state), val_src, config, eval_key, truth)
       log.write(step, 'val', val)
       bar.write(f'step {step}: ' + ', '.join(f'{k} {v:.3f}' for k, v in val.items()))
     if step % config.train.checkpoint_every == 0 or step == num_steps:

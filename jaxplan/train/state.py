@@ -15,6 +15,19 @@ class TrainState:
   params: object          # nnx.State of the predictor (and control / weight MLPs)
   opt_state: object       # optax state
   key: jax.Array          # [2] uint32 raw base key; step k uses fold_in(key, k)
+  ema: object = None      # exponential moving average of params (train.ema_decay > 0), or None
+
+
+def eval_params(state: TrainState):
+  """The parameters to evaluate: the moving average where the run keeps one, else the latest."""
+  return state.params if state.ema is None else state.ema
+
+
+def ema_update(ema, params, step, decay: float):
+  """ema <- d * ema + (1 - d) * params with d = min(decay, (1 + step) / (10 + step)): the
+  average warms up over the first steps, so it does not drag the initialisation along."""
+  d = jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+  return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
 
 
 def learning_rate_schedule(cfg, num_steps: int):
@@ -35,9 +48,10 @@ def make_optimizer(cfg, num_steps: int) -> optax.GradientTransformation:
                                    optax.adam(learning_rate_schedule(cfg, num_steps))))
 
 
-def create(params, tx: optax.GradientTransformation, seed: int) -> TrainState:
+def create(params, tx: optax.GradientTransformation, seed: int, ema: bool = False) -> TrainState:
   return TrainState(step=jnp.int32(0), params=params, opt_state=tx.init(params),
-                    key=jax.random.key_data(jax.random.key(seed)))
+                    key=jax.random.key_data(jax.random.key(seed)),
+                    ema=jax.tree.map(jnp.copy, params) if ema else None)
 
 
 def step_key(state: TrainState):
@@ -61,4 +75,5 @@ def build(config, source):
   example = pipeline.to_batch(pipeline.stack([source[0]]))
   model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
   tx = make_optimizer(config.train, num_steps)
-  return model, create(params, tx, config.seed), tx, num_steps, pretrain_steps
+  state = create(params, tx, config.seed, ema=config.train.ema_decay > 0)
+  return model, state, tx, num_steps, pretrain_steps

@@ -15,7 +15,7 @@ import optax
 from jaxplan import diffusion
 from jaxplan.model import PlanningModel
 from jaxplan.train import losses
-from jaxplan.train.state import TrainState, step_key
+from jaxplan.train.state import TrainState, ema_update, step_key
 
 STAGES = ('pretrain', 'joint')
 
@@ -78,8 +78,10 @@ LOSSES = {'pretrain': pretrain_loss, 'joint': joint_loss}
 
 
 def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stage: str,
-                    loss_weights=None, cost_scale: float = 1.0, **joint_options) -> Callable:
+                    loss_weights=None, cost_scale: float = 1.0, ema_decay: float = 0.0,
+                    **joint_options) -> Callable:
   """Returns train_step(state, batch) -> (state, metrics): pure, jit it (sharding-agnostic).
+  A state with an `ema` gets it updated with `ema_decay` (`state.ema_update`).
 
   The step's key is fold_in(state.key, state.step), so the same (state, batch) always gives the
   same result and a resumed run continues bit for bit.
@@ -97,6 +99,12 @@ def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stag
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {**metrics, 'grad_norm': optax.tree.norm(grads)}
-    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+    ema = state.ema
+    if ema is not None:
+      if not ema_decay > 0:
+        raise ValueError('the state keeps a moving average: pass its ema_decay (> 0)')
+      ema = ema_update(ema, params, state.step, ema_decay)
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state,
+                         ema=ema), metrics
 
   return train_step

@@ -157,6 +157,7 @@ def test_config_errors_name_the_key(tiny):
   for key, value, msg in (('batch_size', 0, 'batch_size'),
                           ('train.pretrain_steps', 10**6, 'train.pretrain_steps'),
                           ('train.clip_norm', 0.0, 'train.clip_norm'),
+                          ('train.ema_decay', 1.0, 'train.ema_decay'),
                           ('input.source', 'tfds', 'input.source'),
                           ('planner.cvar_delta', 2.0, 'cvar_delta'),
                           ('planner.test.step_size', 0.0, 'planner.test'),

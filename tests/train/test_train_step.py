@@ -169,3 +169,37 @@ def test_a_non_finite_step_stops_the_run_naming_its_terms():
   with pytest.raises(NonFiniteError, match=r'step 2: .*batch came from x.npz: samples \[1\]'):
     check_finite(2, {'loss': np.float32(1.0), 'grad_norm': np.float32(np.inf)},
                  lambda step: [f'x.npz: samples [{step - 1}]'])
+
+
+def test_moving_average_of_the_weights_follows_the_parameters_and_is_what_gets_evaluated():
+  """train.ema_decay > 0: after every step ema <- d_k ema + (1 - d_k) params_k with
+  d_k = min(decay, (1 + k) / (10 + k)) (numpy recursion over the parameters the steps produced);
+  the parameters themselves are those of a step without an average; eval_params picks the
+  average. A quadratic loss stands in for the network (only the step's wiring is tested)."""
+  from types import SimpleNamespace
+  target = {'a': jnp.arange(3.0), 'b': {'c': jnp.full((2, 2), -1.0)}}
+  net = SimpleNamespace(loss=lambda p, b, k: (sum(jnp.sum((x - y) ** 2) for x, y in zip(
+      jax.tree.leaves(p), jax.tree.leaves(target))), {}))
+  model = SimpleNamespace(net=net)
+  params = jax.tree.map(jnp.zeros_like, target)
+  tx = optax.sgd(0.1)
+  decay = 0.5
+  with_ema = jax.jit(make_train_step(model, tx, 'pretrain', ema_decay=decay))
+  plain = jax.jit(make_train_step(model, tx, 'pretrain'))
+  s, s0 = state_lib.create(params, tx, 0, ema=True), state_lib.create(params, tx, 0)
+  assert s0.ema is None and state_lib.eval_params(s0) is s0.params
+  ref = [np.zeros(3), np.zeros((2, 2))]
+  for k in range(4):
+    s, _ = with_ema(s, None)
+    s0, _ = plain(s0, None)
+    d = min(decay, (1 + k) / (10 + k))
+    ref = [d * e + (1 - d) * np.asarray(p) for e, p in zip(ref, jax.tree.leaves(s.params))]
+    for x, y in zip(jax.tree.leaves(s.params), jax.tree.leaves(s0.params)):
+      np.testing.assert_allclose(x, y, rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(s.ema), ref):
+      np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+  assert state_lib.eval_params(s) is s.ema
+  assert np.abs(np.asarray(s.ema['a']) - np.asarray(s.params['a'])).max() > 1e-3   # it lags
+  with pytest.raises(ValueError, match='ema_decay'):
+    jax.jit(make_train_step(model, tx, 'pretrain'))(state_lib.create(params, tx, 0, ema=True),
+                                                    None)

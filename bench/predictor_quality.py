@@ -1,0 +1,203 @@
+"""What makes the predictor good: one training run per lever, measured on the held-out split
+against constant velocity and against the true distribution of the future (synthetic data):
+
+  python bench/predictor_quality.py [--size default|synthetic] [--levers base,lr2e-3,...]
+                                    [--seeds 0,1,2] [--out bench/results/predictor_quality.md]
+
+A lever is a set of config overrides on the size's config (configs/default.py or
+configs/synthetic.py). Pre-training levers train the predictor alone (num_steps =
+pretrain_steps); the 'joint*' levers run the config's joint stage after it, so the table shows
+what the joint stage does to the samples. Every run sits in runs/predictor_quality/<size>/
+under a name with its config hash and is reused by a later call with the same config. Rows:
+minADE / minFDE on every held-out window (as in validation), and on the first window of
+`eval.true_draw_scenes` held-out scenes against `eval.true_draws` true re-draws of the future:
+coverage, precision, diversity ratio and energy score (jaxplan.eval.distribution). Reference
+rows: CTRV, one true re-draw and the best of M true re-draws as predictions of the logged
+future (the floor no predictor can beat).
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bench.common import config_hash, header, table, write  # noqa: E402
+from bench.true_distribution import _rows, _scored  # noqa: E402
+from configs import default as default_config, synthetic as synthetic_config  # noqa: E402
+from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
+from jaxplan.eval import baselines, metrics as M  # noqa: E402
+from jaxplan.train.loop import train_and_evaluate  # noqa: E402
+
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
+# name -> (what it changes, overrides; a callable value maps the base config's value)
+LEVERS = {
+    'base': ('the config as is (pre-training only)', {}),
+    'lr2e-3': ('peak learning rate x2', {'train.learning_rate': lambda v: 2 * v}),
+    'lr5e-4': ('peak learning rate / 2', {'train.learning_rate': lambda v: v / 2}),
+    'long': ('pre-training 2x longer', {'train.pretrain_steps': lambda v: 2 * v}),
+    'data2x': ('2x training scenes', {'input.train_scenes': lambda v: 2 * v}),
+    'no_agent_head': ('no per-agent output path (the paper\'s denoiser)',
+                      {'predictor.agent_head': False}),
+    'token1': ('one future step per denoiser token (the paper\'s layout)',
+               {'predictor.steps_per_token': 1}),
+    'wide': ('embedding width x2', {'predictor.dim': lambda v: 2 * v}),
+    'ema': ('evaluate a moving average of the weights (decay 0.999)',
+            {'train.ema_decay': 0.999}),
+    'joint': ('pre-training, then the config\'s joint stage (the paper\'s recipe)',
+              {'joint': True}),
+    'joint_diverse': ('joint stage without L_pred and without planner gradients into the '
+                      'predictor', {'joint': True, 'train.loss_weights.prediction': 0.0,
+                                    'train.planner_grad_to_ev': False}),
+}
+COLUMNS = ('minADE m', 'minFDE m', 'coverage', 'precision', 'diversity ratio',
+           'energy score m', 'sample diversity m')
+KEYS = ('min_ade', 'min_fde', 'true_coverage', 'true_precision', 'true_diversity_ratio',
+        'true_energy_score', 'diversity')
+
+
+def base_config(size: str):
+  if size == 'default':
+    return default_config.get_config()
+  return synthetic_config.get_config(size)
+
+
+def lever_config(size: str, lever: str, seed: int):
+  c = base_config(size)
+  c.seed = seed
+  c.input.shuffle_seed = seed
+  joint = False
+  for key, value in LEVERS[lever][1].items():
+    if key == 'joint':
+      joint = value
+      continue
+    node, leaf = c, key.split('.')
+    for k in leaf[:-1]:
+      node = node[k]
+    node[leaf[-1]] = value(node[leaf[-1]]) if callable(value) else value
+  if not joint:
+    c.train.num_steps = c.train.pretrain_steps
+  c.train.eval_every = c.train.num_steps
+  c.train.checkpoint_every = c.train.num_steps
+  return c
+
+
+def run_lever(size: str, lever: str, seed: int, workroot: str):
+  """(final validation metrics, training minutes) of one lever and seed; reused when done."""
+  cfg = lever_config(size, lever, seed)
+  wd = os.path.join(workroot, size, f'{lever}-s{seed}-{config_hash(cfg)}')
+  done = os.path.join(wd, 'lever.json')
+  if os.path.exists(done):
+    with open(done) as f:
+      return json.load(f)
+  t0 = time.time()
+  final, _ = train_and_evaluate(cfg, wd, progress=True)
+  out = {'metrics': final, 'minutes': (time.time() - t0) / 60,
+         'steps': (cfg.train.pretrain_steps, cfg.train.num_steps)}
+  with open(done, 'w') as f:
+    json.dump(out, f, indent=1)
+  return out
+
+
+def references(size: str):
+  """name -> {metric: value} for CTRV and the true-draw floors on the size's held-out split."""
+  cfg = base_config(size)
+  e = cfg.eval
+  src = pipeline.make_source(cfg, 'val')
+  red = redraws_lib.split_redraws(cfg, 'val', src.directory, e.true_draw_scenes, e.true_draws,
+                                  workers=cfg.input.workers)
+  redraws_lib.check_against_source(red, src)
+  horizon = red.future.shape[3]
+  m = e.num_samples
+
+  @jax.jit
+  def ctrv_errors(batch):
+    pred = baselines.ctrv(batch, horizon)[:, None, 1:, :, :2]
+    sa_valid = batch.future_valid[:, 1:] & batch.agents_valid[:, 1:, -1:]
+    return M.min_ade_fde(pred, batch.future[:, 1:, :, :2], sa_valid)
+
+  errs = []
+  for arrays, valid in pipeline.eval_batches(src, e.batch_size, -1):
+    ade, fde, ok = jax.device_get(ctrv_errors(pipeline.to_batch(arrays)))
+    ok = ok & valid
+    errs.append((ade[ok], fde[ok]))
+  ctrv = {'min_ade': float(np.mean(np.concatenate([a for a, _ in errs]))),
+          'min_fde': float(np.mean(np.concatenate([f for _, f in errs])))}
+
+  @jax.jit
+  def ctrv_dist(batch, draws, valid, key):
+    return _scored(baselines.ctrv(batch, horizon)[:, None], draws, valid, batch)
+  ci = _rows({'ctrv': ctrv_dist}, src, red, e.batch_size)['ctrv']
+  ctrv.update({f'true_{k}': v[0] for k, v in ci.items() if f'true_{k}' in KEYS})
+  ctrv['true_diversity_ratio'] = float('nan')
+
+  floors = {}
+  arrays = pipeline.stack([src[int(i)] for i in red.index])
+  fut, fv = arrays['future'], arrays['future_valid'] & arrays['agents_valid'][:, :, -1:]
+  for name, k in (('one true re-draw (M = 1)', 1), (f'best of {min(m, red.future.shape[1])} '
+                                                    'true re-draws', m)):
+    ade, fde, ok = jax.device_get(M.min_ade_fde(
+        jnp.asarray(red.future[:, :k, 1:, :, :2]), jnp.asarray(fut[:, 1:, :, :2]),
+        jnp.asarray(fv[:, 1:])))
+    floors[name] = {'min_ade': float(ade[ok].mean()), 'min_fde': float(fde[ok].mean())}
+  return {'CTRV (M = 1)': ctrv, **floors}, len(src), len(red.index)
+
+
+def _cell(values):
+  v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
+  if not v.size:
+    return '–'
+  if v.size == 1:
+    return f'{v[0]:.2f}'
+  h = T975.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size)
+  return f'{v.mean():.2f} ± {h:.2f}'
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--size', default='default', choices=('default', 'full', 'smoke'),
+                  help="'default': configs/default.py; 'full' / 'smoke': configs/synthetic.py")
+  ap.add_argument('--levers', default='base,lr2e-3,long,no_agent_head,joint,joint_diverse')
+  ap.add_argument('--seeds', default='0')
+  ap.add_argument('--workdir', default=os.path.join(ROOT, 'runs', 'predictor_quality'))
+  ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results',
+                                                'predictor_quality.md'))
+  args = ap.parse_args()
+  levers = args.levers.split(',')
+  for lv in levers:
+    if lv not in LEVERS:
+      raise SystemExit(f'unknown lever {lv!r}; known: {", ".join(LEVERS)}')
+  seeds = [int(s) for s in args.seeds.split(',')]
+  refs, n_val, n_true = references(args.size)
+  rows = []
+  for lv in levers:
+    runs = [run_lever(args.size, lv, s, args.workdir) for s in seeds]
+    pre, total = runs[0]['steps']
+    rows.append([lv, LEVERS[lv][0], f'{pre} + {total - pre}',
+                 _cell([r['minutes'] for r in runs])]
+                + [_cell([r['metrics'].get(k, float('nan')) for r in runs]) for k in KEYS])
+  for name, r in refs.items():
+    rows.append([name, 'reference', '–', '–'] + [_cell([r.get(k, float('nan'))]) for k in KEYS])
+  cfg = base_config(args.size)
+  text = header('Predictor quality: levers against CTRV and the true distribution')
+  text += (f'Config: {"configs/default.py" if args.size == "default" else "configs/synthetic.py:" + args.size}'
+           f' ({cfg.input.train_scenes} training scenes, batch {cfg.batch_size}, '
+           f'{cfg.train.pretrain_steps} pre-training steps, M = {cfg.eval.num_samples} DDIM '
+           f'samples in {cfg.eval.ddim_steps} steps); seeds {seeds} (mean ± t-interval of the '
+           f'seed values where more than one). minADE / minFDE over the {n_val} held-out windows '
+           '(CTRV: the same windows); coverage, precision (2 m endpoint radius), diversity '
+           f'ratio and energy score on the first window of {n_true} held-out scenes against '
+           f'{cfg.eval.true_draws} true re-draws of the future. The true-draw floors score '
+           'draws of the future against the logged one on those windows.\n\n')
+  text += table(('lever', 'what', 'steps (pre + joint)', 'train min') + COLUMNS, rows)
+  write(args.out, text)
+
+
+if __name__ == '__main__':
+  main()
