@@ -5,6 +5,7 @@ fields stacked along a leading axis; numpy reads it with no extra dependency, an
 it as a random-access source (the training pipeline's job). Floats are stored as float32.
 """
 import os
+import threading
 import zipfile
 import zlib
 
@@ -39,10 +40,18 @@ _FINITE = {'agents': 'agents_valid', 'future': 'future_valid', 'lanes': 'lanes_v
            'route': None, 'speed_limit': None}
 
 
+# np.load parses every member's header with ast.literal_eval, and CPython 3.11's AST builder
+# keeps one recursion-depth counter for all threads (cpython gh-106905): two threads parsing at
+# once can raise "SystemError: AST constructor recursion depth mismatch". The input pipeline
+# reads shards from grain's prefetch threads (seen here mid-training), so reads take turns.
+READ_LOCK = threading.Lock()
+
+
 def load_arrays(path) -> dict:
-  """{field: array [N, ...]} of a shard; any read error is a ShardError naming the file."""
+  """{field: array [N, ...]} of a shard; any read error is a ShardError naming the file.
+  Thread-safe (reads hold READ_LOCK)."""
   try:
-    with np.load(path) as z:
+    with READ_LOCK, np.load(path) as z:
       missing = [f for f in FIELDS if f not in z.files]
       if missing:
         raise ShardError(f'{path}: not a sample shard (missing fields {missing[:3]})')

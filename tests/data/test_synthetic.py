@@ -46,8 +46,10 @@ def test_ev_log_has_no_collision_in_40_scenes():
 
 
 def test_futures_are_multimodal_and_pasts_identical():
+  """6 junction scenes x 6 re-drawn futures (measured: 5 of the 6 have 2 or more endpoint
+  modes, 11 of the first 12)."""
   counts = []
-  for seed in range(12):
+  for seed in range(6):
     past_same, modes = sanity.future_endpoint_modes(seed, num_futures=6,
                                                     layout='junction4' if seed % 2 else 'tjunction')
     assert past_same

@@ -54,6 +54,48 @@ def test_shard_source_indexes_across_shards(tiny, tmp_path):
     two[3]
 
 
+def test_shard_reads_from_several_threads_never_parse_headers_at_once(tiny, monkeypatch):
+  """np.load parses headers with ast.literal_eval, which CPython 3.11 cannot run in two threads
+  at once (a SystemError seen mid-training from grain's prefetch threads): shard reads take
+  turns. A slowed-down literal_eval records how many threads are inside it at a time."""
+  import ast
+  import threading
+  import time
+  from jaxplan.data.shards import load_arrays
+  inside, most, lock = [0], [0], threading.Lock()
+  parse = ast.literal_eval
+
+  def slow_parse(text):
+    with lock:
+      inside[0] += 1
+      most[0] = max(most[0], inside[0])
+    time.sleep(0.002)
+    try:
+      return parse(text)
+    finally:
+      with lock:
+        inside[0] -= 1
+  monkeypatch.setattr(ast, 'literal_eval', slow_parse)
+  path = tiny['train_src'].paths[0]
+  want = load_arrays(path)
+  errors = []
+
+  def read():
+    try:
+      for _ in range(3):
+        got = load_arrays(path)
+        assert all(np.array_equal(got[f], want[f]) for f in FIELDS)
+    except Exception as e:  # noqa: BLE001 (reported below)
+      errors.append(e)
+  threads = [threading.Thread(target=read) for _ in range(4)]
+  for t in threads:
+    t.start()
+  for t in threads:
+    t.join()
+  assert not errors, errors
+  assert most[0] == 1
+
+
 def test_missing_or_empty_data_dir_is_a_clear_error(tmp_path):
   with pytest.raises(FileNotFoundError, match='does not exist'):
     pipeline.ShardSource(str(tmp_path / 'nope'))
