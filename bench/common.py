@@ -11,6 +11,22 @@ import jax
 import numpy as np
 
 
+# two-sided 97.5 % Student-t quantiles by degrees of freedom (n - 1), for intervals over seeds
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
+
+
+def across_seeds(values):
+  """mean ± t-interval over per-seed means (n >= 2), else (mean, nan)."""
+  v = np.asarray(values, float)
+  if v.size < 2:
+    return float(v.mean()), float('nan'), v.size
+  return float(v.mean()), T975.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size), v.size
+
+
+def fmt(m, h, scale=1.0):
+  return f'{m * scale:.2f} ± {h * scale:.2f}' if np.isfinite(h) else f'{m * scale:.2f}'
+
+
 def time_jitted(fn, *args, repeats=10, min_time=1.0):
   """Returns (compile_s, per_call_s_median, per_call_s_min) of a jitted fn on fixed args."""
   t0 = time.perf_counter()

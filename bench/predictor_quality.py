@@ -28,14 +28,13 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.common import config_hash, header, table, write  # noqa: E402
+from bench.common import across_seeds, config_hash, fmt, header, table, write  # noqa: E402
 from bench.true_distribution import _rows, _scored  # noqa: E402
 from configs import default as default_config, synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import baselines, metrics as M  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
 # name -> (what it changes, overrides; a callable value maps the base config's value)
 LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
@@ -153,13 +152,8 @@ def references(size: str):
 
 
 def _cell(values):
-  v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
-  if not v.size:
-    return '–'
-  if v.size == 1:
-    return f'{v[0]:.2f}'
-  h = T975.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size)
-  return f'{v.mean():.2f} ± {h:.2f}'
+  v = [x for x in values if np.isfinite(x)]
+  return fmt(*across_seeds(v)[:2]) if v else '–'
 
 
 def main():

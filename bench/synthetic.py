@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from bench.common import code_version, config_hash, header  # noqa: E402
+from bench.common import across_seeds, code_version, config_hash, fmt, header  # noqa: E402
 from configs import synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
@@ -58,7 +58,6 @@ KNOWN_DEFECTS = (
     'the joint stage collapses the M samples (diversity 2 m -> 0.2 m), and the predictor is not '
     'clearly better than constant velocity (predictor issue).',
 )
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',
                     'shared', 'data', 'real')
 
@@ -100,14 +99,6 @@ def read_csv(path):
   return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
 
 
-def across_seeds(values):
-  """mean ± t-interval over per-seed means (n >= 2), else (mean, nan)."""
-  v = np.asarray(values, float)
-  if v.size < 2:
-    return float(v.mean()), float('nan'), v.size
-  return float(v.mean()), T975.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size), v.size
-
-
 def paired(a, b, mask=None):
   """Mean of a - b over paired samples with a 95% normal interval."""
   d = np.asarray(a, float) - np.asarray(b, float)
@@ -117,10 +108,6 @@ def paired(a, b, mask=None):
   if n < 2:
     return float(d.mean()) if n else float('nan'), float('nan'), n
   return float(d.mean()), 1.96 * d.std(ddof=1) / np.sqrt(n), n
-
-
-def fmt(m, h, scale=1.0):
-  return f'{m * scale:.2f} ± {h * scale:.2f}' if np.isfinite(h) else f'{m * scale:.2f}'
 
 
 def provenance(cfg) -> dict:
