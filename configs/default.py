@@ -107,6 +107,12 @@ def get_input_config() -> ml_collections.ConfigDict:
   i.cache_dir = 'runs/cache'  # synthetic pools are written here once and reused
   i.workers = 2               # processes generating synthetic scenes
   i.shuffle_seed = 0
+  # Training batches read ahead by background threads (grain.ReadOptions). grain's own default
+  # (16 threads, 500 batches) reads hundreds of batches a short run never uses, on the cores the
+  # compiler needs; one thread a few batches ahead keeps up with a CPU step (the paper configs
+  # read more, for a GPU).
+  i.read_threads = 1
+  i.prefetch_batches = 4
   return i
 
 

@@ -61,6 +61,8 @@ def paper_training(c):
   """Batch 512, 100 epochs of which 80 pre-train, Adam, 2000 warm-up steps, lr 5e-4, clip 5,
   loss weights 1/1/1 (no DDPM term in the joint stage), 2 GN iterations at 0.4 in training."""
   c.batch_size = 512
+  c.input.read_threads = 8      # a GPU step on 512 samples outpaces one reading thread
+  c.input.prefetch_batches = 8
   t = c.train
   t.num_steps = -1
   t.num_epochs = 100.0

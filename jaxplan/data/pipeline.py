@@ -169,7 +169,9 @@ def train_iterator(source, cfg, process_index=None, process_count=None):
   ds = grain.MapDataset.source(source).shuffle(seed=cfg.input.shuffle_seed).repeat(None)
   # Global batches of consecutive shuffled samples; process pi takes its contiguous part.
   ds = ds.batch(cfg.batch_size, batch_fn=lambda xs: stack(xs[pi * b:(pi + 1) * b]))
-  return iter(ds.to_iter_dataset())
+  read = grain.ReadOptions(num_threads=cfg.input.read_threads,
+                           prefetch_buffer_size=cfg.input.prefetch_batches)
+  return iter(ds.to_iter_dataset(read))
 
 
 def batch_files(source, cfg, step: int) -> list:

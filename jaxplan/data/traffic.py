@@ -13,6 +13,7 @@ Random draws made up to the scene's current step come from `rng_past`, later one
 `rng_future`: re-running with another future seed keeps the past identical and re-draws the
 future.
 """
+import bisect
 import dataclasses
 
 import numpy as np
@@ -68,13 +69,20 @@ class Network:
 
 def _conflict_zone(p, cum_p, q, cum_q):
   """Arc-length intervals of p and q where they are within ZONE_DIST of each other, or None."""
-  d = np.linalg.norm(p[::2, None] - q[None, ::2], axis=-1)          # 1 m resolution
+  d = _dist(p[::2], q[::2])                                         # 1 m resolution
   near_p, near_q = d.min(1) < ZONE_DIST, d.min(0) < ZONE_DIST
   if not near_p.any():
     return None
   ip, iq = np.where(near_p)[0], np.where(near_q)[0]
   sp, sq = cum_p[::2], cum_q[::2]
   return (float(sp[ip[0]]), float(sp[ip[-1]])), (float(sq[iq[0]]), float(sq[iq[-1]]))
+
+
+def _dist(a, b):
+  """Distances [N, K] between points a [N, 2] and b [K, 2]: np.linalg.norm's float operations
+  (the same bits) without its overhead."""
+  dx, dy = a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1]
+  return np.sqrt(dx * dx + dy * dy)
 
 
 def _in_convex(points, poly):
@@ -106,7 +114,7 @@ class Vehicle:
   committed: set = dataclasses.field(default_factory=set)
   accept: dict = dataclasses.field(default_factory=dict)   # zone -> accepted gap (s)
   ended: bool = False    # path ran off the map
-  cache: tuple = None    # (path key, xy [P, 2], arc length [P]) of the concatenated path
+  cache: tuple = None    # (path key, xy [P, 2], arc length [P], both as lists) of the path
 
 
 @dataclasses.dataclass
@@ -134,6 +142,7 @@ class Simulator:
     self.net, self.veh, self.ped, self.dt = net, vehicles, pedestrians, dt
     self.rng_past, self.rng_future, self.switch_step = rng_past, rng_future, switch_step
     self.step_index = 0
+    self._sizes = np.array([(v.length, v.width) for v in vehicles]).reshape(-1, 2)   # [V, 2]
 
   @property
   def rng(self):
@@ -155,7 +164,8 @@ class Simulator:
         cum.append(self.net.cum[lid][1:] + off)
       xy, cum = np.concatenate(xy), np.concatenate(cum)
       keep = np.r_[True, np.diff(cum) > 1e-6]
-      veh.cache = (key, xy[keep], cum[keep])
+      xy, cum = xy[keep], cum[keep]
+      veh.cache = (key, xy, cum, cum.tolist(), xy.tolist())    # lists: `pose`'s scalar path
     return veh.cache[1], veh.cache[2]
 
   def poses_at(self, veh, s):
@@ -175,8 +185,20 @@ class Simulator:
     return out
 
   def pose(self, veh, s):
-    x, y, h = self.poses_at(veh, [s])[0]
-    return x, y, h
+    """(x, y, heading) at one arc length s: `poses_at` for a scalar, with the same float
+    operations in the same order (the same bits), without numpy's per-call overhead."""
+    xy, cum = self._polyline(veh)
+    cl = veh.cache[3]
+    last = len(cl) - 2
+    j = min(max(bisect.bisect_right(cl, s) - 1, 0), last)
+    c0, c1 = cl[j], cl[j + 1]
+    x0, y0 = veh.cache[4][j]
+    dx, dy = veh.cache[4][j + 1][0] - x0, veh.cache[4][j + 1][1] - y0
+    t = (s - c0) / max(c1 - c0, 1e-9)
+    t = max(t, 0.0) if j == last else min(max(t, 0.0), 1.0)
+    if j == 0 and s < cl[0]:
+      t = (s - cl[0]) / max(cl[1] - cl[0], 1e-9)
+    return x0 + t * dx, y0 + t * dy, float(np.arctan2(dy, dx))
 
   def position(self, veh):
     """(x, y, heading) including the lateral offset of a lane change in progress."""
@@ -223,19 +245,20 @@ class Simulator:
     others = [j for j in range(len(self.veh)) if j != i]
     if others:
       xy = poses[others, :2]
-      d = np.linalg.norm(xy[:, None, :] - pts[None], axis=-1)            # [O, K]
+      d = _dist(xy, pts)                                                  # [O, K]
       k = np.argmin(d, 1)
       dmin = d[np.arange(len(others)), k]
-      for o, j in enumerate(others):
-        other = self.veh[j]
-        rel = poses[j, 2] - heading_ahead[k[o]]
-        # the other's half extent across my path, from its heading relative to the path
-        across = 0.5 * (abs(other.length * np.sin(rel)) + abs(other.width * np.cos(rel)))
-        near = dmin[o] < across + 0.5 * veh.width + 0.4
-        if near and k[o] > 0:
-          out.append((k[o] - 0.5 * (veh.length + other.length), other.v * max(np.cos(rel), 0.0)))
+      rel = poses[others, 2] - heading_ahead[k]
+      length, width = self._sizes[others, 0], self._sizes[others, 1]
+      # the others' half extents across my path, from their headings relative to the path
+      across = 0.5 * (np.abs(length * np.sin(rel)) + np.abs(width * np.cos(rel)))
+      near = (dmin < across + 0.5 * veh.width + 0.4) & (k > 0)
+      for o in np.flatnonzero(near):
+        other = self.veh[others[o]]
+        out.append((k[o] - 0.5 * (veh.length + other.length),
+                    other.v * max(np.cos(rel[o]), 0.0)))
     if len(ped_xy):
-      d = np.linalg.norm(ped_xy[:, None, :] - pts[None], axis=-1)
+      d = _dist(ped_xy, pts)
       k = np.argmin(d, 1)
       for q, p in enumerate(self.ped):
         if p.state == 1 and d[q, k[q]] < 0.5 * veh.width + 1.5 and k[q] > 0:

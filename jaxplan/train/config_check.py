@@ -57,6 +57,8 @@ def check_config(config, num_devices: int = None):
           k)
     _need(v >= 0, f'train.loss_weights.{k}', 'must be >= 0', v)
   i = config.input
+  _need(i.read_threads >= 0, 'input.read_threads', 'must be >= 0', i.read_threads)
+  _need(i.prefetch_batches >= 0, 'input.prefetch_batches', 'must be >= 0', i.prefetch_batches)
   _need(i.source in ('synthetic', 'shards'), 'input.source', 'must be "synthetic" or "shards"',
         i.source)
   if i.source == 'synthetic':

@@ -128,6 +128,31 @@ def test_train_iterator_shuffles_by_seed_covers_epochs_and_resumes(tiny):
   assert [_ids(next(resumed)) for _ in range(3)] == expect
 
 
+
+def test_train_iterator_reads_only_a_few_batches_ahead(tiny):
+  """grain's default read options (16 threads, a 500-batch buffer) read hundreds of batches a
+  short run never uses, on the cores its compiles need: the iterator reads at most
+  input.prefetch_batches ahead, with input.read_threads threads; 0 threads reads on demand."""
+  import time
+
+  class Counting(_Src):
+    def __getitem__(self, i):
+      self.reads += 1
+      return super().__getitem__(i)
+
+  for threads, ahead in ((1, 3), (0, 0)):
+    src = Counting(1000)
+    src.reads = 0
+    cfg = _cfg(tiny, 2)
+    cfg.input.read_threads, cfg.input.prefetch_batches = threads, ahead
+    it = pipeline.train_iterator(src, cfg)
+    next(it)
+    deadline = time.time() + 2.0           # let the reading thread fill its buffer
+    while time.time() < deadline and src.reads < 2 * (1 + ahead):
+      time.sleep(0.01)
+    time.sleep(0.2)
+    assert 2 <= src.reads <= 2 * (2 + ahead), (threads, ahead, src.reads)   # grain: 500 batches
+
 def test_batch_files_name_the_shards_of_each_steps_batch(tiny):
   src = _Src(10)
   src.paths, src.offsets = ['a.npz', 'b.npz'], np.array([0, 4, 10])     # two shards: 4 + 6
