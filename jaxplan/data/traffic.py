@@ -150,7 +150,7 @@ class Simulator:
 
   # --- geometry -------------------------------------------------------------------------
   def lane_at(self, veh, s):
-    k = int(np.searchsorted(veh.offsets, s, side='right') - 1)
+    k = bisect.bisect_right(veh.offsets, s) - 1      # offsets: a sorted list
     return min(max(k, 0), len(veh.path) - 1)
 
   def _polyline(self, veh):

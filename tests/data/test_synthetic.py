@@ -82,3 +82,27 @@ def test_bad_generator_arguments_are_one_line_errors(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert msg in err and 'Traceback' not in err
+
+
+def test_scalar_pose_equals_the_vectorised_path_lookup():
+  """Simulator.pose (the simulator's scalar fast path) is poses_at for one arc length: inside a
+  multi-lane path, at its knots, before its start and past its end (both extrapolate)."""
+  from jaxplan.data.layouts import LAYOUTS
+  from jaxplan.data.traffic import Network, Simulator, Vehicle
+  lay = LAYOUTS['junction4'](np.random.default_rng(0))
+  net = Network.create(lay)
+  lid = next(l for l in lay.entries if net.lanes[l].successors)
+  path, offsets = [lid], [0.0, float(net.cum[lid][-1])]
+  while net.lanes[path[-1]].successors and len(path) < 3:
+    nxt = net.lanes[path[-1]].successors[-1]
+    path.append(nxt)
+    offsets.append(offsets[-1] + float(net.cum[nxt][-1]))
+  veh = Vehicle(path=path, offsets=offsets, s=0.0, v=0.0, length=4.5, width=2.0, v_factor=1.0,
+                headway=1.5, a_max=1.5, b_comf=2.0, gap_accept=2.0)
+  sim = Simulator(net, [veh], [], 0.1, None, None, 0)
+  _, cum = sim._polyline(veh)
+  s = np.concatenate([np.linspace(-5.0, offsets[-1] + 5.0, 701), cum, cum + 1e-7])
+  want = sim.poses_at(veh, s)
+  got = np.array([sim.pose(veh, float(x)) for x in s])
+  assert len(path) >= 2 and np.ptp(want[:, 2]) > 0.5            # the path turns
+  np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
