@@ -42,6 +42,7 @@ class ClosedLoopConfig:
   local_map: bool = False        # build per-agent local lanes (vectorized-map encoder only)
   agents: str = 'log'            # 'log': replay; 'idm': reactive (jaxplan.eval.reactive)
   idm: IDMConfig = IDMConfig()
+  brake_decel: float = 5.0       # m/s^2 of the "could braking have avoided it" test (planner's)
 
   def __post_init__(self):
     if self.agents not in AGENT_MODELS:
@@ -127,11 +128,35 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         status[i] = 'off_route'
       elif t + 1 >= ends[i]:
         status[i] = 'horizon'
-  return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i], ahead[i])
-          for i in range(len(scenes))]
+  return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i], ahead[i],
+                   cfg.brake_decel) for i in range(len(scenes))]
 
 
-def _episode(log, sim, t0, stop, status, ahead=False):
+def braking_drives_into(sim, t0, stop, brake_decel):
+  """Would the EV, braking at brake_decel from its state at t0 along its heading until it
+  stands, drive into one of the agents as they moved in the episode (and as logged after its
+  last step `stop`)? Then a drove-into collision of the episode was lost at its start (open
+  loop's `drove_into_avoidable` test). Reactive agents are taken as they reacted to the EV that
+  was simulated."""
+  ev, e = sim.sdc_index, sim.tracks[sim.sdc_index, t0]
+  speed = float(np.hypot(e[VX], e[VY]))
+  # until the braking EV stands (past the episode's end if need be, against the log there)
+  n = min(sim.tracks.shape[1] - 1 - t0,
+          max(stop - t0, int(np.ceil(speed / brake_decel / sim.dt)) + 1))
+  if n <= 0:
+    return False
+  state = np.array([[e[X], e[Y], e[HEADING], speed]], np.float32)
+  brake = M.braking_plan(state, n, sim.dt, brake_decel)                     # [1, n, 3]
+  others = np.delete(np.arange(sim.tracks.shape[0]), ev)
+  fut = sim.tracks[others, t0 + 1:t0 + n + 1]                               # [N, n, 10]
+  into = M.collision_ahead(brake, e[None, [LENGTH, WIDTH]].astype(np.float32),
+                           fut[None, ..., [X, Y, HEADING]].astype(np.float32),
+                           sim.tracks[None, others][..., [LENGTH, WIDTH]].max(2).astype(np.float32),
+                           fut[None, ..., VALID] > 0.5)
+  return bool(np.asarray(into)[0])
+
+
+def _episode(log, sim, t0, stop, status, ahead=False, brake_decel=5.0):
   ev = log.sdc_index
   traj = sim.tracks[ev, t0:stop + 1][:, [X, Y, HEADING]]                # includes the start
   logged = log.tracks[ev, t0:stop + 1]
@@ -141,6 +166,9 @@ def _episode(log, sim, t0, stop, status, ahead=False):
          'success': float(status not in ('collision', 'off_route')),
          'collision': float(status == 'collision'),
          'collision_ahead': float(status == 'collision' and ahead),
+         'collision_ahead_avoidable': float(status == 'collision' and ahead
+                                            and not braking_drives_into(sim, t0, stop,
+                                                                        brake_decel)),
          'off_route': float(status == 'off_route'),
          'steps': stop - t0, 'progress': float(steps.sum())}
   vmin, has = M.min_speed(traj[None].astype(np.float32), np.ones((1, len(traj)), bool), log.dt)
@@ -168,6 +196,7 @@ def _episode(log, sim, t0, stop, status, ahead=False):
 
 TABLE4 = (('Success %', 'success', 100.0), ('Collision %', 'collision', 100.0),
           ('Drove into %', 'collision_ahead', 100.0),
+          ('Avoidable into %', 'collision_ahead_avoidable', 100.0),
           ('Off-route %', 'off_route', 100.0), ('Reversing %', 'reversing', 100.0),
           ('Progress m', 'progress', 1.0),
           ('Acc m/s²', 'acc', 1.0), ('Jerk m/s³', 'jerk', 1.0), ('Lat acc m/s²', 'lat_acc', 1.0),

@@ -159,7 +159,8 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
   scenes = closed_loop_scenes(config)
   fcfg = FeatureConfig.from_config(config.data)
   ccfg = cl.ClosedLoopConfig(horizon=c.horizon, off_route=c.off_route,
-                             local_map=model.net.cfg.encoder == 'vector')
+                             local_map=model.net.cfg.encoder == 'vector',
+                             brake_decel=model.planner.max_accel)
   runs = {'closed_loop': (ccfg, c.ablations),
           'closed_loop_idm': (dataclasses.replace(ccfg, agents='idm', idm=IDMConfig(**c.idm)),
                               c.reactive)}

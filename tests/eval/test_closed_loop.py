@@ -32,28 +32,42 @@ def test_perfect_planner_reproduces_the_log():
   assert ci['success'][0] == 1.0 and ci['success'][2] == 2
 
 
-def _lead_vehicle_scene():
+def _lead_vehicle_scene(gap=40.0):
   s = 80
   t = np.arange(s) * 0.1
   ev = track(10.0 * (t - 1.9), np.zeros(s), speed=10.0)              # at x = 0 at step 19
-  lead = track(np.full(s, 40.0), np.zeros(s), speed=0.0)             # stopped 40 m ahead
+  lead = track(np.full(s, gap), np.zeros(s), speed=0.0)              # stopped `gap` m ahead
   return scene_from_tracks([ev, lead])
 
 
-def test_driving_straight_through_a_stopped_lead_vehicle_collides_at_the_right_step():
-  def straight(batch, step=0):
-    b, t = batch.future.shape[0], batch.future.shape[2]
-    k = np.arange(1, t + 1) * 0.1
-    speed = np.hypot(batch.agents[:, 0, -1, 3], batch.agents[:, 0, -1, 4])
-    x = speed[:, None] * k
-    return np.stack([x, 0 * x, 0 * x, np.broadcast_to(speed[:, None], x.shape)], -1)
+def _straight(batch, step=0):
+  """Keeps the current speed straight ahead."""
+  b, t = batch.future.shape[0], batch.future.shape[2]
+  k = np.arange(1, t + 1) * 0.1
+  speed = np.hypot(batch.agents[:, 0, -1, 3], batch.agents[:, 0, -1, 4])
+  x = speed[:, None] * k
+  return np.stack([x, 0 * x, 0 * x, np.broadcast_to(speed[:, None], x.shape)], -1)
 
-  (e,) = simulate(straight, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig())
+
+def test_driving_straight_through_a_stopped_lead_vehicle_collides_at_the_right_step():
+  (e,) = simulate(_straight, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig())
   # EV front (x + 2.25) meets the lead's rear (40 - 2.25) once x >= 35.5: at step 36 (x = 36)
   assert e['status'] == 'collision' and e['collision'] == 1.0 and e['success'] == 0.0
   assert e['collision_ahead'] == 1.0                                  # the EV drove into it
+  assert e['collision_ahead_avoidable'] == 1.0      # braking at 5 m/s^2 stops in 10 m < 35.5 m
   assert e['steps'] == 36
   np.testing.assert_allclose(e['progress'], 36.0, rtol=1e-6)
+
+
+def test_a_lead_closer_than_the_braking_distance_is_an_unavoidable_drove_into():
+  """At 10 m/s braking at 5 m/s^2 needs 10 m, at 2 m/s^2 25 m: a stopped lead 13.5 m ahead
+  (9 m between the boxes) is unavoidable, one 20 m ahead (15.5 m) is avoidable at 5 m/s^2 and
+  not at 2 m/s^2."""
+  for gap, decel, avoidable in ((13.5, 5.0, 0.0), (20.0, 5.0, 1.0), (20.0, 2.0, 0.0)):
+    (e,) = simulate(_straight, [_lead_vehicle_scene(gap)], FCFG,
+                    ClosedLoopConfig(brake_decel=decel))
+    assert e['collision_ahead'] == 1.0, gap
+    assert e['collision_ahead_avoidable'] == avoidable, (gap, decel)
 
 
 def test_leaving_the_route_stops_the_episode():
