@@ -30,7 +30,7 @@ def get_config(size: str = 'full'):
     c.eval.ddim_steps = 2
     c.eval.figures = 1
     c.eval.true_draws = 2
-    c.eval.closed_loop.num_scenes = 1
+    c.eval.closed_loop.num_scenes = 2     # = eval.batch_size: plans with the open loop's programs
     c.eval.closed_loop.horizon = 0.3
     c.eval.closed_loop.duration = 9.1
     c.planner.test.iterations = 3

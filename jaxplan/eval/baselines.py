@@ -29,6 +29,7 @@ one planner and one metric implementation; `METHODS` maps the names used by conf
 Every row that plans (ours, dipp, ctrv, oracle, swap_weights, m*) starts from the same initial
 controls for the same key; no_init from zeros.
 """
+import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -172,3 +173,16 @@ def oracle(model, params, batch, key, num_samples, ddim_steps):
 
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,
            'ctrv': ctrv_planner, 'no_init': no_init, 'oracle': oracle}
+
+
+@functools.lru_cache(maxsize=64)
+def jitted_method(model, method_fn, num_samples, ddim_steps):
+  """jax.jit of a method: (params, batch, key) -> its Outcome, cached per (model, method, M,
+  steps). Every part of an evaluation that runs a method on batches of one shape and sharding
+  (open loop, the true-distribution metrics, the figures, a closed loop planning as many scenes
+  as an open-loop batch, training's validation) runs this one compiled program; the metrics
+  are separate, small programs (`open_loop.outcome_metrics`)."""
+  def method(params, batch, key):
+    return method_fn(model, params, batch, key, num_samples, ddim_steps)
+  method.__name__ = method_fn.__name__                   # jit(ours) in compile logs, profiles
+  return jax.jit(method)

@@ -16,7 +16,6 @@ which is where the time goes.
     (0, 1, ...); `model_plan_fn` makes one that draws fresh samples at every step.
 """
 import dataclasses
-import functools
 
 import jax
 import numpy as np
@@ -215,19 +214,12 @@ def confidence(episodes) -> dict:
   return out
 
 
-@functools.lru_cache(maxsize=64)
-def jitted_method(model, method_fn, num_samples, ddim_steps):
-  """jax.jit of a jaxplan.eval.baselines method: (params, batch, key) -> its Outcome; cached
-  per (model, method, M, steps), so the closed loop and the figures of an evaluation (same
-  batch shape) run one compiled program."""
-  return jax.jit(lambda p, b, k: method_fn(model, p, b, k, num_samples, ddim_steps))
-
-
 def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
   """A jitted plan_fn for `simulate`: (batch, step) -> EV plan [B, T, >=3] of a
   jaxplan.eval.baselines method, with the key fold_in(key, step): every re-plan draws fresh
   samples (one fixed key would re-use the same noise at every step), and a run is repeatable."""
   import jax.numpy as jnp
+  from jaxplan.eval.baselines import jitted_method
   f = jitted_method(model, method_fn, num_samples, ddim_steps)
   return lambda batch, step: f(params, jax.tree.map(jnp.asarray, batch),
                                jax.random.fold_in(key, step)).plan

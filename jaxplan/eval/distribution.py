@@ -110,6 +110,12 @@ def evaluate_batch(model, params, batch, key, draws, draws_valid, *, num_samples
   draws_valid [B, J, A, T] (EV at agent 0, not scored; agents not valid now never count)."""
   from jaxplan.eval.baselines import sample_futures
   _, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
+  return sample_metrics(states, batch, draws, draws_valid, threshold)
+
+
+def sample_metrics(states, batch, draws, draws_valid, threshold: float = THRESHOLD) -> dict:
+  """`evaluate_batch` from the sampled states [B, M, A, T, >=2] (e.g. `ours`' Outcome
+  predictions, which are `sample_futures`' states for the same key)."""
   now = batch.agents_valid[:, None, 1:, -1:]                          # [B, 1, N, 1]
   out = distribution_metrics(states[:, :, 1:, :, :2], draws[:, :, 1:, :, :2],
                              draws_valid[:, :, 1:] & now, threshold)
@@ -121,10 +127,17 @@ def evaluate_batch(model, params, batch, key, draws, draws_valid, *, num_samples
 
 @functools.lru_cache(maxsize=16)
 def make_evaluate_fn(model, num_samples: int, ddim_steps: int):
-  """The jitted `evaluate_batch`, cached per (model, M, steps) like open_loop's."""
-  return jax.jit(lambda p, b, k, d, dv: evaluate_batch(model, p, b, k, d, dv,
-                                                       num_samples=num_samples,
-                                                       ddim_steps=ddim_steps))
+  """(params, batch, key, draws, draws_valid) -> `evaluate_batch`'s metrics, cached per (model,
+  M, steps): the samples come from `ours`' compiled program (`baselines.jitted_method`, shared
+  with open loop and validation: the same samples for the same key), the metrics are jitted
+  apart."""
+  from jaxplan.eval.baselines import jitted_method, ours
+  run = jitted_method(model, ours, num_samples, ddim_steps)
+  metrics = jax.jit(sample_metrics)
+
+  def evaluate(params, batch, key, draws, draws_valid):
+    return metrics(run(params, batch, key).predictions, batch, draws, draws_valid)
+  return evaluate
 
 
 def run_split(fn, params, source, redraws, key, batch_size: int, progress: bool = False) -> list:

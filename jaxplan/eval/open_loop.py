@@ -2,7 +2,8 @@
 the paper's metrics per sample, means with 95% confidence intervals, a CSV (one row per sample)
 and a markdown table shaped like the paper's Table III.
 
-`evaluate_batch` is jitted once per (model, method) and reused for every batch of the split.
+`make_evaluate_fn` runs the method's compiled program (`baselines.jitted_method`, shared with
+the rest of the evaluation) and then the metrics (`outcome_metrics`) on every batch of a split.
 """
 import csv
 import functools
@@ -31,6 +32,13 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
                    ddim_steps: int, method: str = 'ours'):
   """Per-sample metrics of one batch: dict name -> [B], each with a '<name>_valid' mask."""
   out = baselines.METHODS[method](model, params, batch, key, num_samples, ddim_steps)
+  return outcome_metrics(out, batch, model.planner.dt, model.planner.max_accel)
+
+
+def outcome_metrics(out: baselines.Outcome, batch, dt: float, max_accel: float) -> dict:
+  """The metrics of a method's Outcome on its batch: dict name -> [B], each with a
+  '<name>_valid' mask. dt: the planner's step (s); max_accel: its braking bound (m/s^2) for
+  the avoidable-collision test."""
   plan = out.plan
   ev_gt, ev_ok = batch.future[:, 0], batch.future_valid[:, 0]
   sa_valid = batch.future_valid[:, 1:] & batch.agents_valid[:, 1:, -1:]
@@ -52,20 +60,20 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
       every)
   put('drove_into_avoidable', failed | M.drove_into_avoidable(
       plan, ev_state(batch), batch.agents_size[:, 0], batch.future[:, 1:],
-      batch.agents_size[:, 1:], sa_valid, model.planner.dt, model.planner.max_accel), every)
+      batch.agents_size[:, 1:], sa_valid, dt, max_accel), every)
   put('planner_failed', failed, every)
   put('collision_circle', M.collision(plan, batch.agents_size[:, 0], batch.future[:, 1:],
                                       batch.agents_size[:, 1:], sa_valid, 'circle')[0], every)
   put('off_route', M.off_route(plan[..., :2], batch.route), every)
-  for k, (v, ok) in M.dynamics(plan, jnp.ones_like(ev_ok), model.planner.dt).items():
+  for k, (v, ok) in M.dynamics(plan, jnp.ones_like(ev_ok), dt).items():
     put(k, v, ok)
   # from the current pose (the EV frame's origin) through the plan
   start = jnp.zeros_like(plan[:, :1, :3])
   vmin, ok = M.min_speed(jnp.concatenate([start, plan[..., :3]], 1),
-                         jnp.ones((plan.shape[0], plan.shape[1] + 1), bool), model.planner.dt)
+                         jnp.ones((plan.shape[0], plan.shape[1] + 1), bool), dt)
   put('min_speed', vmin, ok)
   put('reversing', vmin < M.REVERSING_SPEED, ok)
-  for k, (v, ok) in M.dynamics(ev_gt, ev_ok, model.planner.dt).items():
+  for k, (v, ok) in M.dynamics(ev_gt, ev_ok, dt).items():
     put('human_' + k, v, ok)
   for k, (v, ok) in M.planning_l2(plan[..., :2], ev_gt[..., :2], ev_ok).items():
     put(f'plan_l2_{k}', v, ok)
@@ -81,15 +89,25 @@ def evaluate_batch(model: PlanningModel, params, batch, key, *, num_samples: int
   return res
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted_metrics(dt: float, max_accel: float):
+  return jax.jit(functools.partial(outcome_metrics, dt=dt, max_accel=max_accel))
+
+
 @functools.lru_cache(maxsize=64)
 def make_evaluate_fn(model: PlanningModel, num_samples: int, ddim_steps: int,
                      method: str = 'ours'):
-  """The jitted per-batch evaluation; cached per (model, M, steps, method), so repeated
-  evaluations in one process (seeds, splits, real data) compile once."""
+  """(params, batch, key) -> `evaluate_batch`'s metrics: the method's shared compiled program
+  (`baselines.jitted_method`), then the jitted metrics; cached per (model, M, steps, method), so
+  repeated evaluations in one process (seeds, splits, real data) compile once."""
   if method not in baselines.METHODS:
     raise ValueError(f'unknown method {method!r}; known: {sorted(baselines.METHODS)}')
-  return jax.jit(lambda params, batch, key: evaluate_batch(
-      model, params, batch, key, num_samples=num_samples, ddim_steps=ddim_steps, method=method))
+  run = baselines.jitted_method(model, baselines.METHODS[method], num_samples, ddim_steps)
+  metrics = _jitted_metrics(model.planner.dt, model.planner.max_accel)
+
+  def evaluate(params, batch, key):
+    return metrics(run(params, batch, key), batch)
+  return evaluate
 
 
 def run_split(eval_fn, params, source, batch_size: int, key, max_batches: int = -1,

@@ -9,7 +9,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxplan.data import pipeline
@@ -17,6 +16,7 @@ from jaxplan.data.features import FeatureConfig
 from jaxplan.eval import baselines, closed_loop as cl, distribution as dist_lib, open_loop as ol
 from jaxplan.eval.reactive import IDMConfig
 from jaxplan.model import PlanningModel, constant_weights
+from jaxplan.train import sharding
 
 # name -> (method in baselines.METHODS, M override or None, planner weights constant?, CVaR delta
 # override or None)
@@ -103,6 +103,9 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     model, params, step = load_trained(config, workdir, src, checkpoint)
   else:
     (model, params), step = model_params, -1
+  # on the training mesh, as training's validation sees them: the same sharding makes the same
+  # programs, which the compilation cache then serves to both
+  params = sharding.replicate(params, sharding.make_mesh())
   key = jax.random.key(config.seed + 7)
   res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'closed_loop_idm': {}, 'speed': {}}
   per_sample = {}
@@ -224,13 +227,16 @@ def rerun_closed_loop(config, workdir: str, kinds, ablations=None, progress: boo
 def _figures(config, model, params, src, key, out, episodes, scenes):
   from jaxplan.eval import figures
   paths = []
-  n = min(config.eval.figures, len(src))
+  n = min(config.eval.figures, len(src), config.eval.batch_size)
   if n:
-    arrays = pipeline.stack([src[i] for i in range(n)])
+    # the first open-loop batch: `ours`' compiled program of the open loop draws it
+    arrays, _ = next(pipeline.eval_batches(src, config.eval.batch_size))
     batch = pipeline.to_batch(arrays)
-    o = cl.jitted_method(model, baselines.ours, config.eval.num_samples,
-                         config.eval.ddim_steps)(params, jax.tree.map(jnp.asarray, batch), key)
-    paths.append(figures.scenario_grid(batch, np.asarray(o.plan), np.asarray(o.predictions),
+    o = baselines.jitted_method(model, baselines.ours, config.eval.num_samples,
+                                config.eval.ddim_steps)(params, batch, key)
+    first = lambda x: np.asarray(x)[:n]
+    paths.append(figures.scenario_grid(jax.tree.map(first, batch), first(o.plan),
+                                       first(o.predictions),
                                        os.path.join(out, 'fig5_scenarios.png')))
   if episodes and scenes:
     name = 'ours' if 'ours' in episodes else next(iter(episodes))

@@ -11,10 +11,11 @@ from jaxplan.eval.run import evaluate, rerun_closed_loop
 
 def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   cfg = tiny['cfg'].copy_and_resolve_references()
-  cfg.eval.closed_loop.num_scenes = 1
+  # as many closed-loop scenes as an open-loop batch: open loop, true-distribution metrics,
+  # figures and closed loop all run ours' one compiled program (baselines.jitted_method)
+  cfg.eval.closed_loop.num_scenes = cfg.eval.batch_size
   cfg.eval.closed_loop.horizon = 0.5
   cfg.eval.closed_loop.duration = 9.1
-  cfg.eval.figures = 1         # the closed loop's batch shape: one compiled program for both
   cfg.eval.closed_loop.ablations = ('ours',)
   cfg.eval.closed_loop.reactive = ('ours',)
   res = evaluate(cfg, str(tmp_path), ablations=('ours', 'il_prediction'), out=str(tmp_path),
@@ -32,8 +33,9 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   np.testing.assert_allclose(res['open_loop']['ours']['plan_l2_5s'][0], np.nanmean(col),
                              rtol=1e-5)
   ep = res['closed_loop']['ours']
-  assert ep['success'][2] == 1 and 0 <= ep['success'][0] <= 1
-  assert res['closed_loop_idm']['ours']['success'][2] == 1
+  n = cfg.eval.closed_loop.num_scenes
+  assert ep['success'][2] == n and 0 <= ep['success'][0] <= 1
+  assert res['closed_loop_idm']['ours']['success'][2] == n
   assert 'reactive agents (IDM)' in (tmp_path / 'closed_loop_idm.md').read_text()
   assert res['speed']['open_loop/ours'] > 0
   # synthetic data: the samples against true draws of the future, one window per val scene

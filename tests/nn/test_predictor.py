@@ -88,21 +88,21 @@ def test_sampling_shapes_keys_and_heads(batch, nets):
 
 
 def _train(net, params, batch, steps, lr=3e-3, key=0):
+  """Adam on the DDPM loss of a fixed batch: `steps` steps in one `lax.scan` (one program, one
+  dispatch; a Python loop of jitted steps spent ~40 % of this test's time between steps)."""
   tx = optax.adam(lr)
-  opt = tx.init(params)
 
-  @jax.jit
-  def step(params, opt, key):
-    loss, g = jax.value_and_grad(lambda p: net.loss(p, batch, key)[0])(params)
-    upd, opt = tx.update(g, opt, params)
-    return optax.apply_updates(params, upd), opt, loss
+  def run(params, batch, keys):         # batch an argument: a closed-over array is a constant
+    def step(carry, k):
+      params, opt = carry
+      loss, g = jax.value_and_grad(lambda p: net.loss(p, batch, k)[0])(params)
+      upd, opt = tx.update(g, opt, params)
+      return (optax.apply_updates(params, upd), opt), loss
+    (params, _), losses = jax.lax.scan(step, (params, tx.init(params)), keys)
+    return params, losses
 
-  losses = []
-  keys = jax.random.split(jax.random.PRNGKey(key), steps)
-  for k in keys:
-    params, opt, loss = step(params, opt, k)
-    losses.append(float(loss))
-  return params, np.array(losses)
+  params, losses = jax.jit(run)(params, batch, jax.random.split(jax.random.PRNGKey(key), steps))
+  return params, np.asarray(losses)
 
 
 def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets):
