@@ -7,8 +7,12 @@ import subprocess
 import sys
 import time
 
-import jax
-import numpy as np
+from jaxplan import xla_env
+
+xla_env.apply()   # every bench script imports this module before it computes anything
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 
 # two-sided 97.5 % Student-t quantiles by degrees of freedom (n - 1), for intervals over seeds
@@ -53,7 +57,8 @@ def machine() -> str:
   except OSError:
     pass
   return (f'{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, '
-          f'jax {jax.__version__} ({jax.default_backend()})')
+          f'jax {jax.__version__} ({jax.default_backend()}), '
+          f'XLA_FLAGS `{os.environ.get("XLA_FLAGS", "")}`')
 
 
 def header(title: str) -> str:

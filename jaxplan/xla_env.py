@@ -1,0 +1,34 @@
+"""XLA:CPU flags for jaxplan's entry points (train.py, evaluate.py, main.py, bench/, the tests).
+
+jaxlib 0.10's XLA:CPU hands elementwise, reduce and dot fusions to YNNPACK. On the planner's
+small tensors (reductions over axes of 2 to 25: the x / y of a displacement, the 25 circle
+pairs, the jvp of a max over 10 agents) those run 10-50x slower per element than XLA's own
+loops. Measured on the 2-core Xeon of bench/results (B = 1, M = 10, 50 Gauss-Newton
+iterations): the circles planner 203 -> 89 ms per plan, the frenet one 53 -> 41 ms, the train
+setting's forward + backward 31 -> 8 ms; the tiny joint training step compiles 12 % faster.
+
+`apply()` adds YNN_OFF to XLA_FLAGS unless XLA_FLAGS already names that flag (a user's choice
+wins). It must run before JAX creates its CPU backend (the first computation), and only acts on
+the jaxlib versions known to have the flag: XLA aborts the process on an unknown flag. It is a
+speed setting only: XLA's own loops compute the same operations (results agree to rounding).
+"""
+import os
+
+YNN_FLAG = 'xla_cpu_experimental_ynn_fusion_type'
+YNN_OFF = f'--{YNN_FLAG}=-reduce,-eltwise,-dot'
+KNOWN_JAXLIB = ('0.10.',)   # jaxlib versions whose XLA has YNN_FLAG
+
+
+def flags_with_defaults(xla_flags: str, jaxlib_version: str) -> str:
+  """XLA_FLAGS with jaxplan's defaults added (see the module docstring)."""
+  if YNN_FLAG in xla_flags or not jaxlib_version.startswith(KNOWN_JAXLIB):
+    return xla_flags
+  return f'{xla_flags} {YNN_OFF}'.strip()
+
+
+def apply(environ=None) -> str:
+  """Sets environ['XLA_FLAGS'] (default os.environ) to `flags_with_defaults`; returns it."""
+  import jaxlib
+  environ = os.environ if environ is None else environ
+  environ['XLA_FLAGS'] = flags_with_defaults(environ.get('XLA_FLAGS', ''), jaxlib.__version__)
+  return environ['XLA_FLAGS']
