@@ -1,21 +1,26 @@
 """XLA:CPU flags for jaxplan's entry points (train.py, evaluate.py, main.py, bench/, the tests).
 
-jaxlib 0.10's XLA:CPU hands elementwise, reduce and dot fusions to YNNPACK. On the planner's
-small tensors (reductions over axes of 2 to 25: the x / y of a displacement, the 25 circle
-pairs, the jvp of a max over 10 agents) those run 10-50x slower per element than XLA's own
-loops. Measured on the 2-core Xeon of bench/results (B = 1, M = 10, 50 Gauss-Newton
-iterations): the circles planner 203 -> 89 ms per plan, the frenet one 53 -> 41 ms, the train
-setting's forward + backward 31 -> 8 ms; the tiny joint training step compiles 12 % faster.
+jaxlib 0.10's XLA:CPU hands reduce fusions to YNNPACK. On the planner's small tensors
+(reductions over axes of 2 to 25: the x / y of a displacement, the 25 circle pairs, the jvp of a
+max over 10 agents) those ran 10-50x slower per element than XLA's own loops (a profile of the
+circles planner: one [10, 10, 25, 5, 5, 2] sum of squares took 1.5 ms per iteration).
+Measured on the 2-core Xeon of bench/results (M = 10, 50 Gauss-Newton iterations; timings on
+this shared machine vary by ~20 % between runs): the circles planner 115 -> 69 ms per plan at
+B = 1 and 87 -> 57 at B = 32; the train setting's forward + backward at B = 1 10.4 -> 4.4 ms
+(frenet) and 23.7 -> 11.5 ms (circles); the frenet test setting is unchanged.
 
 `apply()` adds YNN_OFF to XLA_FLAGS unless XLA_FLAGS already names that flag (a user's choice
 wins). It must run before JAX creates its CPU backend (the first computation), and only acts on
 the jaxlib versions known to have the flag: XLA aborts the process on an unknown flag. It is a
 speed setting only: XLA's own loops compute the same operations (results agree to rounding).
+Turning off YNNPACK's elementwise and dot fusions as well gained nothing more here, and made the
+4-device float64 train step differ from the single-device one by 3e-5 in the planner cost
+(tests/train/multidevice_check.py; 7e-9 with them on): left on.
 """
 import os
 
 YNN_FLAG = 'xla_cpu_experimental_ynn_fusion_type'
-YNN_OFF = f'--{YNN_FLAG}=-reduce,-eltwise,-dot'
+YNN_OFF = f'--{YNN_FLAG}=-reduce'
 KNOWN_JAXLIB = ('0.10.',)   # jaxlib versions whose XLA has YNN_FLAG
 
 
