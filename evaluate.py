@@ -27,8 +27,6 @@ flags.mark_flags_as_required(['config', 'workdir'])
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  from jaxplan import xla_env
-  xla_env.apply()                 # before JAX's backend exists (jaxplan/xla_env.py)
   from jaxplan.eval.run import evaluate
   from jaxplan.train.checkpoint import CheckpointError
   from jaxplan.train.config_check import ConfigError, check_config

@@ -21,8 +21,6 @@ def main():
   ap.add_argument('--steps', type=int, default=None, help='override train.num_steps')
   args = ap.parse_args()
   logging.set_verbosity(logging.WARNING)
-  from jaxplan import xla_env
-  xla_env.apply()                 # before JAX's backend exists (jaxplan/xla_env.py)
   import matplotlib
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt

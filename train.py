@@ -20,8 +20,6 @@ flags.mark_flags_as_required(['config', 'workdir'])
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)   # orbax logs every save at INFO
-  from jaxplan import xla_env
-  xla_env.apply()                 # before JAX's backend exists (jaxplan/xla_env.py)
   from jaxplan.train.sharding import initialize_distributed
   try:
     initialize_distributed()      # several processes only; a single one has nothing to set up

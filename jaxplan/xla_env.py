@@ -1,4 +1,5 @@
-"""XLA:CPU flags for jaxplan's entry points (train.py, evaluate.py, main.py, bench/, the tests).
+"""Opt-in XLA:CPU flags (the benchmarks in bench/ apply them; train.py, evaluate.py and the
+tests run jaxlib's defaults, see the last paragraph).
 
 jaxlib 0.10's XLA:CPU hands reduce fusions to YNNPACK. On the planner's small tensors
 (reductions over axes of 2 to 25: the x / y of a displacement, the 25 circle pairs, the jvp of a
@@ -13,9 +14,11 @@ B = 1 and 87 -> 57 at B = 32; the train setting's forward + backward at B = 1 10
 wins). It must run before JAX creates its CPU backend (the first computation), and only acts on
 the jaxlib versions known to have the flag: XLA aborts the process on an unknown flag. It is a
 speed setting only: XLA's own loops compute the same operations (results agree to rounding).
-Turning off YNNPACK's elementwise and dot fusions as well gained nothing more here, and made the
-4-device float64 train step differ from the single-device one by 3e-5 in the planner cost
-(tests/train/multidevice_check.py; 7e-9 with them on): left on.
+Not the default of train.py / evaluate.py / the suite yet: with YNN fusions (partly) off, the
+4-device float64 train step of tests/train/multidevice_check.py differs from the single-device
+one by 3.4e-5 in the planner cost (7e-9 under jaxlib's defaults), in the suite even with only
+the reduce fusions off; not yet understood. In a REPL or script: `xla_env.apply()` before the
+first JAX computation, or set XLA_FLAGS yourself.
 """
 import os
 

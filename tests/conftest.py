@@ -16,11 +16,7 @@ os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.5')
 # and runs ~2-4x slower. It changes code generation only, not the HLO, so results agree with
 # the default level to rounding, which every tolerance here already allows (CI and users run on
 # other CPUs). Subprocesses inherit it (tests.helpers.subprocess_env).
-# jaxplan's XLA:CPU defaults (jaxplan/xla_env.py, as train.py / evaluate.py / bench set them)
-# come on top.
-from jaxplan import xla_env  # noqa: E402
-SUITE_XLA_FLAGS = xla_env.flags_with_defaults('--xla_backend_optimization_level=0',
-                                             __import__('jaxlib').__version__)
+SUITE_XLA_FLAGS = '--xla_backend_optimization_level=0'
 os.environ['XLA_FLAGS'] = SUITE_XLA_FLAGS
 
 import jax  # noqa: E402

@@ -121,10 +121,8 @@ def test_samples_cover_several_modes_on_junction_scenes():
   import subprocess
   import sys
   from tests.helpers import ROOT, subprocess_env
-  import jaxlib
-  from jaxplan import xla_env
   env = subprocess_env()
-  env['XLA_FLAGS'] = xla_env.flags_with_defaults('', jaxlib.__version__)   # not level 0
+  env.pop('XLA_FLAGS')
   r = subprocess.run([sys.executable, 'tests/nn/multimodality_check.py'], cwd=ROOT, env=env,
                      capture_output=True, text=True, timeout=1200)
   assert r.returncode == 0, r.stderr[-3000:]
