@@ -25,6 +25,7 @@ from jaxplan.batch import collate
 from jaxplan.data.features import Frame, make_sample, prepare
 from jaxplan.geometry import box_corners, boxes_overlap
 from jaxplan.eval import metrics as M
+from jaxplan.eval.baselines import jitted_method
 from jaxplan.eval.reactive import IDMConfig, init_agents, step_agents
 from jaxplan.scene import HEADING, LENGTH, VALID, VX, VY, WIDTH, X, Y, wrap_angle
 
@@ -219,7 +220,6 @@ def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
   jaxplan.eval.baselines method, with the key fold_in(key, step): every re-plan draws fresh
   samples (one fixed key would re-use the same noise at every step), and a run is repeatable."""
   import jax.numpy as jnp
-  from jaxplan.eval.baselines import jitted_method
   f = jitted_method(model, method_fn, num_samples, ddim_steps)
   return lambda batch, step: f(params, jax.tree.map(jnp.asarray, batch),
                                jax.random.fold_in(key, step)).plan
