@@ -52,9 +52,6 @@ RECIPES = {'default': {},
 # What the numbers of this command are still known to get wrong (the planner, predictor and CVaR
 # issues of this wave); each fix removes its line.
 KNOWN_DEFECTS = (
-    "the safety term is DIPP's Frenet corridor (the default, planner.safety = 'frenet'), blind "
-    "to crossing and oncoming agents at junctions; planner.safety = 'circles' sees them "
-    '(bench/results/planner_safety.md) but is not yet the trained default;',
     'the joint stage collapses the M samples (diversity 2 m -> 0.2 m), and the predictor is not '
     'clearly better than constant velocity (predictor issue).',
 )

@@ -21,10 +21,14 @@ def get_planner_config() -> ml_collections.ConfigDict:
   p.terms = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading', 'safety')
   p.lane_stride = 2           # lane terms at every 2nd step (DIPP's odd steps)
   p.cvar_delta = 0.1          # CVaR level: k = ceil(M * delta) worst samples
-  # Safety gap model (jaxplan/planner/cvar.py): 'frenet' (the paper's: the closest agent ahead
-  # in the route corridor, at key_times) or 'circles' (every valid agent not behind the EV,
-  # DIPP's circle decomposition, every safety_stride-th step)
-  p.safety = 'frenet'
+  # Safety gap model (jaxplan/planner/cvar.py): 'circles' (every valid agent not behind the EV,
+  # DIPP's circle decomposition, every safety_stride-th step) or 'frenet' (the paper's: the
+  # closest agent ahead in the route corridor, at key_times; configs/womd.py keeps it). Against
+  # the logged future on 360 held-out synthetic windows the frenet plans drove into an agent in
+  # 1.9-14.4 % (crossing and oncoming traffic outside the corridor), the circles plans in
+  # 0.0-1.4 % at the same progress (bench/results/planner_safety.md); same compile time, 2-3x
+  # the planning time (bench/results/planner.md).
+  p.safety = 'circles'
   p.key_times = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)  # frenet: 1-based future steps
   # m, longitudinal eps = (L_ev + L_sa) / 2 + margin: frenet, and circles for agents ahead in
   # the EV's own path (the following distance; the gap is the larger of that and the circles')

@@ -15,7 +15,8 @@ this list):
 
 The CPU-scale choices of configs/default.py (per-agent denoiser head, the EV scored in L_pred,
 no planner gradient into the predicted agents, a DDPM term in the joint stage, coarser
-denoiser tokens and memory) are all reset here to the paper's.
+denoiser tokens and memory, the circle-clearance safety term) are all reset here to the
+paper's.
 """
 from configs import default
 
@@ -37,6 +38,8 @@ PAPER = {
     'train.planner_grad_to_agents': True, 'train.planner_grad_to_ev': True,
     'train.learn_weights': True, 'predictor.agent_head': False, 'train.cost_scale': 1.0,
     'predictor.memory_stride': 1, 'predictor.steps_per_token': 1,
+    # Sec. III (DIPP's safety term): the closest agent ahead in the route's Frenet corridor
+    'planner.safety': 'frenet',
 }
 # key -> why this config differs from the paper (also in the docstring above)
 DEVIATIONS = {
@@ -86,6 +89,7 @@ def paper_training(c):
   t.keep_checkpoints = 3
   c.planner.train.iterations = 2
   c.planner.train.step_size = 0.4
+  c.planner.safety = 'frenet'   # the paper's corridor (configs/default.py: circles)
   c.eval.batch_size = 64
   c.eval.max_batches = 50
 

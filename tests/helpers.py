@@ -33,7 +33,8 @@ def jit_for_runtime(fn, static_argnames=()):
   def call(*args, **kwargs):
     static = tuple(sorted((k, kwargs.pop(k)) for k in static_argnames if k in kwargs))
     leaves, tree = jax.tree.flatten((args, kwargs))
-    key = (static, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
+    key = (static, tree, tuple((np.shape(x), x.dtype if hasattr(x, 'dtype') else np.result_type(x))
+                               for x in leaves))
     if key not in compiled:
       compiled[key] = jitted.lower(*args, **kwargs, **dict(static)).compile(
           compiler_options={'xla_backend_optimization_level': 3})

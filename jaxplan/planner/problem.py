@@ -12,7 +12,11 @@ from jaxplan.planner.frenet import project
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-  """Static planner settings (hashable: pass as a jit static argument). See configs/default.py."""
+  """Static planner settings (hashable: pass as a jit static argument). See configs/default.py.
+
+  The field defaults are the paper's planner (DIPP's constants, the Frenet-corridor safety
+  term); configs/default.py, from which every training and evaluation config is built, picks
+  the circle-clearance term (`safety='circles'`) instead."""
   dt: float = 0.1
   wheelbase: float = 3.089
   max_accel: float = 5.0

@@ -1,6 +1,8 @@
 """Trains the predictor briefly on junction scenes and prints one JSON line with the minFDE and
-meanFDE over M = 10 samples (tests/nn/test_predictor.py runs it in a subprocess at XLA's default
-optimisation level: 400 training steps are runtime-bound, unlike the rest of the suite)."""
+meanFDE over M = 10 samples (run by tests/nn/test_predictor.py; `PYTHONPATH=. python
+tests/nn/multimodality_check.py` prints them). The training step alone is compiled at XLA's
+full optimisation level: its 400 steps are runtime-bound, unlike the rest, whose compiles
+dominate."""
 import dataclasses
 import json
 
@@ -13,6 +15,7 @@ from jaxplan.batch import collate
 from jaxplan.data.features import FeatureConfig, make_samples
 from jaxplan.data.synthetic import generate_scene
 from jaxplan.nn.predictor import PredictorConfig, init
+from tests.helpers import jit_for_runtime
 
 CFG = PredictorConfig(dim=32, heads=2, gat_layers=2, denoiser_layers=1, num_samples=10,
                       ddim_steps=10, memory_stride=4, steps_per_token=2)
@@ -26,12 +29,12 @@ def main(num_scenes=40, steps=400):
   tx = optax.adam(2e-3)
   opt = tx.init(params)
 
-  @jax.jit
   def step(params, opt, data, idx, key):      # data an argument: a closed-over array is a constant
     b = jax.tree_util.tree_map(lambda x: x[idx], data)
     loss, g = jax.value_and_grad(lambda p: net.loss(p, b, key)[0])(params)
     upd, opt = tx.update(g, opt, params)
     return optax.apply_updates(params, upd), opt, loss
+  step = jit_for_runtime(step)
 
   rng = np.random.default_rng(0)
   for i in range(steps):
@@ -45,8 +48,8 @@ def main(num_scenes=40, steps=400):
   valid = test.future_valid[:, :, -1] & test.agents_valid[:, :, -1]   # [B, A]
   min_fde = float(jnp.sum(jnp.min(fde, 1) * valid) / jnp.sum(valid))
   mean_fde = float(jnp.sum(jnp.mean(fde, 1) * valid) / jnp.sum(valid))
-  print(json.dumps({'min_fde': min_fde, 'mean_fde': mean_fde}))
+  return {'min_fde': min_fde, 'mean_fde': mean_fde}
 
 
 if __name__ == '__main__':
-  main()
+  print(json.dumps(main()))

@@ -115,17 +115,9 @@ def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets):
 @pytest.mark.slow
 def test_samples_cover_several_modes_on_junction_scenes():
   """After a short training run on junction scenes, the best of M = 10 samples ends clearly
-  closer to the truth than the average sample (minFDE well below meanFDE). 400 training steps
-  are runtime-bound: run at XLA's default optimisation level (tests/nn/multimodality_check.py)."""
-  import json
-  import subprocess
-  import sys
-  from tests.helpers import ROOT, subprocess_env
-  env = subprocess_env()
-  env.pop('XLA_FLAGS')
-  r = subprocess.run([sys.executable, 'tests/nn/multimodality_check.py'], cwd=ROOT, env=env,
-                     capture_output=True, text=True, timeout=1200)
-  assert r.returncode == 0, r.stderr[-3000:]
-  out = json.loads(r.stdout.strip().splitlines()[-1])
+  closer to the truth than the average sample (minFDE well below meanFDE); the run is
+  tests/nn/multimodality_check.py."""
+  from tests.nn import multimodality_check
+  out = multimodality_check.main()
   min_fde, mean_fde = out['min_fde'], out['mean_fde']
   assert min_fde < 0.8 * mean_fde, (min_fde, mean_fde)   # measured: 11.7 vs 17.0 m

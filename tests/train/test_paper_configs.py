@@ -1,5 +1,5 @@
 """configs/womd.py and configs/av2.py: they validate, and the WOMD config (the paper's model
-structure, shrunk in width only) builds and runs one joint train step on CPU."""
+structure, shrunk in width and depth) builds and runs one joint train step on CPU."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +50,10 @@ def test_womd_config_runs_one_joint_step_at_tiny_width(tiny):
   c.batch_size = 2
   c.predictor.dim = 16
   c.predictor.heads = 2
+  # one GAT layer and one decoder block: the paper's others repeat them (same code path), and
+  # each costs ~15 s of compile on 2 cores
+  c.predictor.gat_layers = 1
+  c.predictor.denoiser_layers = 1
   c.input.train_dir = c.input.val_dir = tiny['train_src'].directory
   check_config(c, num_devices=1)
   model, state, tx, num_steps, pre = build(c, tiny['train_src'])
