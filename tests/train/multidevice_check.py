@@ -37,9 +37,10 @@ def main(cache_dir):
   cfg.batch_size = 4
   # The paper's gap model: with 'circles' (the configs' default) the two programs differ by 1e-5
   # in the planner cost and 2.5e-3 in the gradient norm at this initialisation, while the
-  # prediction and DDPM terms agree to 1e-9: a discrete choice of the circles term (which agent
-  # counts as ahead, in the EV's path, or closest) flips between two float64 evaluations that
-  # only order operations differently, as float32 flips them on one ulp. The sharding itself is
+  # prediction and DDPM terms agree to 1e-9. Most likely a discrete choice of the circles term
+  # flips between two float64 evaluations that only order operations differently (not yet
+  # identified: breaking exact ties of the closest circle pair by index changed no bit; the
+  # counted / in-path thresholds are the candidates left). The sharding itself is
   # the same for either model: the planner runs per scene under the batch's sharding.
   cfg.planner.safety = 'frenet'
   src = pipeline.make_source(cfg, 'train', progress=False)
