@@ -175,13 +175,16 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.true_draw_scenes = 12
   # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS)
   e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
-  # closed loop on held-out synthetic scenes, generated longer than the training windows
+  # closed loop on held-out synthetic scenes, generated longer than the training windows.
+  # Every simulated 0.1 s re-plans with fresh samples (about 1.5 s on 2 cores for the 6 scenes),
+  # so the main job simulates 5 s of three methods and one reactive run; configs/synthetic.py
+  # (the results run) simulates 10 s of four methods and two reactive runs.
   e.closed_loop = ml_collections.ConfigDict(dict(
-      num_scenes=6, duration=12.1, horizon=10.0, seed=2_000_000, off_route=5.0,
-      ablations=('ours', 'dipp', 'ctrv', 'il'),    # the subset also run in closed loop
+      num_scenes=6, duration=12.1, horizon=5.0, seed=2_000_000, off_route=5.0,
+      ablations=('ours', 'dipp', 'ctrv'),    # the subset also run in closed loop
       # the subset also run with reactive agents (log paths + IDM braking for the EV; beyond
       # the paper), and the IDM parameters (jaxplan.eval.reactive.IDMConfig)
-      reactive=('ours', 'dipp'),
+      reactive=('ours',),
       idm=ml_collections.ConfigDict(dict(
           max_accel=2.0, comfort_decel=3.0, min_gap=2.0, headway=1.5, exponent=4.0,
           lookahead=40.0, lateral_margin=0.5))))

@@ -50,4 +50,7 @@ def get_config(size: str = 'full'):
   c.eval.batch_size = 30
   c.eval.true_draw_scenes = 40  # every held-out scene's first window (10 draws each, cached)
   c.eval.closed_loop.num_scenes = 12
+  c.eval.closed_loop.horizon = 10.0
+  c.eval.closed_loop.ablations = ('ours', 'dipp', 'ctrv', 'il')
+  c.eval.closed_loop.reactive = ('ours', 'dipp')
   return c

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxplan.planner import cvar
 from jaxplan.planner.dynamics import smooth_wrap_angle
 from jaxplan.planner.frenet import project
+from jaxplan.planner.indexing import take_steps
 
 
 class CostTerm(NamedTuple):
@@ -105,7 +106,7 @@ def safety_residual(controls, states, ctx, cfg):
   safety_stride-th step)."""
   del controls
   idx = _safety_rows(cfg, states.shape[0], ctx.agents.shape[0])
-  st = states[jnp.asarray(idx)]
+  st = take_steps(states, idx, 0)
   if cfg.safety == 'circles':
     gaps = cvar.circle_gaps(st, ctx, idx, cfg.circle_margin, cfg.safety_margin,
                             cfg.lateral_margin)

@@ -26,10 +26,17 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan.geometry import circle_centers
+from jaxplan.planner.indexing import argmin_first, take_steps
 
 
 def top_k_mean(values, k, valid=None):
   """Mean of the k largest valid entries along the last axis.
+
+  The selection is a mask, not a sort: entry i is kept when fewer than k valid entries rank
+  above it (larger, or equal with a lower index), so the mean is a weighted sum whose
+  forward-mode tangent is a product with that mask. (A sort and a gather of the sorted values
+  were the planner's most expensive tangent on CPU: XLA recomputed the gathered gaps per row.)
+  O(M^2) comparisons per row, M = the number of samples.
 
   Args:
     values: [..., M].
@@ -41,13 +48,15 @@ def top_k_mean(values, k, valid=None):
   """
   if valid is None:
     valid = jnp.ones(values.shape, bool)
-  x = jnp.where(valid, values, -jnp.inf)
-  order = jnp.argsort(-jax.lax.stop_gradient(x), axis=-1)
-  xs = jnp.take_along_axis(jnp.where(valid, values, 0.0), order, -1)
-  rank = jnp.arange(values.shape[-1])
+  x = jax.lax.stop_gradient(values)
+  m = values.shape[-1]
+  lower = jnp.arange(m)[:, None] < jnp.arange(m)[None, :]            # [j, i]: j before i
+  xj, xi = x[..., :, None], x[..., None, :]                          # [..., j, i]
+  above = valid[..., :, None] & ((xj > xi) | ((xj == xi) & lower))
+  rank = jnp.sum(above, -2)                                          # [..., M]
   kk = jnp.minimum(jnp.asarray(k)[..., None], jnp.sum(valid, -1, keepdims=True))
-  w = (rank < kk).astype(values.dtype)
-  return jnp.sum(w * xs, -1) / jnp.maximum(jnp.sum(w, -1), 1.0)
+  w = (valid & (rank < kk)).astype(values.dtype)
+  return jnp.sum(w * jnp.where(valid, values, 0.0), -1) / jnp.maximum(jnp.sum(w, -1), 1.0)
 
 
 def cvar_k(num_valid, delta):
@@ -88,12 +97,12 @@ def safety_gaps(ev_xy, ev_s, ev_l, ctx, key_idx, lateral_margin, safety_margin):
   corridor = 0.5 * width[None, :, None] + lateral_margin
   interacting = (ctx.agents_valid[None, :, None] & ctx.sample_valid[:, None, None]
                  & (s_a - ev_s > 0) & (jnp.abs(ev_l - l_a) < corridor))   # [M, N, K]
-  agent_xy = jnp.moveaxis(ctx.agents[:, :, jnp.asarray(key_idx), :2], 2, 0)  # [K, M, N, 2]
+  agent_xy = jnp.moveaxis(take_steps(ctx.agents[..., :2], key_idx, 2), 2, 0)  # [K, M, N, 2]
   diff = ev_xy[:, None, None, :] - agent_xy
   dist = jnp.sqrt(jnp.sum(diff * diff, -1) + 1e-9)                 # [K, M, N]
   inter = jnp.moveaxis(interacting, 2, 0)                          # [K, M, N]
   masked = jnp.where(inter, jax.lax.stop_gradient(dist), jnp.inf)
-  nearest = jnp.argmin(masked, axis=-1)                            # [K, M]
+  nearest = argmin_first(masked)                                   # [K, M]
   d = jnp.take_along_axis(dist, nearest[..., None], -1)[..., 0]
   length = ctx.agents_size[nearest, 0]                             # [K, M]
   eps = 0.5 * (ctx.ev_size[0] + length) + safety_margin
@@ -119,38 +128,48 @@ def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_marg
   Returns:
     gaps [K, M] >= 0; 0 for padded samples and where no valid agent ahead is within reach.
   """
-  poses = ctx.agents[:, :, jnp.asarray(step_idx)]                            # [M, N, K, 3]
-  ce, ue = circle_centers(ev_pose[:, :3], ctx.ev_size)                      # [K, 5, 2], [5]
-  ca, ua = circle_centers(poses, ctx.agents_size)                           # [M,N,K,5,2], [N,5]
-  # The closest pair is picked without gradient over all 5 x 5 pairs; only its distance is
-  # differentiated (the same value and, away from ties, the same gradient as a min over all
-  # pairs, with 1/25 of the tangent work: this runs under 4 forward-mode passes per iteration).
   sg = jax.lax.stop_gradient
-  diff = sg(ce)[None, None, :, :, None] - sg(ca)[:, :, :, None]              # [M,N,K,5,5,2]
-  pair = (ue[:, None] & ua[:, None, :])[None, :, None]                      # [1, N, 1, 5, 5]
-  d2 = jnp.where(pair, jnp.sum(diff * diff, -1), jnp.inf)
-  best = jnp.argmin(d2.reshape(d2.shape[:3] + (25,)), -1)                   # [M, N, K]
-  pick_ev = jax.nn.one_hot(best // 5, 5, dtype=ce.dtype)                     # [M, N, K, 5]
-  pick_sa = jax.nn.one_hot(best % 5, 5, dtype=ca.dtype)
-  gap_xy = (jnp.einsum('mnkc,kcd->mnkd', pick_ev, ce)
-            - jnp.einsum('mnkc,mnkcd->mnkd', pick_sa, ca))
-  d_min = jnp.moveaxis(jnp.sqrt(jnp.sum(gap_xy * gap_xy, -1) + 1e-9), 2, 0)     # [K, M, N]
-  reach = (ctx.ev_size[1] + ctx.agents_size[:, 1]) / jnp.sqrt(3.8) + margin  # [N]
-  agents = jnp.moveaxis(poses, 2, 0)                                         # [K, M, N, 3]
-  heading = sg(ev_pose[:, None, None, 2])
-  rel = sg(agents[..., :2] - ev_pose[:, None, None, :2])
-  along = rel[..., 0] * jnp.cos(heading) + rel[..., 1] * jnp.sin(heading)   # [K, M, N]
-  counted = (ctx.agents_valid[None, None] & ctx.sample_valid[None, :, None]
-             & (along > -0.5 * ctx.ev_size[0]))
+  poses = take_steps(ctx.agents, step_idx, 2)                                # [M, N, K, 3]
+  ca, ua = circle_centers(poses, ctx.agents_size)                           # [M,N,K,5,2], [N,5]
+  ev_xy, ev_h = ev_pose[:, :2], ev_pose[:, 2]                              # [K, 2], [K]
+  ev_dir = jnp.stack([jnp.cos(ev_h), jnp.sin(ev_h)], -1)                   # [K, 2]
+  # The closest pair of circles is picked without gradient; only its distance is differentiated
+  # (the value and, away from ties, the gradient of a min over all pairs). The EV's circles are
+  # evenly spaced on its axis (2, 3 or 5 of them from -(L - W) / 2 to (L - W) / 2), so the one
+  # nearest to an agent's circle is the one nearest along the axis: 5 candidate pairs per
+  # agent and step, not 25.
+  length, width = ctx.ev_size[0], ctx.ev_size[1]
+  half = 0.5 * (length - width)
+  count = jnp.where(length >= 8, 5, jnp.where(length >= 4, 3, 2))
+  spacing = jnp.maximum(2.0 * half / (count - 1), 1e-6)
+  rel_c = sg(ca - ev_xy[None, None, :, None])                               # [M, N, K, 5, 2]
+  along_c = jnp.sum(rel_c * sg(ev_dir)[None, None, :, None], -1)           # [M, N, K, 5]
+  lat_c2 = jnp.sum(rel_c * rel_c, -1) - along_c * along_c
+  slot = jnp.clip(jnp.round((along_c + half) / spacing), 0, count - 1)
+  off = slot * spacing - half                                               # nearest EV circle
+  d2 = jnp.where(ua[None, :, None], (along_c - off) ** 2 + lat_c2, jnp.inf)
+  best = argmin_first(d2)                                                   # [M, N, K]
+  pick = jax.nn.one_hot(best, 5, dtype=ca.dtype)                            # agent circle
+  off_ev = sg(jnp.sum(pick * off, -1))                                      # [M, N, K]
+  ca_sel = jnp.sum(pick[..., None] * ca, -2)                                # [M, N, K, 2]
+  # products and sums throughout: with [M, N, K] batch dimensions a dot or a gather of
+  # 5-vectors is slow on CPU, and XLA fuses these into the 4 forward-mode passes
+  gap_xy = ev_xy[None, None] + off_ev[..., None] * ev_dir[None, None] - ca_sel
+  d_min = jnp.sqrt(jnp.sum(gap_xy * gap_xy, -1) + 1e-9)                    # [M, N, K]
+  reach = ((width + ctx.agents_size[:, 1]) / jnp.sqrt(3.8) + margin)[None, :, None]
+  heading_dir = sg(ev_dir)[None, None]                                      # [1, 1, K, 2]
+  rel = sg(poses[..., :2] - ev_xy[None, None])                             # [M, N, K, 2]
+  along = jnp.sum(rel * heading_dir, -1)                                    # [M, N, K]
+  counted = (ctx.agents_valid[None, :, None] & ctx.sample_valid[:, None, None]
+             & (along > -0.5 * length))
   gap = jax.nn.relu(reach - jnp.where(counted, d_min, 0.0))
   if follow_margin is not None:
-    lateral = rel[..., 1] * jnp.cos(heading) - rel[..., 0] * jnp.sin(heading)
-    in_path = counted & (along > 0) & (jnp.abs(lateral) < 0.5 * (
-        ctx.ev_size[1] + ctx.agents_size[:, 1]) + lateral_margin)
+    lateral = rel[..., 1] * heading_dir[..., 0] - rel[..., 0] * heading_dir[..., 1]
+    in_path = counted & (along > 0) & (jnp.abs(lateral) < (0.5 * (
+        width + ctx.agents_size[:, 1]) + lateral_margin)[None, :, None])
     # longitudinal distance, differentiated through the EV's and the agent's positions only:
     # the following gap asks to brake, not to swerve (the circles handle the sides)
-    centre = agents[..., :2] - ev_pose[:, None, None, :2]
-    ahead = centre[..., 0] * jnp.cos(heading) + centre[..., 1] * jnp.sin(heading)   # [K, M, N]
-    eps = 0.5 * (ctx.ev_size[0] + ctx.agents_size[:, 0]) + follow_margin
+    ahead = jnp.sum((poses[..., :2] - ev_xy[None, None]) * heading_dir, -1)   # [M, N, K]
+    eps = (0.5 * (length + ctx.agents_size[:, 0]) + follow_margin)[None, :, None]
     gap = jnp.maximum(gap, jnp.where(in_path, jax.nn.relu(eps - ahead), 0.0))
-  return jnp.max(jnp.where(counted, gap, 0.0), -1)
+  return jnp.max(jnp.where(counted, gap, 0.0), 1).T                         # [K, M]

@@ -31,9 +31,11 @@ driven back before the car moves again, like holding the brake. The costs see th
 acceleration, so a plan gains nothing from it; a stopped EV behind a stopped lead vehicle
 (w slightly < 0, v ~ 0) is an ordinary, well-conditioned solution of the damped GN step.
 """
-from typing import NamedTuple
+from typing import NamedTuple, Optional, Sequence
 
 import jax.numpy as jnp
+
+from jaxplan.planner.indexing import take_steps
 
 
 class BicycleParams(NamedTuple):
@@ -108,7 +110,8 @@ def _excl_cumsum(x):
   return _running_sum(x) - x
 
 
-def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
+def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams(),
+                     steps: Optional[Sequence[int]] = None):
   """The rollout and its exact Jacobian w.r.t. the raw controls, in closed form.
 
   Every channel is a running sum, so d(state_t)/d(u_s) is lower triangular in (t, s), and each
@@ -124,9 +127,13 @@ def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
 
   Args:
     state0: [4]; controls: [T, 2].
+    steps: optional static 0-based steps t (S of them) at which the Jacobian is wanted; the
+      planner's state rows read about half of the T steps, and forming the rest cost as much
+      as the Cholesky step. Default: every step.
 
   Returns:
-    states [T, 4] and jac [T, 4, T, 2] with jac[t, i, s, j] = d states[t, i] / d controls[s, j].
+    states [T, 4] and jac [S, 4, T, 2] with jac[i_t, i, s, j] = d states[steps[i_t], i] /
+    d controls[s, j] (S = T and steps = 0..T-1 by default).
   """
   t_len = controls.shape[0]
   dt, wb = params.dt, params.wheelbase
@@ -144,17 +151,19 @@ def rollout_jacobian(state0, controls, params: BicycleParams = BicycleParams()):
   y = state0[1] + _running_sum(v * sin_t * dt)
   states = jnp.stack([x, y, theta, v], -1)
 
-  lower = jnp.tril(jnp.ones((t_len, t_len), controls.dtype))
+  steps = tuple(range(t_len)) if steps is None else tuple(steps)
+  rows = lambda x: take_steps(x, steps, 0)                         # the wanted steps t
+  lower = rows(jnp.tril(jnp.ones((t_len, t_len), controls.dtype)))
   def outer(f):  # [t, s] -> F_t - F_{s-1} for the running sum F of f
     cum = _running_sum(f)
-    return cum[:, None] - (cum - f)[None, :]
+    return rows(cum)[:, None] - (cum - f)[None, :]
   ga = dt * gain[:, 0]
   kg = kappa * gate
   k_excl = _excl_cumsum(kg)
   h = v * dt * (1.0 + tan_d * tan_d) * gain[:, 1] / wb
   vs, vc = dt * v * sin_t, dt * v * cos_t
   s_out, c_out = outer(vs), outer(vc)
-  jv_a = lower * ga[None, :] * gate[:, None]
+  jv_a = lower * ga[None, :] * rows(gate)[:, None]
   jth_a = lower * ga[None, :] * outer(kg)
   jth_d = lower * h[None, :]
   k = _running_sum(kg)

@@ -10,6 +10,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxplan.planner.indexing import argmin_first
+
 
 class Projection(NamedTuple):
   """Per-point projection results, all shaped like the points' leading dims [...]."""
@@ -31,7 +33,7 @@ def _nearest_segment(pts, a, seg, seg_len2, coarse):
   pts = jax.lax.stop_gradient(pts)
   if coarse > 1 and n_seg > 4 * coarse:
     anchors = a[::coarse]                                            # [R / c, 2]
-    j = jnp.argmin(jnp.sum((pts[:, None] - anchors[None]) ** 2, -1), -1) * coarse
+    j = argmin_first(jnp.sum((pts[:, None] - anchors[None]) ** 2, -1)) * coarse
     cand = jnp.clip(j[:, None] + jnp.arange(-coarse, coarse + 1)[None], 0, n_seg - 1)
   else:
     cand = jnp.broadcast_to(jnp.arange(n_seg)[None], (pts.shape[0], n_seg))
@@ -39,7 +41,7 @@ def _nearest_segment(pts, a, seg, seg_len2, coarse):
   sg = seg[cand]
   t = jnp.clip(jnp.sum(pa * sg, -1) / seg_len2[cand], 0.0, 1.0)
   d2 = jnp.sum((pa - t[..., None] * sg) ** 2, -1)
-  best = jnp.argmin(d2, -1)
+  best = argmin_first(d2)
   return jnp.take_along_axis(cand, best[:, None], -1)[:, 0]
 
 

@@ -141,12 +141,15 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
     u = u_flat.reshape(-1, 2)
     t_len, m = u.shape[0], ctx.agents.shape[0]
     r_l = jac_l @ u_flat + b_l
-    states, js = rollout_jacobian(ctx.ev_state, u, cfg.bicycle)      # [T, 4], [T, 4, T, 2]
+    steps = sum((t.steps(cfg, t_len, m) for t in groups['state'].values()), ())
+    read = sorted(set(steps))                                        # the steps rows read
+    states, js = rollout_jacobian(ctx.ev_state, u, cfg.bicycle, read)   # [T, 4], [S, 4, T, 2]
     r_s, jvp_fn = jax.linearize(lambda s: group_res('state', u, s, ctx, weights), states)
     tangents = jnp.eye(4, dtype=u.dtype)[:, None, :] * jnp.ones((1, t_len, 1), u.dtype)
     partials = jax.vmap(jvp_fn)(tangents).T                         # [rows, 4]
-    steps = sum((t.steps(cfg, t_len, m) for t in groups['state'].values()), ())
-    jac_s = _select_rows(js.reshape(t_len, 4, t_len * 2), partials, steps)   # [rows, 2T]
+    where = {t: i for i, t in enumerate(read)}
+    jac_s = _select_rows(js.reshape(len(read), 4, t_len * 2), partials,
+                         tuple(where[t] for t in steps))            # [rows, 2T]
     cost = 0.5 * (jnp.sum(r_l * r_l) + jnp.sum(r_s * r_s))
     jtj = jtj_l + jac_s.T @ jac_s
     jtr = jac_l.T @ r_l + jac_s.T @ r_s
@@ -168,11 +171,11 @@ def make_structured_normal_fn(cfg: PlannerConfig, terms=None):
 
 
 def _select_rows(js, partials, steps):
-  """J_rows[r] = partials[r] . js[steps[r]] for static steps, without a dense selector.
+  """J_rows[r] = partials[r] . js[steps[r]] for static indices into js, without a dense selector.
 
   Runs of steps that form an arithmetic progression become strided slices (a gather here is
   fused by XLA with the Jacobian's formulas and recomputes them per row: measured 10x slower).
-  js [T, 4, n]; partials [rows, 4] -> [rows, n].
+  js [S, 4, n]; partials [rows, 4] -> [rows, n].
   """
   if not steps:
     return jnp.zeros((0, js.shape[-1]), js.dtype)
@@ -190,7 +193,7 @@ def _select_rows(js, partials, steps):
   out = []
   for lo, hi, first, stride in runs:
     rows = js[first:first + stride * (hi - lo):stride]                 # [run, 4, n]
-    out.append(jnp.einsum('rj,rjn->rn', partials[lo:hi], rows))
+    out.append(jnp.sum(partials[lo:hi, :, None] * rows, 1))
   return jnp.concatenate(out, 0)
 
 

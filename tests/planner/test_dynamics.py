@@ -56,6 +56,20 @@ def test_rollout_matches_numpy_loop_and_jacobian_matches_autodiff():
         assert np.asarray(st)[:, 3].min() < 0.01                 # it really stopped
 
 
+def test_rollout_jacobian_at_chosen_steps_is_those_rows_of_the_full_one():
+  """The planner asks for the Jacobian at the steps its rows read only (evenly spaced, or
+  not): the same numbers as the full Jacobian's rows, the same states."""
+  rng = np.random.default_rng(1)
+  with jax.enable_x64(True):
+    u = jnp.asarray(rng.normal(size=(50, 2)) * [3.0, 0.4] + [-1.0, 0.0])
+    s0 = jnp.asarray([0.5, 1.0, -0.3, 3.0])
+    st, full = rollout_jacobian(s0, u)
+    for steps in ((1, 3, 5, 49), (0, 2, 5, 9, 14, 49), (7,)):
+      st_s, part = rollout_jacobian(s0, u, steps=steps)
+      np.testing.assert_allclose(st_s, st, atol=1e-12)
+      np.testing.assert_allclose(part, np.asarray(full)[list(steps)], atol=1e-12)
+
+
 def test_forward_speed_is_c1_bounded_below_and_keeps_a_gradient_at_a_stop():
   from jaxplan.planner.dynamics import forward_speed
   eps = 0.05

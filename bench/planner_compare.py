@@ -1,0 +1,119 @@
+"""Planner speed of this tree against earlier commits, on this machine, in one run.
+
+Timings on these shared 2-core VMs move by 2-4x between machines (the same commit measured
+13.6 ms and 60 ms per plan on two Xeons called the same), so a target set on one machine is
+checked here as a ratio to the commit it was set against, re-measured now. Each revision is
+checked out into a temporary git worktree and timed in its own process with its own
+`bench/planner.py` problems and settings (the same random problems in every revision); the
+rounds alternate between revisions, and the table gives the median over rounds.
+
+Run: python bench/planner_compare.py [--revs 4981fbb] [--rounds 2]
+     -> bench/results/planner_compare.md
+"""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench.common import header, table, write  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Timed in the revision's own tree (its bench/planner.py: problems, plan_fn, train_fwd_bwd, W);
+# `safety` is passed only where the revision's PlannerConfig knows the field.
+CHILD = r'''
+import dataclasses, functools, json, os, sys
+sys.path.insert(0, os.getcwd())
+import jax, jax.numpy as jnp
+from bench import planner as bp
+from bench.common import time_jitted
+from jaxplan.planner import PlannerConfig
+safety = sys.argv[1]
+fields = {f.name for f in dataclasses.fields(PlannerConfig)}
+cfg = PlannerConfig(safety=safety) if 'safety' in fields else PlannerConfig()
+w = {k: jnp.float32(v) for k, v in bp.W.items()}
+out = {}
+for b in (1, 32):
+  p = bp.problems(b, 10)
+  c, med, _ = time_jitted(bp.plan_fn(50, 0.2, 1e-2, cfg), p, w)
+  out[f'test B={b}'] = (med * 1e3 / b, c)
+p = bp.problems(32, 10)
+fb = (functools.partial(bp.train_fwd_bwd, cfg=cfg)
+      if 'cfg' in bp.train_fwd_bwd.__code__.co_varnames else bp.train_fwd_bwd)
+c, med, _ = time_jitted(fb, p, w)
+out['train fwd+bwd B=32'] = (med * 1e3 / 32, c)
+print('RESULT ' + json.dumps(out))
+'''
+
+SETTINGS = ('test B=1', 'test B=32', 'train fwd+bwd B=32')
+
+
+def run_child(tree, safety):
+  env = dict(os.environ, JAX_PLATFORMS='cpu')
+  proc = subprocess.run([sys.executable, '-c', CHILD, safety], cwd=tree, env=env,
+                        capture_output=True, text=True, check=False)
+  lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('RESULT ')]
+  if proc.returncode or not lines:
+    raise RuntimeError(f'{tree} ({safety}): timing failed:\n{proc.stderr[-2000:]}')
+  return json.loads(lines[-1][len('RESULT '):])
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--revs', nargs='*', default=['4981fbb'],
+                  help='earlier commits to compare with (default: the planner issue\'s "today")')
+  ap.add_argument('--rounds', type=int, default=2)
+  ap.add_argument('--out', default='bench/results/planner_compare.md')
+  args = ap.parse_args()
+  tmp = tempfile.mkdtemp(prefix='planner_compare_')
+  trees = {}
+  for rev in args.revs:
+    path = os.path.join(tmp, rev)
+    subprocess.run(['git', 'worktree', 'add', '--detach', '-q', path, rev], cwd=ROOT, check=True)
+    trees[rev] = path
+  # (label, tree, safety): earlier revisions run their default; this tree both gap models
+  runs = [(rev, path, 'frenet') for rev, path in trees.items()]
+  runs += [('this tree, frenet', ROOT, 'frenet'), ('this tree, circles', ROOT, 'circles')]
+  times = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
+  compile_s = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
+  try:
+    for r in range(args.rounds):
+      for label, tree, safety in runs:
+        res = run_child(tree, safety)
+        for s in SETTINGS:
+          times[label][s].append(res[s][0])
+          compile_s[label][s].append(res[s][1])
+        print(f'round {r + 1}: {label}: ' + ', '.join(f'{s} {res[s][0]:.2f} ms' for s in SETTINGS),
+              flush=True)
+  finally:
+    for path in trees.values():
+      subprocess.run(['git', 'worktree', 'remove', '--force', path], cwd=ROOT, check=False)
+  med = {lab: {s: statistics.median(v) for s, v in d.items()} for lab, d in times.items()}
+  base = args.revs[0]
+  rows = []
+  for label, _, _ in runs:
+    rows.append([label] + [f'{med[label][s]:.2f} ({med[label][s] / med[base][s]:.2f}x)'
+                           for s in SETTINGS]
+                + [f'{statistics.median(compile_s[label]["test B=32"]):.1f}'])
+  text = header('Planner speed against earlier commits (same machine, same run)')
+  text += (f'Each revision timed in its own process and worktree with its own `bench/planner.py` '
+           f'problems (N=10 agents, M=10 samples, T=50), float32, jitted; median over '
+           f'{args.rounds} alternating rounds of the median per call. ms per plan, and the ratio '
+           f'to `{base}`. Test setting: 50 GN iterations, step 0.2, tol 1e-2; train: forward + '
+           f'backward through 2 iterations (grads w.r.t. initial controls, samples, weights). '
+           f'Earlier revisions plan with their own default safety term (the frenet corridor).\n\n')
+  text += table(['revision'] + [f'{s} ms / plan' for s in SETTINGS] + ['compile s (test B=32)'],
+                rows)
+  text += ('\nThe planner issue (#14) set its targets on a machine where `4981fbb` measured '
+           '13.6 ms (B=1), 10.4 ms (B=32) and 1.77 ms (train fwd+bwd): 8 / 4 / 1.5 ms, i.e. '
+           '0.59x / 0.38x / 0.85x of that commit.\n')
+  write(args.out, text)
+
+
+if __name__ == '__main__':
+  main()
