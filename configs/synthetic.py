@@ -9,6 +9,9 @@ from configs import default
 
 def get_config(size: str = 'full'):
   c = default.get_config()
+  # the results compare ours with dipp in closed loop too (the main job runs fewer methods)
+  c.eval.closed_loop.ablations = ('ours', 'dipp', 'ctrv', 'il')
+  c.eval.closed_loop.reactive = ('ours', 'dipp')
   if size == 'smoke':
     c.batch_size = 2
     c.predictor.dim = 16
@@ -51,6 +54,4 @@ def get_config(size: str = 'full'):
   c.eval.true_draw_scenes = 40  # every held-out scene's first window (10 draws each, cached)
   c.eval.closed_loop.num_scenes = 12
   c.eval.closed_loop.horizon = 10.0
-  c.eval.closed_loop.ablations = ('ours', 'dipp', 'ctrv', 'il')
-  c.eval.closed_loop.reactive = ('ours', 'dipp')
   return c
