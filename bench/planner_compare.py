@@ -4,8 +4,9 @@ Timings on these shared 2-core VMs move by 2-4x between machines (the same commi
 13.6 ms and 60 ms per plan on two Xeons called the same), so a target set on one machine is
 checked here as a ratio to the commit it was set against, re-measured now. Each revision is
 checked out into a temporary git worktree and timed in its own process with its own
-`bench/planner.py` problems and settings (the same random problems in every revision); the
-rounds alternate between revisions, and the table gives the median over rounds.
+`bench/planner.py` problems and settings (the same random problems in every revision) and the
+same XLA flags (this tree's `jaxplan.xla_env`); the rounds alternate between revisions, and
+the table gives the median over rounds.
 
 Run: python bench/planner_compare.py [--revs 4981fbb] [--rounds 2]
      -> bench/results/planner_compare.md
@@ -20,7 +21,7 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import header, table, write  # noqa: E402
+from bench.common import header, table, write  # noqa: E402  (applies jaxplan.xla_env)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -54,7 +55,9 @@ SETTINGS = ('test B=1', 'test B=32', 'train fwd+bwd B=32')
 
 
 def run_child(tree, safety):
-  env = dict(os.environ, JAX_PLATFORMS='cpu')
+  # the same XLA flags for every revision: this tree's bench flags (jaxplan.xla_env), which
+  # older trees' bench/common.py did not apply
+  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=os.environ.get('XLA_FLAGS', ''))
   proc = subprocess.run([sys.executable, '-c', CHILD, safety], cwd=tree, env=env,
                         capture_output=True, text=True, check=False)
   lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('RESULT ')]

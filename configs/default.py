@@ -26,8 +26,8 @@ def get_planner_config() -> ml_collections.ConfigDict:
   # closest agent ahead in the route corridor, at key_times; configs/womd.py keeps it). Against
   # the logged future on 360 held-out synthetic windows the frenet plans drove into an agent in
   # 1.9-14.4 % (crossing and oncoming traffic outside the corridor), the circles plans in
-  # 0.0-1.4 % at the same progress (bench/results/planner_safety.md); same compile time, 2-3x
-  # the planning time (bench/results/planner.md).
+  # 0.0-1.4 % at the same progress (bench/results/planner_safety.md); same compile time,
+  # 1.2-1.4x the planning time (bench/results/planner.md).
   p.safety = 'circles'
   p.key_times = (1, 3, 6, 10, 15, 20, 25, 30, 40, 50)  # frenet: 1-based future steps
   # m, longitudinal eps = (L_ev + L_sa) / 2 + margin: frenet, and circles for agents ahead in
