@@ -173,15 +173,17 @@ def get_eval_config() -> ml_collections.ConfigDict:
   # true_draw_scenes val scenes (<= 0: every scene); true_draws = 0 turns it off
   e.true_draws = 10
   e.true_draw_scenes = 12
-  # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS)
-  e.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
+  # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS); each is its own
+  # compiled program, so the main job runs five (configs/synthetic.py, the results, all seven)
+  e.ablations = ('ours', 'dipp', 'il', 'ctrv', 'oracle')
   # closed loop on held-out synthetic scenes, generated longer than the training windows.
-  # Every simulated 0.1 s re-plans with fresh samples (about 1.5 s on 2 cores for the 6 scenes),
-  # so the main job simulates 5 s of three methods and one reactive run; configs/synthetic.py
-  # (the results run) simulates 10 s of four methods and two reactive runs.
+  # Every simulated 0.1 s re-plans with fresh samples (2.3 s on 2 cores for 6 scenes with the
+  # default model, most of it the 20 DDIM steps), so the main job simulates 4 s of 4 scenes for
+  # two methods and one reactive run; configs/synthetic.py (the results) 10 s of 12 scenes for
+  # four methods and two reactive runs.
   e.closed_loop = ml_collections.ConfigDict(dict(
-      num_scenes=6, duration=12.1, horizon=5.0, seed=2_000_000, off_route=5.0,
-      ablations=('ours', 'dipp', 'ctrv'),    # the subset also run in closed loop
+      num_scenes=4, duration=12.1, horizon=4.0, seed=2_000_000, off_route=5.0,
+      ablations=('ours', 'ctrv'),    # the subset also run in closed loop
       # the subset also run with reactive agents (log paths + IDM braking for the EV; beyond
       # the paper), and the IDM parameters (jaxplan.eval.reactive.IDMConfig)
       reactive=('ours',),

@@ -9,7 +9,9 @@ from configs import default
 
 def get_config(size: str = 'full'):
   c = default.get_config()
-  # the results compare ours with dipp in closed loop too (the main job runs fewer methods)
+  # the results run every method, and ours against dipp in closed loop too (the main job,
+  # configs/default.py, runs fewer)
+  c.eval.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
   c.eval.closed_loop.ablations = ('ours', 'dipp', 'ctrv', 'il')
   c.eval.closed_loop.reactive = ('ours', 'dipp')
   if size == 'smoke':

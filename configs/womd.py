@@ -92,6 +92,7 @@ def paper_training(c):
   c.planner.safety = 'frenet'   # the paper's corridor (configs/default.py: circles)
   c.eval.batch_size = 64
   c.eval.max_batches = 50
+  c.eval.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
 
 
 def get_config():

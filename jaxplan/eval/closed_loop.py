@@ -129,7 +129,7 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
       elif t + 1 >= ends[i]:
         status[i] = 'horizon'
   return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i], ahead[i],
-                   cfg.brake_decel) for i in range(len(scenes))]
+                   cfg.brake_decel, ends[i]) for i in range(len(scenes))]
 
 
 def braking_drives_into(sim, t0, stop, brake_decel):
@@ -156,7 +156,10 @@ def braking_drives_into(sim, t0, stop, brake_decel):
   return bool(np.asarray(into)[0])
 
 
-def _episode(log, sim, t0, stop, status, ahead=False, brake_decel=5.0):
+def _episode(log, sim, t0, stop, status, ahead=False, brake_decel=5.0, end=None):
+  """Metrics of one simulated episode from step t0 to `stop`; `end` is the last step the
+  simulation could have reached (the horizon or the log's end; default `stop`)."""
+  end = stop if end is None else end
   ev = log.sdc_index
   traj = sim.tracks[ev, t0:stop + 1][:, [X, Y, HEADING]]                # includes the start
   logged = log.tracks[ev, t0:stop + 1]
@@ -179,13 +182,14 @@ def _episode(log, sim, t0, stop, status, ahead=False, brake_decel=5.0):
   for k in ('acc', 'jerk', 'lat_acc', 'lat_acc_curv'):
     out[k] = float(dyn[k][0][0]) if bool(dyn[k][1][0]) else float('nan')
     out['human_' + k] = float(hum[k][0][0]) if bool(hum[k][1][0]) else float('nan')
-  # L2 to the log at 3 / 5 / 10 s after the start; a shorter episode is padded with its last
-  # point (DIPP); NaN where the log itself has no valid state there.
+  # L2 to the log at 3 / 5 / 10 s after the start; an episode stopped early (collision,
+  # off-route) is padded with its last point (DIPP); NaN beyond what the simulation could reach
+  # (a 5 s horizon has no L2@10s) and where the log itself has no valid state there.
   for name, idx in L2_STEPS.items():
     j = idx + 1
     p = traj[min(j, len(traj) - 1), :2]
     tl = t0 + j
-    if tl < log.num_steps and log.tracks[ev, tl, VALID] > 0.5:
+    if tl <= end and tl < log.num_steps and log.tracks[ev, tl, VALID] > 0.5:
       out['l2_' + name] = float(np.linalg.norm(p - log.tracks[ev, tl, [X, Y]]))
     else:
       out['l2_' + name] = float('nan')

@@ -32,6 +32,18 @@ def test_perfect_planner_reproduces_the_log():
   assert ci['success'][0] == 1.0 and ci['success'][2] == 2
 
 
+def test_l2_is_only_reported_at_times_the_simulation_could_reach():
+  """With a 3 s horizon there is no L2@5s (padding the 3 s point would compare it with the log
+  2 s later); an episode stopped early by a collision is still padded with its last point."""
+  scenes = [generate_scene(0)]
+  e = simulate(perfect, scenes, FCFG, ClosedLoopConfig(horizon=3.0))[0]
+  assert e['status'] == 'horizon' and e['l2_3s'] < 1e-3
+  assert np.isnan(e['l2_5s']) and np.isnan(e['l2_10s'])
+  crash = simulate(_straight, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig(horizon=6.0))[0]
+  assert crash['status'] == 'collision' and crash['steps'] == 36         # stopped at 3.6 s
+  assert np.isfinite(crash['l2_5s']) and np.isnan(crash['l2_10s'])
+
+
 def _lead_vehicle_scene(gap=40.0):
   s = 80
   t = np.arange(s) * 0.1

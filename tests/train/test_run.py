@@ -37,15 +37,20 @@ def _leaves(tree):
   return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
+# The resume runs validate without the true-distribution metrics (their own programs, traced
+# in each of the three processes; tests/data/test_redraws.py covers them in validation).
+NO_TRUE = ('--config.eval.true_draws=0',)
+
+
 @pytest.mark.slow
 def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys):
   full, cut = tmp_path / 'full', tmp_path / 'cut'
   # One run after the other: the first compiles every program, the others reuse them from the
   # suite's compilation cache (on 2 cores, two concurrent cold compiles take longer than both).
-  r = subprocess.run(_train_cmd(full, tiny_cache), cwd=ROOT, env=_env(), capture_output=True,
-                     text=True, timeout=900)
+  r = subprocess.run(_train_cmd(full, tiny_cache, *NO_TRUE), cwd=ROOT, env=_env(),
+                     capture_output=True, text=True, timeout=900)
   assert r.returncode == 0, r.stderr[-3000:]
-  p_cut = subprocess.Popen(_train_cmd(cut, tiny_cache), cwd=ROOT, env=_env(),
+  p_cut = subprocess.Popen(_train_cmd(cut, tiny_cache, *NO_TRUE), cwd=ROOT, env=_env(),
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   first = cut / 'checkpoints' / '4'
   deadline = time.time() + 300
@@ -55,8 +60,8 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
   p_cut.send_signal(signal.SIGKILL)
   assert p_cut.wait() == -signal.SIGKILL
   assert not (cut / 'final_metrics.json').exists()            # it really was cut short
-  r = subprocess.run(_train_cmd(cut, tiny_cache), cwd=ROOT, env=_env(), capture_output=True,
-                     text=True, timeout=600)
+  r = subprocess.run(_train_cmd(cut, tiny_cache, *NO_TRUE), cwd=ROOT, env=_env(),
+                     capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   assert 'resumed from' in r.stdout + r.stderr
   a, b = _leaves(_params(full, 12)), _leaves(_params(cut, 12))
@@ -78,6 +83,7 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
   before = {p: p.stat().st_mtime_ns for p in full.rglob('*') if p.is_file()}
   cfg = tiny_config.get_config()
   cfg.input.cache_dir = tiny_cache
+  cfg.eval.true_draws = 0
   again, _ = train_and_evaluate(cfg, str(full), progress=True)
   assert 'finished at step 12' in capsys.readouterr().out
   assert json.loads(json.dumps(again)) == fa
