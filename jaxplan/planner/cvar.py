@@ -139,7 +139,7 @@ def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_marg
   # nearest to an agent's circle is the one nearest along the axis: 5 candidate pairs per
   # agent and step, not 25.
   length, width = ctx.ev_size[0], ctx.ev_size[1]
-  half = 0.5 * (length - width)
+  half = 0.5 * jnp.abs(length - width)    # the set of offsets is symmetric: |L - W| alike
   count = jnp.where(length >= 8, 5, jnp.where(length >= 4, 3, 2))
   spacing = jnp.maximum(2.0 * half / (count - 1), 1e-6)
   rel_c = sg(ca - ev_xy[None, None, :, None])                               # [M, N, K, 5, 2]

@@ -130,6 +130,18 @@ def test_circle_gaps_match_a_brute_force_reference_and_respect_masks(follow):
     plain = np.asarray(gaps_fn(jnp.asarray(ev), ctx, idx, 1.0, None))
     assert (want > plain + 0.5).any()
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  # the EV's own decomposition with 2 and 5 circles, and shorter than wide (circle_gaps finds
+  # the EV circle nearest to each agent circle by its position along the EV's axis)
+  for ev_len, ev_wid in ((3.5, 1.8), (9.0, 2.5), (1.5, 2.0)):
+    size_k = np.array([ev_len, ev_wid], np.float32)
+    ctx_k = dataclasses.replace(ctx, ev_size=jnp.asarray(size_k))
+    got_k = np.asarray(gaps_fn(jnp.asarray(ev), ctx_k, idx, 1.0, follow))
+    want_k = np.zeros((3, m))
+    for k, step in enumerate(idx):
+      for s in range(2):
+        want_k[k, s] = max(_circle_gap_numpy(ev[k], size_k, agents[s, j, step], sizes[j], 1.0,
+                                             follow) for j in range(n) if valid[j])
+    np.testing.assert_allclose(got_k, want_k, rtol=1e-5, atol=1e-5, err_msg=str(size_k))
 
   # Gradients w.r.t. the plan and the predictions (only the closest pair is differentiated):
   # central differences of the brute-force reference in float64. Random poses sit away from
