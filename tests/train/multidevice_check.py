@@ -35,9 +35,10 @@ def main(cache_dir):
   cfg = tiny_config.get_config()
   cfg.input.cache_dir = cache_dir
   cfg.batch_size = 4
-  # The paper's gap model: with 'circles' (the configs' default) the two programs differ by 1e-5
-  # in the planner cost and 2.5e-3 in the gradient norm at this initialisation, while the
-  # prediction and DDPM terms agree to 1e-9. Most likely a discrete choice of the circles term
+  # The paper's gap model: with 'circles' (the configs' default) the two programs differ by 9e-6
+  # in the planner cost, 1.3e-5 in the gradient norm and 1.07e-4 of the update in the
+  # parameters at this initialisation (at 77311e2; 2.5e-3 in the gradient norm before the
+  # circles term's rewrite), while the prediction and DDPM terms agree to 1e-9. Most likely a discrete choice of the circles term
   # flips between two float64 evaluations that only order operations differently (not yet
   # identified: breaking exact ties of the closest circle pair by index changed no bit; the
   # counted / in-path thresholds are the candidates left). The sharding itself is
