@@ -20,8 +20,6 @@ Two gap models (`PlannerConfig.safety`):
   ahead in the EV's own path also gets the frenet term's following distance (the gap is the
   larger of the two), so a plan that starts still behind a stopped lead sees it at once.
 """
-import math
-
 import jax
 import jax.numpy as jnp
 
@@ -121,8 +119,8 @@ def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_marg
       centre, |lateral offset| < (W_ev + W_sa) / 2 + lateral_margin, in the planned EV's own
       frame) the gap is at least (L_ev + L_sa) / 2 + follow_margin - its distance along the
       EV's heading (the frenet term's following distance; heading held constant in the
-      gradient, so it asks to brake, not to swerve). Without it a plan that starts still behind a stopped
-      lead sees no gap at its first linearisation (the circles are > margin apart), steps
+      gradient, so it asks to brake, not to swerve). Without it a plan that starts still
+      behind a stopped lead sees no gap at its first linearisation (the circles are > margin apart), steps
       toward the speed limit and ends up through the lead, where the circles push it on.
 
   Returns:

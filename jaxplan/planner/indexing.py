@@ -2,8 +2,8 @@
 
 - `argmin_first`: jnp.argmin lowers to a variadic (value, index) reduce that XLA:CPU does not
   vectorise; a plain min, a compare and an integer min give the same index (the first minimum)
-  at a fraction of the time (the circle-pair search over [M, N, K, 25] went from 28 to 17 ms at
-  B = 32, bench/results/planner.md).
+  at a fraction of the time (timed alone at B = 32, the circles gap with its search over
+  [M, N, K, 25] circle pairs went from 28 to 17 ms with this change only).
 - `take_steps`: static step indices that form an arithmetic progression become a strided slice
   instead of a gather.
 """
