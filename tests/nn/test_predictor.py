@@ -34,6 +34,14 @@ def nets(batch):
           for enc in ('graph', 'vector')}
 
 
+@pytest.fixture(scope='module')
+def jitted(nets):
+  """Each net's encode / denoise / sample as one program each, shared by the tests below (op
+  by op, every primitive compiles on its own: ~200 small compiles per test)."""
+  return {enc: {name: jax.jit(getattr(net, name)) for name in ('encode', 'denoise', 'sample')}
+          for enc, (net, _) in nets.items()}
+
+
 def _perturb_padding(b, key):
   k = jax.random.split(key, 4)
   noise = lambda kk, x: x + 100.0 * jax.random.normal(kk, x.shape)
@@ -47,19 +55,20 @@ def _perturb_padding(b, key):
 
 
 @pytest.mark.parametrize('enc', ['graph', 'vector'])
-def test_padding_never_changes_real_outputs(batch, nets, enc):
-  net, params = nets[enc]
+def test_padding_never_changes_real_outputs(batch, nets, jitted, enc):
+  _, params = nets[enc]
+  fn = jitted[enc]
   pert = _perturb_padding(batch, jax.random.PRNGKey(1))
-  e1 = jax.jit(net.encode)(params, batch)
-  e2 = jax.jit(net.encode)(params, pert)
+  e1 = fn['encode'](params, batch)
+  e2 = fn['encode'](params, pert)
   real = np.asarray(e1.memory_mask)[:, None, :, None]                 # [B, 1, A * H', 1]
   for (k1, v1), (k2, v2) in zip(e1.memory, e2.memory):
     np.testing.assert_allclose(np.asarray(k1) * real, np.asarray(k2) * real, atol=1e-4)
     np.testing.assert_allclose(np.asarray(v1) * real, np.asarray(v2) * real, atol=1e-4)
   x = jax.random.normal(jax.random.PRNGKey(2), batch.future.shape)
   k = jnp.array([3, 50, 99, 0])
-  d1 = net.denoise(params, e1, x, k)
-  d2 = net.denoise(params, e2, x.at[:, -1].set(1e3), k)     # padded agent's noise changes too
+  d1 = fn['denoise'](params, e1, x, k)
+  d2 = fn['denoise'](params, e2, x.at[:, -1].set(1e3), k)     # padded agent's noise changes too
   np.testing.assert_allclose(d1[:, :-1], d2[:, :-1], atol=1e-5)
 
 
@@ -67,16 +76,17 @@ def test_both_encoders_train_through_the_same_step(batch, nets):
   for enc, (net, params) in nets.items():
     loss, grads = jax.jit(jax.value_and_grad(lambda p: net.loss(p, batch, jax.random.PRNGKey(3))[0]))(params)
     assert np.isfinite(float(loss))
-    norms = [float(jnp.linalg.norm(g)) for g in jax.tree_util.tree_leaves(grads)]
+    norms = [float(np.linalg.norm(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)]
     assert all(np.isfinite(norms)) and sum(n > 0 for n in norms) > 0.8 * len(norms), enc
 
 
-def test_sampling_shapes_keys_and_heads(batch, nets):
+def test_sampling_shapes_keys_and_heads(batch, nets, jitted):
   net, params = nets['graph']
-  enc = net.encode(params, batch)
-  s1 = net.sample(params, enc, jax.random.PRNGKey(0))
-  s2 = net.sample(params, enc, jax.random.PRNGKey(0))
-  s3 = net.sample(params, enc, jax.random.PRNGKey(1))
+  fn = jitted['graph']
+  enc = fn['encode'](params, batch)
+  s1 = fn['sample'](params, enc, jax.random.PRNGKey(0))
+  s2 = fn['sample'](params, enc, jax.random.PRNGKey(0))
+  s3 = fn['sample'](params, enc, jax.random.PRNGKey(1))
   assert s1.shape == (4, 4, 11, 50, 5)
   np.testing.assert_array_equal(s1, s2)
   assert float(jnp.abs(s1 - s3).max()) > 1e-3

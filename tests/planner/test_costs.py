@@ -1,3 +1,4 @@
+import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,17 +33,22 @@ def test_projection_matches_brute_force(coarse):
     assert abs(numpy_ref.wrap(float(proj.heading[i]) - h)) < 1e-6
 
 
+@jax.jit
+def _all_residuals(u, ctx):
+  """Every registered term's residuals at controls u [T, 2] (one program for the three trials:
+  eagerly, each of the terms' primitives compiles on its own)."""
+  states = rollout(ctx.ev_state, u, CFG.bicycle)
+  return {n: t.fn(u, states, ctx, CFG) for n, t in costs.COST_TERMS.items()}
+
+
 def test_every_residual_matches_numpy():
   rng = np.random.default_rng(2)
   with jax.enable_x64(True):
     for trial in range(3):
       p = random_problem(rng, dtype=np.float64)
       stop_s = 25.0 if trial == 1 else None
-      ctx = _ctx(p, stop_s=stop_s)
-      u = jnp.asarray(p['u0'])
-      states = rollout(ctx.ev_state, u, CFG.bicycle)
+      r = _all_residuals(jnp.asarray(p['u0']), _ctx(p, stop_s=stop_s))
       st = numpy_ref.rollout(p['ev_state'], p['u0'])
-      r = {n: np.asarray(t.fn(u, states, ctx, CFG)) for n, t in costs.COST_TERMS.items()}
       np.testing.assert_allclose(r['speed'], st[:, 3] - p['speed_limit'], atol=1e-9)
       np.testing.assert_allclose(r['acc'], p['u0'][:, 0])
       np.testing.assert_allclose(r['jerk'], np.diff(p['u0'][:, 0]) / 0.1, atol=1e-9)
@@ -83,6 +89,16 @@ def test_lane_xy_residual_norm_equals_xy_error_to_foot():
                              atol=5e-3)
 
 
+@functools.partial(jax.jit, static_argnames='cfg')
+def _normal_equations(u, ctx, w, cfg):
+  """(cost, J^T J, J^T r) at u [2T] from the dense forward-mode Jacobian and from the planner's
+  structured path, compiled as one program (eagerly, every primitive compiles on its own)."""
+  dense = normal_fn_from_residual(
+      lambda v, a: make_residual_fn(cfg)(v.reshape(-1, 2), a))(u, (ctx, w))
+  lin, nfn = make_structured_normal_fn(cfg)
+  return dense, nfn(u, (ctx, w, lin(ctx, w, u.shape[0] // 2, u.dtype)))
+
+
 @pytest.mark.parametrize('terms,safety,brake', [(tuple(costs.COST_TERMS), 'frenet', 0.0),
                                                 (('speed', 'lane_xy'), 'frenet', 0.0),
                                                 (('speed', 'lane_xy'), 'frenet', -3.0),
@@ -97,11 +113,7 @@ def test_structured_normal_equations_equal_dense_jacobian(terms, safety, brake):
     p['u0'][:, 0] += brake
     ctx = _ctx(p, cfg, stop_s=20.0)
     w = {k: v * 1.3 for k, v in WEIGHTS.items()}
-    u = jnp.asarray(p['u0']).reshape(-1)
-    dense = normal_fn_from_residual(
-        lambda v, a: make_residual_fn(cfg)(v.reshape(-1, 2), a))(u, (ctx, w))
-    lin, nfn = make_structured_normal_fn(cfg)
-    fast = nfn(u, (ctx, w, lin(ctx, w, 50, u.dtype)))
+    dense, fast = _normal_equations(jnp.asarray(p['u0']).reshape(-1), ctx, w, cfg)
   # float64; the structured and dense paths sum the same products in other orders: rounding of
   # ~1e-16 relative to the largest entry per term summed (<= 2T = 100 terms) -> 1e-10 of it
   for d, f in zip(dense, fast):

@@ -1,4 +1,5 @@
 import dataclasses
+import functools
 import math
 
 import jax
@@ -8,7 +9,7 @@ import pytest
 
 from jaxplan.planner import PlannerConfig, make_context
 from jaxplan.planner.costs import safety_residual
-from jaxplan.planner.cvar import top_k_mean, top_k_residuals
+from jaxplan.planner import cvar
 from jaxplan.planner.dynamics import rollout
 from tests.helpers import crossing_problem
 from tests.planner import numpy_ref
@@ -17,6 +18,8 @@ from tests.planner import numpy_ref
 @pytest.mark.parametrize('m', [1, 5, 10, 20])
 @pytest.mark.parametrize('delta', [0.1, 0.3])
 def test_top_k_mean_and_residuals_match_numpy_sort(m, delta):
+  top_k_mean = jax.jit(cvar.top_k_mean, static_argnums=1)     # one program per call, not one
+  top_k_residuals = jax.jit(cvar.top_k_residuals, static_argnums=1)   # per primitive
   rng = np.random.default_rng(m)
   gaps = rng.exponential(size=(10, m)).astype(np.float32) * (rng.random((10, m)) < 0.6)
   k = max(1, math.ceil(m * delta - 1e-9))
@@ -36,12 +39,19 @@ def test_top_k_mean_and_residuals_match_numpy_sort(m, delta):
   np.testing.assert_allclose(float(res_p.sum()), float(res.sum()), rtol=1e-6)
 
 
-def _safety(problem, cfg=PlannerConfig(), sample_valid=None):
+@functools.partial(jax.jit, static_argnames='cfg')
+def _safety_jit(problem, cfg, sample_valid):
   ctx = make_context(problem['ev_state'], problem['ev_size'], problem['route'],
                      problem['speed_limit'], problem['agents'], problem['agents_size'],
                      problem['agents_valid'], cfg, sample_valid=sample_valid)
-  states = rollout(ctx.ev_state, jnp.asarray(problem['u0']))
-  return np.asarray(safety_residual(None, states, ctx, cfg))
+  states = rollout(ctx.ev_state, problem['u0'])
+  return safety_residual(None, states, ctx, cfg)
+
+
+def _safety(problem, cfg=PlannerConfig(), sample_valid=None):
+  """The safety residuals [K] of the problem's initial controls (one program per shape: op by
+  op, each primitive compiles on its own)."""
+  return np.asarray(_safety_jit(problem, cfg, sample_valid))
 
 
 def test_safety_sees_the_worst_sample_and_ignores_masked_agents():
