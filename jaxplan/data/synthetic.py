@@ -8,7 +8,9 @@ changes). The EV is a cautious vehicle that, on junction layouts, approaches the
 future: the basis of the multimodality check.
 
 CLI: python -m jaxplan.data.synthetic --num 1000 --seed 0 --out DIR [--duration 9.1]
-writes DIR/scene_<seed>.npz in the format of `jaxplan.data.scene_io`.
+writes DIR/scene_<seed>.npz in the format of `jaxplan.data.scene_io`; with `--family NAME --p P`
+the scenes of a risk family instead (`jaxplan.data.risk`: a minority future, of probability P,
+is dangerous), as DIR/<family>_p<P>_<seed>.npz.
 """
 import argparse
 import multiprocessing as mp
@@ -17,6 +19,7 @@ import os
 import numpy as np
 from tqdm import tqdm
 
+from jaxplan.data import risk
 from jaxplan.data.layouts import LAYOUTS
 from jaxplan.data.scene_io import save_scene
 from jaxplan.data.traffic import Network, Pedestrian, Simulator, Vehicle
@@ -124,24 +127,22 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
   rng_future = rng_past if future_seed is None else np.random.default_rng([seed, 2, future_seed])
   sim = Simulator(net, vehicles, peds, dt, rng_past, rng_future,
                   switch_step=n_warm + current_index - 1)
-  for _ in range(n_warm):
-    sim.step()
-  rows = []
-  for k in range(n_steps):
-    rows.append(sim.record())
-    if k < n_steps - 1:
-      sim.step()
-  tracks = np.stack(rows, 1)                                   # [A, S, 10]
+  tracks = sim.run(n_warm, n_steps)                           # [A, S, 10]
   return Scene.build(tracks=tracks, track_ids=np.arange(tracks.shape[0]), sdc_index=0, dt=dt,
                      current_index=current_index, lanes=lay.lanes, crosswalks=lay.crosswalks,
                      scenario_id=f'synthetic-{lay.name}-{seed}')
 
 
 def _write(args):
-  seed, out, duration = args
-  path = os.path.join(out, f'scene_{seed:07d}.npz')
+  seed, out, duration, family, p = args
+  if family is None:
+    path = os.path.join(out, f'scene_{seed:07d}.npz')
+    make = lambda: generate_scene(seed, duration=duration)
+  else:
+    path = os.path.join(out, f'{family}_p{p:g}_{seed:07d}.npz')
+    make = lambda: risk.generate_risk_scene(family, seed, p, duration=duration)
   if not os.path.exists(path):
-    save_scene(path, generate_scene(seed, duration=duration))
+    save_scene(path, make())
   return path
 
 
@@ -152,7 +153,13 @@ def main(argv=None):
   ap.add_argument('--out', required=True)
   ap.add_argument('--duration', type=float, default=9.1)
   ap.add_argument('--workers', type=int, default=os.cpu_count() or 1)
+  ap.add_argument('--family', choices=risk.FAMILIES, default=None,
+                  help='a risk family (jaxplan.data.risk) instead of the default scenes')
+  ap.add_argument('--p', type=float, default=0.3,
+                  help="with --family: probability of the risk agent's dangerous mode")
   args = ap.parse_args(argv)
+  if not 0.0 <= args.p <= 1.0:
+    ap.error(f'--p must be in [0, 1], got {args.p}')
   if args.seed < 0:
     ap.error(f'--seed must be >= 0, got {args.seed}')
   if args.num < 1:
@@ -160,7 +167,7 @@ def main(argv=None):
   if not args.duration > 2.0:
     ap.error(f'--duration must be > 2.0 s (20 steps of history), got {args.duration}')
   os.makedirs(args.out, exist_ok=True)
-  jobs = [(args.seed + i, args.out, args.duration) for i in range(args.num)]
+  jobs = [(args.seed + i, args.out, args.duration, args.family, args.p) for i in range(args.num)]
   if args.workers <= 1:
     for job in tqdm(jobs, desc='scenes', unit='scene'):
       _write(job)

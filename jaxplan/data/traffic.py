@@ -400,6 +400,17 @@ class Simulator:
     return True
 
   # --- recording --------------------------------------------------------------------------
+  def run(self, warmup_steps: int, steps: int) -> np.ndarray:
+    """Steps `warmup_steps` unrecorded, then records `steps` states: tracks [A, steps, 10]."""
+    for _ in range(warmup_steps):
+      self.step()
+    rows = []
+    for k in range(steps):
+      rows.append(self.record())
+      if k < steps - 1:
+        self.step()
+    return np.stack(rows, 1)
+
   def record(self):
     """States of all agents now: [A, 10]."""
     rows = []
