@@ -1,0 +1,219 @@
+"""The paper's central question on the risk suite, with the true future distribution: does
+planning against M samples with CVaR avoid collisions that one prediction does not?
+
+  python bench/cvar.py [--seeds 60] [--draws 10] [--families crossing,lead_brake,...]
+      [--ps 0.1,0.3,0.5] -> bench/results/cvar.md
+
+Per risk family (`jaxplan.data.risk`) and probability p of the dangerous mode, on held-out
+windows (the scene's "now"), the planner (configs/default.py's planner, its default weights,
+the test setting: 50 GN iterations, zero initial controls: keep the current speed) is given
+
+- `cvar d`: all M true re-draws of the future (future seeds 0..M-1) with CVaR at delta d;
+- `one draw`: one true re-draw (future seed 0);
+- `medoid`: the medoid of the M re-draws (DIPP-style: one prediction, the most central);
+- `oracle`: the logged future itself (the draw everything is scored against);
+
+and every plan is scored against the logged future (future_seed None, an independent draw of
+the same distribution): collision (oriented boxes), drove into an agent, progress (planned path
+length over the log's), max |acceleration| and max |jerk|. Paired differences against
+`one draw` over the same windows with 95 % t-intervals. No training: the upper bound of what
+CVaR can buy with a perfect predictor (issue #16, item 1; the learned side is still to add).
+"""
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from bench.common import header, table, write  # noqa: E402
+from configs import default as default_config  # noqa: E402
+from jaxplan.batch import collate  # noqa: E402
+from jaxplan.data import risk  # noqa: E402
+from jaxplan.data.features import FeatureConfig, make_sample, prepare  # noqa: E402
+from jaxplan.eval import baselines, metrics as M  # noqa: E402
+from jaxplan.model import SolverSettings, constant_weights, ev_state  # noqa: E402
+from jaxplan.planner import PlannerConfig, plan  # noqa: E402
+
+DELTAS = (0.1, 0.3, 0.5)
+
+
+def window(family, seed, p, num_draws, fcfg):
+  """(log Sample at the scene's now, draws' futures [J, A, T, 5], their validity [J, A, T],
+  the log's mode, the draws' modes [J])."""
+  log = risk.generate_risk_scene(family, seed, p)
+  t = log.current_index
+  prep = prepare(log, fcfg)
+  ref = make_sample(log, t, fcfg, prep, local_map=False)
+  fut, ok = [], []
+  for j in range(num_draws):
+    s = make_sample(risk.generate_risk_scene(family, seed, p, future_seed=j), t, fcfg, prep,
+                    local_map=False)
+    if not np.array_equal(s.agents, ref.agents):
+      raise RuntimeError(f'risk {family} seed {seed}: draw {j} changed the past')
+    fut.append(s.future)
+    ok.append(s.future_valid)
+  modes = [risk.dangerous_mode(family, seed, p, j) for j in range(num_draws)]
+  return ref, np.stack(fut), np.stack(ok), risk.dangerous_mode(family, seed, p), np.array(modes)
+
+
+def make_rows(planner_cfg, settings, weights, names=None):
+  """row name -> jitted fn(batch, draws [B, J, A, T, 5]) -> metrics dict of [B] arrays (the
+  rows in `names`, default all)."""
+  def plan_against(batch, futures, cfg):
+    """futures [B, M, A, T, 5] (EV at 0, ignored): the plan [B, T, 4] from zero controls."""
+    u0 = jnp.zeros(batch.future.shape[:1] + (batch.future.shape[2], 2))
+    return plan(ev_state(batch), u0, futures[:, :, 1:, :, :3], batch.agents_size[:, 1:],
+                batch.agents_valid[:, 1:, -1], batch.route, batch.speed_limit, weights, cfg=cfg,
+                ev_size=batch.agents_size[:, 0], iterations=settings.iterations,
+                step_size=settings.step_size, tol=settings.tol)
+
+  def score(batch, res):
+    st = res.states
+    ok = batch.future_valid[:, 1:] & batch.agents_valid[:, 1:, -1:]
+    args = (st, batch.agents_size[:, 0], batch.future[:, 1:], batch.agents_size[:, 1:], ok)
+    hit, _ = M.collision(*args, 'box')
+    into = M.collision_ahead(*args)
+    path = lambda xy: jnp.sum(jnp.linalg.norm(jnp.diff(jnp.concatenate(
+        [jnp.zeros_like(xy[:, :1]), xy], 1), axis=1), axis=-1), -1)
+    log_len = path(jnp.where(batch.future_valid[:, 0, :, None], batch.future[:, 0, :, :2], 0.0))
+    v = jnp.concatenate([ev_state(batch)[:, 3:4], st[..., 3]], 1)        # [B, T + 1]
+    acc = jnp.diff(v, axis=1) / planner_cfg.dt
+    jerk = jnp.diff(acc, axis=1) / planner_cfg.dt
+    return dict(collision=hit, into=into, progress=path(st[..., :2]) / jnp.maximum(log_len, 1.0),
+                acc=jnp.abs(acc).max(-1), jerk=jnp.abs(jerk).max(-1), converged=res.converged)
+
+  def row(pick, cfg):
+    return jax.jit(lambda b, d: score(b, plan_against(b, pick(b, d), cfg)))
+
+  def medoid(b, d):
+    valid = b.agents_valid[:, :, -1:] & jnp.ones_like(b.future_valid)
+    i = baselines.medoid(d, valid)
+    return jnp.take_along_axis(d, i[:, None, None, None, None], 1)
+
+  rows = {f'cvar {d:g}': row(lambda b, dr: dr, dataclasses.replace(planner_cfg, cvar_delta=d))
+          for d in DELTAS}
+  rows['one draw'] = row(lambda b, dr: dr[:, :1], planner_cfg)
+  rows['medoid'] = row(medoid, planner_cfg)
+  rows['oracle'] = row(lambda b, dr: b.future[:, None], planner_cfg)
+  unknown = set(names or ()) - set(rows)
+  if unknown:
+    raise ValueError(f'bench/cvar.py: unknown rows {sorted(unknown)}; known: {list(rows)}')
+  return {k: v for k, v in rows.items() if names is None or k in names}
+
+
+def run(families, ps, seeds, num_draws, batch_size, config, rows=None, progress=True):
+  """{(family, p): {row: {metric: [S] array}, '_dangerous': [S] log modes}}."""
+  fcfg = FeatureConfig()                         # configs/default.py's data section
+  pcfg = PlannerConfig.from_config(config.planner)
+  settings = SolverSettings.from_config(config.planner.test)
+  weights = {k: jnp.asarray(v, jnp.float32) for k, v in constant_weights(config)
+             if k in pcfg.terms}
+  rows = make_rows(pcfg, settings, weights, rows)
+  out = {}
+  for family in families:
+    for p in ps:
+      wins = [window(family, s, p, num_draws, fcfg)
+              for s in tqdm(seeds, desc=f'{family} p={p:g} scenes', disable=not progress)]
+      res = {name: {} for name in rows}
+      for lo in range(0, len(wins), batch_size):
+        chunk = wins[lo:lo + batch_size]
+        n = len(chunk)
+        chunk = chunk + [chunk[-1]] * (batch_size - n)                  # one compiled shape
+        batch = collate([w[0] for w in chunk])
+        draws = jnp.asarray(np.stack([w[1] for w in chunk]))
+        for name, fn in rows.items():
+          for k, v in jax.device_get(fn(batch, draws)).items():
+            res[name].setdefault(k, []).append(np.asarray(v)[:n])
+      out[(family, p)] = {name: {k: np.concatenate(v) for k, v in r.items()}
+                          for name, r in res.items()}
+      out[(family, p)]['_dangerous'] = np.array([w[3] for w in wins])
+      out[(family, p)]['_draw_dangerous'] = np.stack([w[4] for w in wins])
+  return out
+
+
+def _ci(x):
+  x = np.asarray(x, float)
+  if len(x) < 2:
+    return float(np.mean(x)), float('nan')
+  from scipy import stats
+  return float(np.mean(x)), float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1)
+                                   / np.sqrt(len(x)))
+
+
+def report(out, args, seconds) -> str:
+  rows = [r for r in next(iter(out.values())) if not r.startswith('_')]
+  lines = [header('CVaR on the risk suite against the true distribution'),
+           f'{len(args.seeds)} windows per family and p (scene seeds {args.seeds[0]}..'
+           f'{args.seeds[-1]}), M = {args.draws} true re-draws; the planner of configs/default.py '
+           f'(safety `{args.safety}`, default weights, 50 GN iterations, zero initial controls); '
+           f'every plan scored against the logged future. Run time {seconds / 60:.1f} min.\n',
+           'Share of windows whose *logged* future took the dangerous mode (the empirical p), '
+           'and of windows with at least one dangerous draw among the M:\n']
+  t = [[f, f'{p:g}', f'{100 * o["_dangerous"].mean():.0f} %',
+        f'{100 * o["_draw_dangerous"].any(1).mean():.0f} %'] for (f, p), o in out.items()]
+  lines.append(table(['family', 'p', 'log dangerous', 'any draw dangerous'], t))
+  for metric, label, scale in (('collision', 'collision %', 100), ('into', 'drove into %', 100),
+                               ('progress', 'progress (of the log)', 1),
+                               ('acc', 'max |acc| m/s^2', 1), ('jerk', 'max |jerk| m/s^3', 1)):
+    lines.append(f'\n### {label} (mean ± 95 % interval over windows)\n')
+    t = []
+    for (f, p), o in out.items():
+      t.append([f, f'{p:g}'] + [f'{scale * m:.1f} ± {scale * h:.1f}' for m, h in
+                                (_ci(o[r][metric]) for r in rows)])
+    lines.append(table(['family', 'p'] + rows, t))
+  if 'one draw' not in rows:
+    return '\n'.join(lines)
+  lines.append('\n### Paired difference from `one draw`, collision (pp, mean ± 95 % interval)\n')
+  t = []
+  for (f, p), o in out.items():
+    base = o['one draw']['collision'].astype(float)
+    t.append([f, f'{p:g}'] + [f'{100 * m:+.1f} ± {100 * h:.1f}' for m, h in
+                              (_ci(o[r]['collision'].astype(float) - base) for r in rows
+                               if r != 'one draw')])
+  lines.append(table(['family', 'p'] + [r for r in rows if r != 'one draw'], t))
+  n = len(args.seeds)
+  lines.append(f'\nPower: with n = {n} paired windows, a 95 % interval of a paired difference of '
+               f'rates has half-width about 1.96 * sqrt(discordant share / n); telling 2 pp from 0 '
+               f'needs that below 2 pp, i.e. n >= 1.96^2 * q / 0.02^2 = {int(1.96 ** 2 * 0.1 / 4e-4)}'
+               f' windows at a discordant share q = 10 %.\n')
+  return '\n'.join(lines)
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--families', default=','.join(risk.FAMILIES))
+  ap.add_argument('--ps', default='0.1,0.3,0.5')
+  ap.add_argument('--seeds', type=int, default=60, help='windows (scene seeds) per family and p')
+  ap.add_argument('--first_seed', type=int, default=100000, help='away from the training seeds')
+  ap.add_argument('--draws', type=int, default=10, help='M: true re-draws given to the planner')
+  ap.add_argument('--batch_size', type=int, default=20)
+  ap.add_argument('--safety', default='circles', choices=('circles', 'frenet'))
+  ap.add_argument('--rows', default=None, help='comma-separated subset of the rows')
+  ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'cvar.md'))
+  args = ap.parse_args(argv)
+  families = [f for f in args.families.split(',') if f]
+  for f in families:
+    if f not in risk.FAMILIES:
+      ap.error(f'--families: unknown family {f!r}; known: {",".join(risk.FAMILIES)}')
+  ps = [float(x) for x in args.ps.split(',')]
+  config = default_config.get_config()
+  config.planner.safety = args.safety
+  args.seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+  t0 = time.time()
+  out = run(families, ps, args.seeds, args.draws, args.batch_size, config,
+            args.rows.split(',') if args.rows else None)
+  text = report(out, args, time.time() - t0)
+  write(args.out, text)
+  return out
+
+
+if __name__ == '__main__':
+  main()

@@ -1,0 +1,27 @@
+"""bench/cvar.py at tiny size, so it cannot silently rot: two lead_brake windows whose every
+future brakes (p = 1) and two where none does (p = 0), planned against one true draw and
+against the log. (One dangerous draw is not enough: its lead brakes at another moment and
+strength than the log's, and a plan for it drove into the log's in one of the two windows.)"""
+from bench import cvar
+
+
+def test_cvar_bench_plans_against_true_draws_and_avoids_a_braking_lead_it_sees(tmp_path):
+  out = cvar.main(['--seeds', '2', '--draws', '2', '--families', 'lead_brake', '--ps', '0,1',
+                   '--batch_size', '2', '--rows', 'one draw,oracle', '--out',
+                   str(tmp_path / 'cvar.md')])
+  assert not out[('lead_brake', 0.0)]['_dangerous'].any()
+  assert out[('lead_brake', 1.0)]['_dangerous'].all()
+  assert out[('lead_brake', 1.0)]['_draw_dangerous'].all()
+  for key, o in out.items():
+    assert not o['oracle']['into'].any(), key              # it sees the braking lead: brakes
+    for row in ('one draw', 'oracle'):
+      assert (o[row]['progress'] > 0.3).all(), (key, row)  # ... but does not stand still
+  # without a dangerous future, one draw is the log's distribution exactly: nothing to hit
+  assert not out[('lead_brake', 0.0)]['one draw']['collision'].any()
+  never = out[('lead_brake', 0.0)]['oracle']['progress']
+  brakes = out[('lead_brake', 1.0)]['oracle']['progress']
+  assert (brakes < never).all(), (brakes, never)        # the same past; only the future differs
+  text = (tmp_path / 'cvar.md').read_text()
+  for needle in ('### collision %', '### drove into %', '### progress (of the log)',
+                 '| lead_brake | 1 |', 'Paired difference from `one draw`', 'Power:'):
+    assert needle in text, needle
