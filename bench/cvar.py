@@ -21,6 +21,7 @@ CVaR can buy with a perfect predictor (issue #16, item 1; the learned side is st
 """
 import argparse
 import dataclasses
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -109,7 +110,12 @@ def make_rows(planner_cfg, settings, weights, names=None):
   return {k: v for k, v in rows.items() if names is None or k in names}
 
 
-def run(families, ps, seeds, num_draws, batch_size, config, rows=None, progress=True):
+def _window(job):
+  return window(*job)
+
+
+def run(families, ps, seeds, num_draws, batch_size, config, rows=None, workers=1,
+        progress=True):
   """{(family, p): {row: {metric: [S] array}, '_dangerous': [S] log modes}}."""
   fcfg = FeatureConfig()                         # configs/default.py's data section
   pcfg = PlannerConfig.from_config(config.planner)
@@ -120,8 +126,13 @@ def run(families, ps, seeds, num_draws, batch_size, config, rows=None, progress=
   out = {}
   for family in families:
     for p in ps:
-      wins = [window(family, s, p, num_draws, fcfg)
-              for s in tqdm(seeds, desc=f'{family} p={p:g} scenes', disable=not progress)]
+      jobs = [(family, s, p, num_draws, fcfg) for s in seeds]
+      bar = dict(total=len(jobs), desc=f'{family} p={p:g} scenes', disable=not progress)
+      if workers > 1:                                   # the generator is pure Python
+        with mp.get_context('spawn').Pool(workers) as pool:
+          wins = list(tqdm(pool.imap(_window, jobs, chunksize=4), **bar))
+      else:
+        wins = [window(*j) for j in tqdm(jobs, **bar)]
       res = {name: {} for name in rows}
       for lo in range(0, len(wins), batch_size):
         chunk = wins[lo:lo + batch_size]
@@ -196,6 +207,8 @@ def main(argv=None):
   ap.add_argument('--draws', type=int, default=10, help='M: true re-draws given to the planner')
   ap.add_argument('--batch_size', type=int, default=20)
   ap.add_argument('--safety', default='circles', choices=('circles', 'frenet'))
+  ap.add_argument('--workers', type=int, default=os.cpu_count() or 1,
+                  help='processes generating the scenes')
   ap.add_argument('--rows', default=None, help='comma-separated subset of the rows')
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'cvar.md'))
   args = ap.parse_args(argv)
@@ -209,7 +222,7 @@ def main(argv=None):
   args.seeds = list(range(args.first_seed, args.first_seed + args.seeds))
   t0 = time.time()
   out = run(families, ps, args.seeds, args.draws, args.batch_size, config,
-            args.rows.split(',') if args.rows else None)
+            args.rows.split(',') if args.rows else None, args.workers)
   text = report(out, args, time.time() - t0)
   write(args.out, text)
   return out

@@ -7,7 +7,7 @@ from bench import cvar
 
 def test_cvar_bench_plans_against_true_draws_and_avoids_a_braking_lead_it_sees(tmp_path):
   out = cvar.main(['--seeds', '2', '--draws', '2', '--families', 'lead_brake', '--ps', '0,1',
-                   '--batch_size', '2', '--rows', 'one draw,oracle', '--out',
+                   '--batch_size', '2', '--workers', '1', '--rows', 'one draw,oracle', '--out',
                    str(tmp_path / 'cvar.md')])
   assert not out[('lead_brake', 0.0)]['_dangerous'].any()
   assert out[('lead_brake', 1.0)]['_dangerous'].all()
