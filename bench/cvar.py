@@ -2,7 +2,7 @@
 planning against M samples with CVaR avoid collisions that one prediction does not?
 
   python bench/cvar.py [--seeds 60] [--draws 10] [--families crossing,lead_brake,...]
-      [--ps 0.1,0.3,0.5] -> bench/results/cvar.md
+      [--ps 0.1,0.3,0.5] -> bench/results/cvar.md, bench/results/cvar/cvar_vs_p.png
 
 Per risk family (`jaxplan.data.risk`) and probability p of the dangerous mode, on held-out
 windows (the scene's "now"), the planner (configs/default.py's planner, its default weights,
@@ -159,6 +159,32 @@ def _ci(x):
                                    / np.sqrt(len(x)))
 
 
+def figure(out, path):
+  """Collision rate and progress against p, one panel per family, one line per row."""
+  import matplotlib
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+  families = list(dict.fromkeys(f for f, _ in out))
+  rows = [r for r in next(iter(out.values())) if not r.startswith('_')]
+  fig, axes = plt.subplots(2, len(families), figsize=(3.2 * len(families), 5.6), squeeze=False,
+                           sharex=True)
+  for j, fam in enumerate(families):
+    ps = sorted(p for f, p in out if f == fam)
+    for r in rows:
+      for i, (metric, scale) in enumerate((('collision', 100), ('progress', 1))):
+        axes[i, j].plot(ps, [scale * np.mean(out[(fam, p)][r][metric]) for p in ps], 'o-',
+                        label=r, lw=1.5, ms=4)
+    axes[0, j].set_title(fam)
+    axes[1, j].set_xlabel('p (dangerous mode)')
+  axes[0, 0].set_ylabel('collision % (vs the log)')
+  axes[1, 0].set_ylabel('progress (of the log)')
+  axes[0, -1].legend(fontsize=7)
+  fig.tight_layout()
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
 def report(out, args, seconds) -> str:
   rows = [r for r in next(iter(out.values())) if not r.startswith('_')]
   lines = [header('CVaR on the risk suite against the true distribution'),
@@ -224,6 +250,9 @@ def main(argv=None):
   out = run(families, ps, args.seeds, args.draws, args.batch_size, config,
             args.rows.split(',') if args.rows else None, args.workers)
   text = report(out, args, time.time() - t0)
+  fig = os.path.join(os.path.dirname(args.out), 'cvar', 'cvar_vs_p.png')
+  figure(out, fig)
+  text += f'\n![collision and progress against p]({os.path.relpath(fig, os.path.dirname(args.out))})\n'
   write(args.out, text)
   return out
 

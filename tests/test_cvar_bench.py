@@ -25,3 +25,4 @@ def test_cvar_bench_plans_against_true_draws_and_avoids_a_braking_lead_it_sees(t
   for needle in ('### collision %', '### drove into %', '### progress (of the log)',
                  '| lead_brake | 1 |', 'Paired difference from `one draw`', 'Power:'):
     assert needle in text, needle
+  assert (tmp_path / 'cvar' / 'cvar_vs_p.png').stat().st_size > 5000
