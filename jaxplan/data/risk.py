@@ -4,21 +4,27 @@ probability p as a parameter and the ground truth known.
 Each family puts one *risk agent* near the EV; after the scene's "now" (`current_index`) the risk
 agent takes its dangerous mode with probability p, else its safe one:
 
-- `crossing`: a 4-way junction, the EV drives straight across; a vehicle on the crossing arm,
-  timed to reach the conflict zone about when the EV does, goes (ignores the EV) or yields
-  (holds before the zone until the EV has passed).
-- `lead_brake`: a straight road, a lead vehicle 12-25 m ahead in the EV's lane brakes hard
-  (5-7 m/s^2, to a stop) from a random moment in the first 1.5 s, or drives on.
-- `pedestrian`: a straight road, a pedestrian waiting at the near kerb of a crosswalk 25-40 m
-  ahead steps onto it within the first 1.5 s, or keeps waiting.
-- `cut_in`: a straight road, a vehicle in the lane left of the EV, slightly ahead and slower,
-  changes into the EV's lane (over 2.5 s) from a random moment in the first 1.5 s, or stays.
+- `crossing`: a 4-way junction, the EV drives straight across; a vehicle on the crossing arm at
+  constant speed, timed to reach the crossing within 0.2 s of the EV (at both speeds "now"),
+  keeps going (ignores the EV) or yields (holds 5 m before the conflict zone until the EV has
+  left it, then drives on).
+- `lead_brake`: a straight road, a lead vehicle 12-25 m ahead in the EV's lane at the EV's
+  speed brakes hard (5-7 m/s^2, to a stop) from a random moment in the first 1.5 s, or drives
+  on.
+- `pedestrian`: a straight road, a pedestrian waiting at the near kerb of a crosswalk 28-40 m
+  ahead steps onto it (1.2-1.6 m/s) within the first 1 s, or keeps waiting.
+- `cut_in`: a straight road, a vehicle in the lane left of the EV, 10-16 m ahead at 60-75 % of
+  its speed, changes into the EV's lane (over 2.5 s) from a random moment in the first 1.5 s,
+  or stays.
 
 Everything else (the EV and the other agents: IDM, the simulator's gap acceptance, crosswalk
 stops) is `traffic.Simulator`, so the logged EV reacts to whatever mode was drawn. The mode and
 its timing come from their own random stream, drawn only after "now": `future_seed` re-draws the
 future (mode included) and keeps the past bit for bit, like `synthetic.generate_scene`. The mode
-of a draw is `dangerous_mode(seed, p, future_seed)`: an independent Bernoulli(p) per future seed.
+of a draw is `dangerous_mode(family, seed, p, future_seed)`: an independent Bernoulli(p) per
+future seed (the same stream for every family: common random numbers across families).
+`constant_velocity_hits(scene)` says whether an EV keeping its speed would hit the risk agent
+(the scene's last track).
 
 CLI: python -m jaxplan.data.synthetic --family NAME --p P --num N --out DIR
 """
