@@ -219,7 +219,8 @@ def report(out, args, seconds) -> str:
   n = len(args.seeds)
   lines.append(f'\nPower: with n = {n} paired windows, a 95 % interval of a paired difference of '
                f'rates has half-width about 1.96 * sqrt(discordant share / n); telling 2 pp from 0 '
-               f'needs that below 2 pp, i.e. n >= 1.96^2 * q / 0.02^2 = {int(1.96 ** 2 * 0.1 / 4e-4)}'
+               f'needs that below 2 pp, i.e. n >= 1.96^2 * q / 0.02^2 = '
+               f'{int(1.96 ** 2 * 0.1 / 4e-4)}'
                f' windows at a discordant share q = 10 %.\n')
   return '\n'.join(lines)
 
@@ -252,7 +253,8 @@ def main(argv=None):
   text = report(out, args, time.time() - t0)
   fig = os.path.join(os.path.dirname(args.out), 'cvar', 'cvar_vs_p.png')
   figure(out, fig)
-  text += f'\n![collision and progress against p]({os.path.relpath(fig, os.path.dirname(args.out))})\n'
+  rel = os.path.relpath(fig, os.path.dirname(args.out))
+  text += f'\n![collision and progress against p]({rel})\n'
   write(args.out, text)
   return out
 

@@ -193,8 +193,8 @@ class _RiskSimulator(Simulator):
       return -self.script.strength if veh.v > 0 else 0.0
     if fam == 'crossing':
       # constant speed, except that after now the safe mode holds 5 m before the conflict
-      # zone until the EV has left it, then drives on (close to the zone the EV would read the waiting agent
-      # as about to enter, and wait too)
+      # zone until the EV has left it, then drives on (closer to the zone, the EV would read
+      # the waiting agent as about to enter, and wait too)
       ev = self.veh[0]
       if self.step_index >= self.now and not self.script.dangerous:
         zone = [c for c in self.net.conflicts[veh.path[1]] if c[0] == ev.path[1]][0]
@@ -217,22 +217,12 @@ class _RiskSimulator(Simulator):
     return out
 
   def _lane_change(self, veh, poses):
-    if self.risk_index < 0 or veh is not self.veh[self.risk_index]:
-      return super()._lane_change(veh, poses)
-    if self.script.family != 'cut_in':
-      return                                              # the risk agent keeps its lane
-    if veh.lc_target:
-      veh.lc_t += self.dt
-      veh.lat = -layouts.LANE_WIDTH * 0.5 * (1 - np.cos(np.pi * min(veh.lc_t / CUT_IN_DURATION,
-                                                                      1.0)))
-      if veh.lc_t >= CUT_IN_DURATION:
-        target = veh.lc_target
-        local = veh.s - veh.offsets[0]
-        veh.path = [target]
-        veh.offsets = [veh.s - local, veh.s - local + self.net.cum[target][-1]]
-        veh.lc_target, veh.lat, veh.lc_t = 0, 0.0, 0.0
-    elif self.script.dangerous and self._after() == 0:
-      veh.lc_target = self.net.lanes[veh.path[0]].right[0]
+    if self.risk_index < 0 or veh is not self.veh[self.risk_index] or veh.lc_target:
+      return super()._lane_change(veh, poses)            # a cut-in in progress: the simulator's
+    if self.script.family == 'cut_in' and self.script.dangerous and self._after() == 0:
+      veh.lc_target, veh.lc_sign, veh.lc_t = self.net.lanes[veh.path[0]].right[0], -1.0, 0.0
+      veh.lc_duration = CUT_IN_DURATION
+    # otherwise the risk agent keeps its lane (no random lane changes)
 
   def _ped_step(self, p, poses):
     if self.risk_index >= 0 or p is not self.ped[-1 - self.risk_index]:
@@ -281,12 +271,12 @@ def generate_risk_scene(family: str, seed: int, p: float, *, future_seed: int = 
     raise ValueError(f'risk: seed must be an integer >= 0, got {seed!r}')
   rng = np.random.default_rng([seed, 3])
   n_warm = int(round(warmup / dt))
-  lay, net, vehicles, peds, risk = _build(family, rng, seed, warmup + current_index * dt, dt)
+  lay, net, vehicles, peds, risk_index = _build(family, rng, seed, warmup + current_index * dt, dt)
   rng_past = np.random.default_rng([seed, 1])
   rng_future = rng_past if future_seed is None else np.random.default_rng([seed, 2, future_seed])
   now = n_warm + current_index
   sim = _RiskSimulator(net, vehicles, peds, dt, rng_past, rng_future,
-                       switch_step=now - 1, risk_index=risk,
+                       switch_step=now - 1, risk_index=risk_index,
                        script=draw_script(family, seed, p, future_seed), now=now)
   tracks = sim.run(n_warm, int(round(duration / dt)))          # [A, S, 10]
   return Scene.build(tracks=tracks, track_ids=np.arange(tracks.shape[0]), sdc_index=0, dt=dt,

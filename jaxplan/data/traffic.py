@@ -111,6 +111,7 @@ class Vehicle:
   lc_target: int = 0     # lane id being changed to (0: none)
   lc_t: float = 0.0
   lc_sign: float = 0.0
+  lc_duration: float = 4.0   # s a lane change takes
   committed: set = dataclasses.field(default_factory=set)
   accept: dict = dataclasses.field(default_factory=dict)   # zone -> accepted gap (s)
   ended: bool = False    # path ran off the map
@@ -345,8 +346,9 @@ class Simulator:
     dt = self.dt
     if veh.lc_target:
       veh.lc_t += dt
-      veh.lat = veh.lc_sign * 3.5 * 0.5 * (1 - np.cos(np.pi * min(veh.lc_t / 4.0, 1.0)))
-      if veh.lc_t >= 4.0:
+      veh.lat = veh.lc_sign * 3.5 * 0.5 * (1 - np.cos(np.pi * min(veh.lc_t / veh.lc_duration,
+                                                                  1.0)))
+      if veh.lc_t >= veh.lc_duration:
         k = self.lane_at(veh, veh.s)
         local = veh.s - veh.offsets[k]
         veh.path = [veh.lc_target]

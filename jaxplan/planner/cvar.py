@@ -120,8 +120,9 @@ def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_marg
       frame) the gap is at least (L_ev + L_sa) / 2 + follow_margin - its distance along the
       EV's heading (the frenet term's following distance; heading held constant in the
       gradient, so it asks to brake, not to swerve). Without it a plan that starts still
-      behind a stopped lead sees no gap at its first linearisation (the circles are > margin apart), steps
-      toward the speed limit and ends up through the lead, where the circles push it on.
+      behind a stopped lead sees no gap at its first linearisation (the circles are > margin
+      apart), steps toward the speed limit and ends up through the lead, where the circles
+      push it on.
 
   Returns:
     gaps [K, M] >= 0; 0 for padded samples and where no valid agent ahead is within reach.

@@ -66,7 +66,8 @@ def test_the_dangerous_mode_is_dangerous_and_the_safe_one_is_not(scenes, family)
     if family == 'lead_brake':                   # brakes to a stop / drives on
       assert _speed(a_d)[NOW + 1:].min() < 0.5 and _speed(a_s)[NOW + 1:].min() > 0.9 * v_now
     elif family == 'crossing':                   # keeps its speed through / brakes, yields
-      assert _speed(a_d)[NOW + 1:].min() > 0.99 * v_now and _speed(a_s)[NOW + 1:].min() < 0.9 * v_now
+      assert _speed(a_d)[NOW + 1:].min() > 0.99 * v_now
+      assert _speed(a_s)[NOW + 1:].min() < 0.9 * v_now
     elif family == 'cut_in':                     # ends in the EV's lane / stays in its own
       ev_y = danger.tracks[0, NOW, Y]
       assert abs(a_d[-1, Y] - ev_y) < 0.1 and abs(a_s[-1, Y] - a_s[NOW, Y]) < 1e-6

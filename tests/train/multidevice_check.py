@@ -38,11 +38,12 @@ def main(cache_dir):
   # The paper's gap model: with 'circles' (the configs' default) the two programs differ by 9e-6
   # in the planner cost, 1.3e-5 in the gradient norm and 1.07e-4 of the update in the
   # parameters at this initialisation (at 77311e2; 2.5e-3 in the gradient norm before the
-  # circles term's rewrite), while the prediction and DDPM terms agree to 1e-9. Most likely a discrete choice of the circles term
-  # flips between two float64 evaluations that only order operations differently (not yet
-  # identified: breaking exact ties of the closest circle pair by index changed no bit; the
-  # counted / in-path thresholds are the candidates left). The sharding itself is
-  # the same for either model: the planner runs per scene under the batch's sharding.
+  # circles term's rewrite), while the prediction and DDPM terms agree to 1e-9. Most likely a
+  # discrete choice of the circles term flips between two float64 evaluations that only order
+  # operations differently (not yet identified: breaking exact ties of the closest circle pair
+  # by index changed no bit; the counted / in-path thresholds are the candidates left). The
+  # sharding itself is the same for either model: the planner runs per scene under the batch's
+  # sharding.
   cfg.planner.safety = 'frenet'
   src = pipeline.make_source(cfg, 'train', progress=False)
   arrays = _f64(pipeline.stack([src[i % len(src)] for i in range(4)]))
