@@ -54,6 +54,13 @@ LEVERS = {
             {'train.ema_decay': 0.999}),
     'joint': ('pre-training, then the config\'s joint stage (the paper\'s recipe)',
               {'joint': True}),
+    'joint_energy': ('joint stage scoring 4 single-step samples by the energy score, the '
+                     'planner against all 4 with CVaR', {'joint': True,
+                                                         'train.joint_samples': 4,
+                                                         'train.prediction_score': 'energy'}),
+    'joint_l1_m4': ('joint stage with 4 single-step samples, each regressed onto the log '
+                    '(the paper\'s loss), the planner against all 4', {
+                        'joint': True, 'train.joint_samples': 4}),
     'joint_diverse': ('joint stage without L_pred and without planner gradients into the '
                       'predictor', {'joint': True, 'train.loss_weights.prediction': 0.0,
                                     'train.planner_grad_to_ev': False}),

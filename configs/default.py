@@ -139,6 +139,12 @@ def get_train_config() -> ml_collections.ConfigDict:
   # default keeps it so the short pre-training does not drift away from multi-step sampling.
   t.loss_weights = ml_collections.ConfigDict(dict(prediction=1.0, cost=1.0, planning=1.0,
                                                   denoise=1.0))
+  # Joint-stage samples and how L_pred scores them: the paper draws one single-step sample and
+  # regresses it onto the log ('l1', joint_samples 1), which rewards collapse onto the median;
+  # 'energy' scores M samples by the energy score (a proper scoring rule) and the planner
+  # plans against all M with CVaR, as at test time (jaxplan.train.step.joint_loss).
+  t.joint_samples = 1
+  t.prediction_score = 'l1'
   t.cost_scale = 1e-3         # L_cost = cost_scale * mean planner cost (DIPP: 1e-3 / rows)
   t.include_ev = True         # L_pred scores the EV's predicted trajectory too
   t.include_agents = True     # L_pred scores the surrounding agents (the paper)

@@ -40,6 +40,8 @@ PAPER = {
     'predictor.memory_stride': 1, 'predictor.steps_per_token': 1,
     # Sec. III (DIPP's safety term): the closest agent ahead in the route's Frenet corridor
     'planner.safety': 'frenet',
+    # Sec. III: L_pred regresses one single-step sample onto the log
+    'train.joint_samples': 1, 'train.prediction_score': 'l1',
 }
 # key -> why this config differs from the paper (also in the docstring above)
 DEVIATIONS = {
@@ -82,6 +84,8 @@ def paper_training(c):
   t.include_agents = True
   t.planner_grad_to_agents = True
   t.planner_grad_to_ev = True
+  t.joint_samples = 1           # one single-step sample regressed onto the log (Sec. III)
+  t.prediction_score = 'l1'
   t.learn_weights = True
   t.log_every = 100
   t.eval_every = 5000

@@ -43,6 +43,11 @@ def check_config(config, num_devices: int = None):
   for k in ('learn_weights', 'include_ev', 'include_agents', 'planner_grad_to_agents',
             'planner_grad_to_ev', 'ev_only'):
     _need(isinstance(t[k], bool), f'train.{k}', 'must be True or False', t[k])
+  _need(t.joint_samples >= 1, 'train.joint_samples', 'must be >= 1', t.joint_samples)
+  _need(t.prediction_score in ('l1', 'energy'), 'train.prediction_score',
+        "must be 'l1' (the paper's) or 'energy'", t.prediction_score)
+  _need(t.prediction_score != 'energy' or t.joint_samples >= 2, 'train.prediction_score',
+        "'energy' scores a set of samples: set train.joint_samples >= 2", t.prediction_score)
   _need(t.learning_rate > 0, 'train.learning_rate', 'must be > 0', t.learning_rate)
   _need(0 <= t.end_lr_factor <= 1, 'train.end_lr_factor', 'must be in [0, 1]', t.end_lr_factor)
   _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)

@@ -48,10 +48,59 @@ def prediction_loss(pred_states, future, future_valid, agents_valid, include_ev:
 
   Returns a scalar (0 when nothing is scored).
   """
+  valid = _scored_mask(future, future_valid, agents_valid, include_ev, include_agents)
+  return trajectory_loss(pred_states[..., :2], future[..., :2], valid)
+
+
+def _scored_mask(future, future_valid, agents_valid, include_ev, include_agents):
   scored = jnp.arange(future.shape[1]) == 0
   scored = jnp.where(scored, include_ev, include_agents)
-  valid = future_valid & agents_valid[:, :, -1:] & scored[None, :, None]
-  return trajectory_loss(pred_states[..., :2], future[..., :2], valid)
+  return future_valid & agents_valid[:, :, -1:] & scored[None, :, None]
+
+
+def _trajectory_norm(d, valid):
+  """Euclidean norm of a trajectory difference d [..., T, 2] over its valid steps [..., T]:
+  sqrt(mean over valid steps of |d_t|^2 + |d_T|^2 where the last step is valid), the last step
+  weighted once more as in `trajectory_loss`. +1e-6 inside the root keeps the gradient finite
+  where two samples coincide."""
+  v = valid.astype(d.dtype)
+  sq = jnp.sum(d * d, -1)
+  mean_sq = jnp.sum(sq * v, -1) / jnp.maximum(v.sum(-1), 1.0)
+  return jnp.sqrt(mean_sq + sq[..., -1] * v[..., -1] + 1e-6)
+
+
+def energy_prediction_loss(pred_states, future, future_valid, agents_valid,
+                           include_ev: bool = True, include_agents: bool = True):
+  """The energy score of M predicted samples against the logged future, per agent:
+
+      ES = 1/M sum_i ||X_i - y|| - 1/(2 M (M - 1)) sum_{i != j} ||X_i - X_j||
+
+  (Gneiting & Raftery 2007), ||.|| `_trajectory_norm` over the agent's valid steps, averaged
+  over the scored agents (the same agents `prediction_loss` scores). A proper scoring rule: its
+  expectation over the future given the past is minimised by the true conditional distribution,
+  while a loss on each sample alone (`prediction_loss`, the paper's) is minimised by collapsing
+  every sample onto the conditional median. With M = 1 it is the norm of the error.
+
+  Args:
+    pred_states: [B, M, A, T, >=2] predicted states (EV at agent 0).
+    future: [B, A, T, 5]; future_valid: [B, A, T]; agents_valid: [B, A, H].
+
+  Returns a scalar in metres (0 when nothing is scored).
+  """
+  valid = _scored_mask(future, future_valid, agents_valid, include_ev, include_agents)
+  x = pred_states[..., :2]
+  m = x.shape[1]
+  safe = lambda d: jnp.where(valid[:, None, ..., None], d, 0.0)
+  err = _trajectory_norm(safe(x - future[:, None, ..., :2]), valid[:, None])     # [B, M, A]
+  score = err.mean(1)
+  if m > 1:
+    pair = _trajectory_norm(jnp.where(valid[:, None, None, ..., None],
+                                      x[:, :, None] - x[:, None], 0.0),
+                            valid[:, None, None])                               # [B, M, M, A]
+    off = 1.0 - jnp.eye(m, dtype=pair.dtype)[None, :, :, None]
+    score = score - 0.5 * jnp.sum(pair * off, (1, 2)) / (m * (m - 1))
+  agent = jnp.any(valid, -1).astype(score.dtype)                                # [B, A]
+  return jnp.sum(score * agent) / jnp.maximum(agent.sum(), 1.0)
 
 
 def planning_loss(plan_states, ev_future, ev_future_valid):

@@ -37,7 +37,7 @@ def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, e
 
 def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0,
                include_ev=True, include_agents=True, planner_grad_to_agents=True,
-               planner_grad_to_ev=True, **unused):
+               planner_grad_to_ev=True, joint_samples=1, prediction_score='l1', **unused):
   """Returns (total, metrics) for one batch.
 
   loss_weights: mapping with prediction, cost, planning, denoise; L_cost = cost_scale * mean
@@ -52,7 +52,8 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   k_sample, k_denoise = jax.random.split(key)
   net = model.net
   enc = net.encode(params, batch)
-  actions = net.sample(params, enc, k_sample, num_samples=1, single_step=True)   # [B,1,A,T,5]
+  actions = net.sample(params, enc, k_sample, num_samples=joint_samples,
+                       single_step=True)                                         # [B,M,A,T,5]
   plan_actions = actions
   if not planner_grad_to_agents:
     plan_actions = plan_actions.at[:, :, 1:].set(jax.lax.stop_gradient(actions[:, :, 1:]))
@@ -60,9 +61,17 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
     plan_actions = plan_actions.at[:, :, :1].set(jax.lax.stop_gradient(actions[:, :, :1]))
   res, _ = model.plan(params, batch, plan_actions, model.train)
   states = diffusion.actions_to_states(enc.current[:, None], actions)
+  if prediction_score == 'energy':
+    pred = losses.energy_prediction_loss(states, batch.future, batch.future_valid,
+                                         batch.agents_valid, include_ev, include_agents)
+  elif prediction_score == 'l1':
+    pred = jnp.mean(jax.vmap(
+        lambda s: losses.prediction_loss(s, batch.future, batch.future_valid, batch.agents_valid,
+                                         include_ev, include_agents), 1)(states))
+  else:
+    raise ValueError(f"prediction_score must be 'l1' or 'energy', got {prediction_score!r}")
   terms = {
-      'prediction': losses.prediction_loss(states[:, 0], batch.future, batch.future_valid,
-                                           batch.agents_valid, include_ev, include_agents),
+      'prediction': pred,
       'cost': cost_scale * jnp.mean(res.cost),
       'planning': losses.planning_loss(res.states, batch.future[:, 0], batch.future_valid[:, 0]),
   }

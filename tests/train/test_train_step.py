@@ -203,3 +203,28 @@ def test_moving_average_of_the_weights_follows_the_parameters_and_is_what_gets_e
   with pytest.raises(ValueError, match='ema_decay'):
     jax.jit(make_train_step(model, tx, 'pretrain'))(state_lib.create(params, tx, 0, ema=True),
                                                     None)
+
+
+def test_energy_joint_stage_scores_all_samples(tiny):
+  """joint_samples = 3, prediction_score = 'energy': L_pred is the energy score of the three
+  single-step samples the predictor draws (from the first half of the step's key). (Forward
+  only: the gradient path is the M = 1 one tested above; the energy score's gradient at
+  coinciding samples is checked in test_losses.py.)"""
+  from jaxplan import diffusion
+  from jaxplan.train import losses
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  key = jax.random.key(4)
+
+  @jax.jit
+  def both(p):
+    _, metrics = joint_loss(m, p, b, key, LW, 1e-3, joint_samples=3, prediction_score='energy')
+    enc = m.net.encode(p, b)
+    actions = m.net.sample(p, enc, jax.random.split(key)[0], num_samples=3, single_step=True)
+    states = diffusion.actions_to_states(enc.current[:, None], actions)
+    return metrics, losses.energy_prediction_loss(states, b.future, b.future_valid,
+                                                  b.agents_valid)
+  metrics, want = both(p)
+  assert np.isfinite(float(metrics['loss']))
+  np.testing.assert_allclose(float(metrics['prediction_loss']), float(want), rtol=1e-4)
+  with pytest.raises(ValueError, match='prediction_score'):
+    joint_loss(m, p, b, key, LW, 1e-3, prediction_score='l2')
