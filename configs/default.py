@@ -193,6 +193,9 @@ def get_eval_config() -> ml_collections.ConfigDict:
       # the subset also run with reactive agents (log paths + IDM braking for the EV; beyond
       # the paper), and the IDM parameters (jaxplan.eval.reactive.IDMConfig)
       reactive=('ours',),
+      # episodes per method (log replay) animated as GIFs: the plan and the M samples at every
+      # step (evaluate.py writes <out>/gifs/closed_loop_<method>_<scenario>.gif); 0: none
+      gifs=1,
       idm=ml_collections.ConfigDict(dict(
           max_accel=2.0, comfort_decel=3.0, min_gap=2.0, headway=1.5, exponent=4.0,
           lookahead=40.0, lateral_margin=0.5))))

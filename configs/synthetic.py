@@ -56,4 +56,5 @@ def get_config(size: str = 'full'):
   c.eval.true_draw_scenes = 40  # every held-out scene's first window (10 draws each, cached)
   c.eval.closed_loop.num_scenes = 12
   c.eval.closed_loop.horizon = 10.0
+  c.eval.closed_loop.gifs = 2
   return c

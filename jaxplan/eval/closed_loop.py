@@ -13,7 +13,10 @@ which is where the time goes.
 
     results = simulate(plan_fn, scenes, fcfg, ClosedLoopConfig())
     plan_fn(batch, step) -> [B, T, >=3] EV-frame plan (numpy or jax) at simulation step `step`
-    (0, 1, ...); `model_plan_fn` makes one that draws fresh samples at every step.
+    (0, 1, ...); `model_plan_fn` makes one that draws fresh samples at every step. A plan_fn may
+    also return (plan, predictions [B, M, A, T, >=2]); with `record=n` the first n episodes then
+    keep every step's plan, samples and agents in the world frame (`frames`, for
+    `figures.episode_gif`).
 """
 import dataclasses
 
@@ -27,7 +30,7 @@ from jaxplan.geometry import box_corners, boxes_overlap
 from jaxplan.eval import metrics as M
 from jaxplan.eval.baselines import jitted_method
 from jaxplan.eval.reactive import IDMConfig, init_agents, step_agents
-from jaxplan.scene import HEADING, LENGTH, VALID, VX, VY, WIDTH, X, Y, wrap_angle
+from jaxplan.scene import HEADING, LENGTH, TYPE, VALID, VX, VY, WIDTH, X, Y, wrap_angle
 
 L2_STEPS = {'3s': 29, '5s': 49, '10s': 99}
 
@@ -73,10 +76,23 @@ def _collides(tracks, ev, t):
   return bool(np.any(hit)), bool(np.any(hit & ahead))
 
 
+def _frame_record(sim, t, frame, plan, predictions):
+  """One recorded step in the world frame: the plan [T, 2], the samples [M, A, T, 2] (or None),
+  the agents' rows of the simulated tracks at step t [N, 7] (x, y, heading, length, width,
+  valid, type)."""
+  rec = {'step': t, 'plan': frame.to_world(plan[:, :2]),
+         'agents': sim.tracks[:, t, [X, Y, HEADING, LENGTH, WIDTH, VALID, TYPE]].copy()}
+  if predictions is not None:
+    p = predictions[..., :2]
+    rec['samples'] = frame.to_world(p.reshape(-1, 2)).reshape(p.shape)
+  return rec
+
+
 def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
-             progress: bool = False):
+             progress: bool = False, record: int = 0):
   """Runs every scene in closed loop; returns a list of per-scenario dicts (metrics and the
-  simulated / logged EV trajectories)."""
+  simulated / logged EV trajectories; for the first `record` scenes also 'frames', one record per
+  simulated step: see `_frame_record`)."""
   preps = [prepare(s, fcfg) for s in scenes]
   sims = [dataclasses.replace(s, tracks=s.tracks.copy()) for s in scenes]
   t0s = [s.current_index for s in scenes]
@@ -88,6 +104,7 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
   last = [None] * len(scenes)
   reactive = [init_agents(s, t0, cfg.idm) if cfg.agents == 'idm' else []
               for s, t0 in zip(scenes, t0s)]
+  frames = [[] for _ in range(min(record, len(scenes)))]
   for k in tqdm(range(steps), desc='closed loop', disable=not progress):
     active = [i for i, st in enumerate(status) if st == 'running']
     if not active:
@@ -98,12 +115,17 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         last[i] = make_sample(sim, t0s[i] + k, fcfg, preps[i], local_map=cfg.local_map,
                               partial_future=True)
       samples.append(last[i])
-    plan = np.asarray(jax.device_get(plan_fn(collate(samples), k)))
+    out = jax.device_get(plan_fn(collate(samples), k))
+    plan, preds = (out if isinstance(out, tuple) else (out, None))
+    plan = np.asarray(plan)
     for i in active:
       sim, t = sims[i], t0s[i] + k
       ev = sim.sdc_index
       row = sim.tracks[ev, t]
       frame = Frame(row[X], row[Y], row[HEADING])
+      if i < len(frames):
+        frames[i].append(_frame_record(sim, t, frame, plan[i],
+                                       None if preds is None else np.asarray(preds[i])))
       p = plan[i, 0]
       xy = frame.to_world(p[None, :2])[0]
       heading = wrap_angle(row[HEADING] + p[2])
@@ -128,8 +150,11 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         status[i] = 'off_route'
       elif t + 1 >= ends[i]:
         status[i] = 'horizon'
-  return [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i], ahead[i],
-                   cfg.brake_decel, ends[i]) for i in range(len(scenes))]
+  eps = [_episode(scenes[i], sims[i], t0s[i], stop_step[i], status[i], ahead[i],
+                  cfg.brake_decel, ends[i]) for i in range(len(scenes))]
+  for ep, fr in zip(eps, frames):
+    ep['frames'] = fr
+  return eps
 
 
 def braking_drives_into(sim, t0, stop, brake_decel):
@@ -219,11 +244,17 @@ def confidence(episodes) -> dict:
   return out
 
 
-def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps):
+def model_plan_fn(model, params, method_fn, key, num_samples, ddim_steps,
+                  with_predictions: bool = False):
   """A jitted plan_fn for `simulate`: (batch, step) -> EV plan [B, T, >=3] of a
   jaxplan.eval.baselines method, with the key fold_in(key, step): every re-plan draws fresh
-  samples (one fixed key would re-use the same noise at every step), and a run is repeatable."""
+  samples (one fixed key would re-use the same noise at every step), and a run is repeatable.
+  with_predictions: return (plan, the method's predictions [B, M, A, T, >=2]) instead (for
+  `simulate(..., record=n)`; methods without predictions give None)."""
   import jax.numpy as jnp
   f = jitted_method(model, method_fn, num_samples, ddim_steps)
-  return lambda batch, step: f(params, jax.tree.map(jnp.asarray, batch),
-                               jax.random.fold_in(key, step)).plan
+
+  def plan_fn(batch, step):
+    o = f(params, jax.tree.map(jnp.asarray, batch), jax.random.fold_in(key, step))
+    return (o.plan, o.predictions) if with_predictions else o.plan
+  return plan_fn

@@ -74,3 +74,62 @@ def episode_strip(scene, ep, path, frames: int = 4):
   fig.savefig(path, dpi=80)
   plt.close(fig)
   return path
+
+
+def episode_gif(scene, ep, path, stride: int = 2, radius: float = 40.0, dpi: int = 60,
+                title: str = ''):
+  """An animated GIF of one recorded closed-loop episode (`simulate(..., record=n)`): at every
+  `stride`-th simulated step the lanes and crosswalks, the agents as simulated (boxes), the M
+  predicted futures of the surrounding agents (purple) and of the EV (pink), the plan (red), the
+  EV's path so far and the logged one (dashed). 10 / stride frames per simulated second,
+  played in real time. Returns `path`."""
+  from matplotlib import animation
+  from matplotlib.patches import Polygon
+  from jaxplan.scene import PEDESTRIAN
+  frames = ep.get('frames') or []
+  if not frames:
+    raise ValueError(f'{scene.scenario_id}: the episode has no recorded frames (simulate with '
+                     'record > 0)')
+  frames = frames[::stride]
+  fig, ax = plt.subplots(figsize=(5, 5))
+  ev_index = scene.sdc_index
+  log = ep['log']
+
+  def draw(i):
+    fr = frames[i]
+    ax.clear()
+    for lane in scene.lanes:
+      p = lane.polyline
+      ax.plot(p[:, 0], p[:, 1], color='0.8', lw=0.8, zorder=1)
+    for cw in scene.crosswalks:
+      ax.add_patch(Polygon(cw, closed=True, facecolor='none', edgecolor='0.5', hatch='///',
+                           lw=0.4, zorder=2))
+    ax.plot(log[:, 0], log[:, 1], color='k', ls='--', lw=1.0, zorder=3)
+    k = fr['step'] - scene.current_index
+    traj = ep['traj'][:k + 1]
+    ax.plot(traj[:, 0], traj[:, 1], color='#c44e52', lw=1.8, zorder=6)
+    if 'samples' in fr:
+      for m in range(fr['samples'].shape[0]):
+        for a in range(fr['samples'].shape[1]):
+          c = '#e8a0bf' if a == 0 else '#8172b2'
+          ax.plot(fr['samples'][m, a, :, 0], fr['samples'][m, a, :, 1], color=c, lw=0.6,
+                  alpha=0.5, zorder=4)
+    ax.plot(fr['plan'][:, 0], fr['plan'][:, 1], color='#c44e52', lw=2.2, zorder=7)
+    for a, row in enumerate(fr['agents']):
+      if row[5] < 0.5:
+        continue
+      color = '#c44e52' if a == ev_index else ('#55a868' if row[6] == PEDESTRIAN else '#4c72b0')
+      _draw_box(ax, box_corners(row[0], row[1], row[2], row[3], row[4]), color, zorder=8)
+    ev = fr['agents'][ev_index]
+    ax.set_xlim(ev[0] - radius, ev[0] + radius)
+    ax.set_ylim(ev[1] - radius, ev[1] + radius)
+    ax.set_aspect('equal')
+    ax.tick_params(labelsize=6)
+    ax.set_title(f'{title}{scene.scenario_id}  t = {k * scene.dt:.1f} s  ({ep["status"]})',
+                 fontsize=8)
+
+  anim = animation.FuncAnimation(fig, draw, frames=len(frames))
+  anim.save(path, writer=animation.PillowWriter(fps=max(1, round(1 / (scene.dt * stride)))),
+            dpi=dpi)
+  plt.close(fig)
+  return path

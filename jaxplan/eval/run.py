@@ -174,17 +174,20 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
     parts[kind] = {}
     for name in names:
       m_model, method, m = resolve(config, model, name)
+      gifs = c.get('gifs', 0) if kind == 'closed_loop' else 0
       plan_fn = cl.model_plan_fn(m_model, params, baselines.METHODS[method], key, m,
-                                 config.eval.ddim_steps)
+                                 config.eval.ddim_steps, with_predictions=gifs > 0)
       t0 = time.perf_counter()
-      eps = cl.simulate(plan_fn, scenes, fcfg, run_cfg, progress=progress)
+      eps = cl.simulate(plan_fn, scenes, fcfg, run_cfg, progress=progress, record=gifs)
       speed[f'{kind}/{name}'] = len(scenes) / (time.perf_counter() - t0)
+      if gifs:
+        _episode_gifs(scenes, eps[:gifs], name, os.path.join(out, 'gifs'))
       if kind == 'closed_loop':
         episodes[name] = eps
       parts[kind][name] = cl.confidence(eps)
       with open(os.path.join(out, f'{kind}_{name}.json'), 'w') as f:
-        json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log')} for e in eps], f,
-                  indent=1)
+        json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log', 'frames')}
+                   for e in eps], f, indent=1)
     if not names:
       continue
     agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'
@@ -195,6 +198,15 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
     if progress:
       print(f'\nClosed loop, {agents} (Table IV; mean ± 95% CI)\n' + table4)
   return parts, speed, episodes, scenes
+
+
+def _episode_gifs(scenes, episodes, name, folder):
+  """<folder>/closed_loop_<name>_<scenario>.gif for each recorded episode."""
+  from jaxplan.eval import figures
+  os.makedirs(folder, exist_ok=True)
+  return [figures.episode_gif(sc, ep, os.path.join(folder, f'closed_loop_{name}_'
+                                                   f'{sc.scenario_id}.gif'), title=f'{name}: ')
+          for sc, ep in zip(scenes, episodes)]
 
 
 def rerun_closed_loop(config, workdir: str, kinds, ablations=None, progress: bool = True,

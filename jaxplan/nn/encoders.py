@@ -164,3 +164,12 @@ class VectorMapEncoder(_Common):
 
 
 ENCODERS = {'graph': SceneEncoder, 'vector': VectorMapEncoder}
+
+
+def register_encoder(name: str, cls) -> None:
+  """Adds a scene encoder under `name` (then `predictor.encoder = name` in a config picks it);
+  refuses duplicates. cls(dim, heads, gat_layers, *, rngs) is an nnx.Module whose
+  __call__(batch) returns (O [B, A, H, D], agent_mask [B, A]), like SceneEncoder."""
+  if name in ENCODERS:
+    raise KeyError(f'encoder {name!r} already registered; known: {sorted(ENCODERS)}')
+  ENCODERS[name] = cls

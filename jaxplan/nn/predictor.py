@@ -12,7 +12,7 @@ Inside, the Flax NNX modules are split once (`nnx.split`) into a static graphdef
 state; every function merges them, so jit, vmap and grad see pure functions of `params`.
 """
 import dataclasses
-from typing import NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -102,6 +102,12 @@ class Predictor:
   graphdef: nnx.GraphDef
   cfg: PredictorConfig
   horizon: int
+  # Optional replacement of the multi-step sampler (default: DDIM with cfg.ddim_steps, cfg.eta):
+  # sampler(denoise_fn, schedule, shape, key) -> x0 [shape] (normalised actions), denoise_fn(x_k,
+  # k [B]) -> x0_hat. Swap it with dataclasses.replace(net, sampler=fn) and every evaluation
+  # that calls `sample` uses it (examples/swap_sampler.py). Training's single-step sample is
+  # unaffected.
+  sampler: Optional[Callable] = None
 
   def _net(self, params):
     return nnx.merge(self.graphdef, params)
@@ -160,6 +166,8 @@ class Predictor:
     def one(k):
       if single_step:
         return diffusion.single_step_sample(den, self.schedule, shape, k, clip=self.cfg.clip)
+      if self.sampler is not None:
+        return self.sampler(den, self.schedule, shape, k)
       return diffusion.ddim_sample(den, self.schedule, shape, k,
                                    num_steps=num_steps or self.cfg.ddim_steps,
                                    eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip)

@@ -91,3 +91,38 @@ def test_leaving_the_route_stops_the_episode():
     return out
   (e,) = simulate(veer, [_lead_vehicle_scene()], FCFG, ClosedLoopConfig())
   assert e['status'] == 'off_route' and e['steps'] == 6               # 6 m > 5 m from the lane
+
+
+def test_recorded_frames_are_in_the_world_frame_and_animate(tmp_path):
+  """record = 1: each step keeps the plan, the samples and the agents in the world frame. With
+  the log as the plan and the logged futures as the one 'sample', the recorded plan and samples
+  are the log's own future positions, the agents' rows the log's; the GIF has a frame per
+  stride-th step."""
+  from PIL import Image
+
+  from jaxplan.eval.figures import episode_gif
+  from jaxplan.scene import VALID, X, Y
+
+  def with_samples(batch, step=0):
+    return np.asarray(batch.future[:, 0]), np.asarray(batch.future)[:, None]
+
+  sc = generate_scene(0)
+  e0, e1 = simulate(with_samples, [sc, generate_scene(1)], FCFG, ClosedLoopConfig(horizon=1.0),
+                    record=1)
+  assert 'frames' not in e1 and len(e0['frames']) == e0['steps'] == 10
+  tr = sc.tracks
+  for fr in e0['frames']:
+    t = fr['step']
+    ev = sc.sdc_index
+    np.testing.assert_allclose(fr['plan'], tr[ev, t + 1:t + 51][:, [X, Y]], atol=1e-3)
+    np.testing.assert_allclose(fr['agents'][:, :2], tr[:, t][:, [X, Y]], atol=1e-6)
+    # sample agent a (the window's a-th nearest) is some logged agent: its future matches one
+    logged = tr[:, t + 1:t + 51][..., [X, Y]]                          # [N, 50, 2]
+    ok = tr[:, t + 1:t + 51, VALID] > 0.5
+    s = fr['samples'][0, 1]                                            # the nearest agent
+    err = np.where(ok[..., None], np.abs(logged - s[None]), 0.0).max((1, 2))
+    assert err.min() < 1e-3
+  path = episode_gif(sc, e0, str(tmp_path / 'ep.gif'), stride=2)
+  assert Image.open(path).n_frames == 5
+  with pytest.raises(ValueError, match='no recorded frames'):
+    episode_gif(sc, e1, str(tmp_path / 'none.gif'))

@@ -24,6 +24,9 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
             'open_loop_ours.csv', 'results.json',
             'fig5_scenarios.png', 'fig6_closed_loop_ours.png', 'closed_loop_strip_ours.png'):
     assert (tmp_path / f).exists(), f
+  # the first gifs episodes of each closed-loop method, animated (plan and samples per step)
+  gifs = sorted(os.listdir(tmp_path / 'gifs'))
+  assert len(gifs) == cfg.eval.closed_loop.gifs and gifs[0].startswith('closed_loop_ours_')
   md = (tmp_path / 'open_loop.md').read_text()
   assert 'Collision %' in md and 'minADE m' in md and '| ours |' in md
   with open(tmp_path / 'open_loop_ours.csv') as f:
