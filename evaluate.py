@@ -3,6 +3,8 @@
   python evaluate.py --config configs/default.py --workdir runs/default
   python evaluate.py --config configs/default.py --workdir runs/default --ablation dipp,ctrv,m20
   python evaluate.py ... --noclosed_loop
+  python evaluate.py ... --noopen_loop --closed_loop_source womd --input 'WOMD/validation/*'
+  python evaluate.py ... --noopen_loop --closed_loop_source av2 --input 'AV2/val/*'
 
 Writes workdir/eval/: per-sample CSVs, open_loop.md, closed_loop.md, results.json and figures.
 Known ablations: ours, dipp, il, il_prediction, ctrv, no_init, oracle, swap_weights, m5, m10,
@@ -21,6 +23,11 @@ flags.DEFINE_string('ablation', '', 'comma-separated ablations (default: config.
 flags.DEFINE_bool('closed_loop', True, 'also run the closed-loop simulation')
 flags.DEFINE_string('out', None, 'output folder (default: workdir/eval)')
 flags.DEFINE_enum('checkpoint', 'latest', ['latest', 'best'], 'which checkpoint to evaluate')
+flags.DEFINE_bool('open_loop', True, 'run the open-loop evaluation on the val split')
+flags.DEFINE_enum('closed_loop_source', None, ['synthetic', 'womd', 'av2'],
+                  'closed-loop scenes (default: config.eval.closed_loop.source)')
+flags.DEFINE_string('input', None, 'womd: a glob of Scenario TFRecord files; av2: a glob of '
+                    'scenario directories (config.eval.closed_loop.input)')
 flags.mark_flags_as_required(['config', 'workdir'])
 
 
@@ -31,10 +38,15 @@ def main(argv):
   from jaxplan.train.checkpoint import CheckpointError
   from jaxplan.train.config_check import ConfigError, check_config
   try:
-    check_config(FLAGS.config)
+    config = FLAGS.config
+    if FLAGS.closed_loop_source is not None:
+      config.eval.closed_loop.source = FLAGS.closed_loop_source
+    if FLAGS.input is not None:
+      config.eval.closed_loop.input = FLAGS.input
+    check_config(config)
     abl = [a for a in FLAGS.ablation.split(',') if a] or None
-    evaluate(FLAGS.config, FLAGS.workdir, abl, FLAGS.closed_loop, FLAGS.out,
-             checkpoint=FLAGS.checkpoint)
+    evaluate(config, FLAGS.workdir, abl, FLAGS.closed_loop, FLAGS.out,
+             checkpoint=FLAGS.checkpoint, open_loop=FLAGS.open_loop)
   except (ConfigError, FileNotFoundError, ValueError, CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     sys.exit(2)

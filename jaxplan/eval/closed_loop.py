@@ -62,18 +62,19 @@ def _route_distance(xy, line):
 
 def _collides(tracks, ev, t):
   """(EV (row ev) at step t overlaps any other valid agent at step t, one of those agents'
-  centres is ahead of the EV's centre along its heading: the EV drove into it)."""
+  centres is ahead of the EV's centre along its heading: the EV drove into it, the [N] mask of
+  the agents tested)."""
   ok = tracks[:, t, VALID] > 0.5
   ok[ev] = False
   if not ok.any():
-    return False, False
+    return False, False, ok
   r = tracks[ok, t]
   e = tracks[ev, t]
   eb = box_corners(e[X], e[Y], e[HEADING], e[LENGTH], e[WIDTH])
   ob = box_corners(r[:, X], r[:, Y], r[:, HEADING], r[:, LENGTH], r[:, WIDTH])
   hit = boxes_overlap(eb[None], ob)
   ahead = (r[:, X] - e[X]) * np.cos(e[HEADING]) + (r[:, Y] - e[Y]) * np.sin(e[HEADING]) > 0
-  return bool(np.any(hit)), bool(np.any(hit & ahead))
+  return bool(np.any(hit)), bool(np.any(hit & ahead)), ok
 
 
 def _frame_record(sim, t, frame, plan, predictions):
@@ -105,6 +106,8 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
   reactive = [init_agents(s, t0, cfg.idm) if cfg.agents == 'idm' else []
               for s, t0 in zip(scenes, t0s)]
   frames = [[] for _ in range(min(record, len(scenes)))]
+  # per scene, the agents the EV was tested against at some simulated step (every valid one)
+  checked = [np.zeros(s.tracks.shape[0], bool) for s in scenes]
   for k in tqdm(range(steps), desc='closed loop', disable=not progress):
     active = [i for i, st in enumerate(status) if st == 'running']
     if not active:
@@ -143,7 +146,8 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
       nxt[VALID] = 1.0
       stop_step[i] = t + 1
       step_agents(reactive[i], sim.tracks, t, ev, sim.dt, cfg.idm)
-      hit, ahead[i] = _collides(sim.tracks, ev, t + 1)
+      hit, ahead[i], tested = _collides(sim.tracks, ev, t + 1)
+      checked[i] |= tested
       if hit:
         status[i] = 'collision'
       elif _route_distance(xy, preps[i].route_line) > cfg.off_route:
@@ -154,6 +158,8 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                   cfg.brake_decel, ends[i]) for i in range(len(scenes))]
   for ep, fr in zip(eps, frames):
     ep['frames'] = fr
+  for ep, c in zip(eps, checked):
+    ep['checked_agents'] = int(c.sum())
   return eps
 
 

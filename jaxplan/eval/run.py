@@ -79,23 +79,65 @@ def true_distribution(config, model, params, src, key, progress: bool = False):
   return ci
 
 
+CLOSED_LOOP_SOURCES = ('synthetic', 'womd', 'av2')
+
+
+def _real_scenes(source: str, pattern: str, history: int):
+  """Raw WOMD / AV2 scenarios matching `pattern`, each starting at its first step with a full
+  `history` (the logged current index where that is later); scenarios too short to simulate a
+  step from there are refused by name."""
+  import glob as glob_lib
+  paths = sorted(glob_lib.glob(pattern))
+  if not paths:
+    raise FileNotFoundError(f'eval.closed_loop.input: no {source} input matches {pattern!r}')
+  scenes = []
+  if source == 'womd':
+    from jaxplan.data.womd import load_womd
+    for p in paths:
+      scenes.extend(load_womd(p))
+  else:
+    from jaxplan.data.av2 import load_av2
+    scenes = [load_av2(p) for p in paths]
+  out = []
+  for sc in scenes:
+    t0 = max(sc.current_index, history - 1)
+    if t0 + 1 >= sc.num_steps:
+      raise ValueError(f'{sc.scenario_id}: {sc.num_steps} steps, too short for a closed loop '
+                       f'after {history} history steps')
+    out.append(dataclasses.replace(sc, current_index=t0))
+  return out
+
+
 def closed_loop_scenes(config):
-  from jaxplan.data.synthetic import generate_scene
+  """The closed-loop scenes of config.eval.closed_loop (its `source`: synthetic or raw real)."""
   c = config.eval.closed_loop
+  source = c.get('source', 'synthetic')
+  if source not in CLOSED_LOOP_SOURCES:
+    raise ValueError(f'eval.closed_loop.source must be one of {CLOSED_LOOP_SOURCES}, '
+                     f'got {source!r}')
+  if source != 'synthetic':
+    return _real_scenes(source, c.input, config.data.history)
+  from jaxplan.data.synthetic import generate_scene
   kw = dict(config.data.synthetic)
   kw['duration'] = c.duration
   return [generate_scene(c.seed + i, **kw) for i in range(c.num_scenes)]
 
 
 def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out: str = None,
-             progress: bool = True, model_params=None, checkpoint: str = 'latest'):
+             progress: bool = True, model_params=None, checkpoint: str = 'latest',
+             open_loop: bool = True):
   """Runs the ablations; writes CSVs, tables (markdown) and figures to `out`
   (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci},
-  'closed_loop_idm': {name: ci} (reactive agents), ...}."""
+  'closed_loop_idm': {name: ci} (reactive agents), ...}. open_loop=False runs the closed loop
+  alone (e.g. on real scenarios: config.eval.closed_loop.source)."""
   from jaxplan.train.checkpoint import load_trained
   ablations = tuple(ablations or config.eval.ablations)
   for a in ablations:
     check_ablation(a)
+  if not (open_loop or closed_loop):
+    raise ValueError('nothing to evaluate: both the open and the closed loop are off')
+  # the closed-loop scenes first: a bad glob or scenario fails before any model is loaded
+  scenes = closed_loop_scenes(config) if closed_loop else []
   out = out or os.path.join(workdir, 'eval')
   os.makedirs(out, exist_ok=True)
   src = pipeline.make_source(config, 'val', progress=progress)
@@ -109,7 +151,7 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   key = jax.random.key(config.seed + 7)
   res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'closed_loop_idm': {}, 'speed': {}}
   per_sample = {}
-  for name in ablations:
+  for name in (ablations if open_loop else ()):
     m_model, method, m = resolve(config, model, name)
     fn = ol.make_evaluate_fn(m_model, m, config.eval.ddim_steps, method)
     t0 = time.perf_counter()
@@ -121,12 +163,13 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     per_sample[name] = rows
     ol.write_csv(rows, os.path.join(out, f'open_loop_{name}.csv'))
     res['open_loop'][name] = ol.confidence(rows)
-  table3 = ol.table3(res['open_loop'])
-  with open(os.path.join(out, 'open_loop.md'), 'w') as f:
-    f.write(f'# Open loop ({len(src)} held-out samples, checkpoint step {step})\n\n' + table3)
-  if progress:
-    print('\nOpen loop (Table III; mean ± 95% CI)\n' + table3)
-  truth = true_distribution(config, model, params, src, key, progress)
+  if open_loop:
+    table3 = ol.table3(res['open_loop'])
+    with open(os.path.join(out, 'open_loop.md'), 'w') as f:
+      f.write(f'# Open loop ({len(src)} held-out samples, checkpoint step {step})\n\n' + table3)
+    if progress:
+      print('\nOpen loop (Table III; mean ± 95% CI)\n' + table3)
+  truth = true_distribution(config, model, params, src, key, progress) if open_loop else None
   if truth is not None:
     res['true_distribution'] = truth
     table = dist_lib.table(truth)
@@ -139,11 +182,11 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   if closed_loop:
     kinds = ('closed_loop', 'closed_loop_idm')
     parts, speed, episodes, res['scenes'] = closed_loop_runs(config, model, params, key, ablations,
-                                                             out, kinds, progress)
+                                                             out, kinds, progress, scenes)
     res.update(parts)
     res['speed'].update(speed)
-  res['figures'] = _figures(config, model, params, src, key, out, episodes,
-                            res.get('scenes', []))
+  res['figures'] = _figures(config, model, params, src if open_loop else [], key, out,
+                            episodes, res.get('scenes', []))
   with open(os.path.join(out, 'results.json'), 'w') as f:
     json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'closed_loop_idm',
                                    'speed', 'true_distribution') if k in res}, f, indent=1)
@@ -151,7 +194,8 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
 
 
 def closed_loop_runs(config, model, params, key, ablations, out: str,
-                     kinds=('closed_loop', 'closed_loop_idm'), progress: bool = True):
+                     kinds=('closed_loop', 'closed_loop_idm'), progress: bool = True,
+                     scenes=None):
   """Closed-loop simulations on config's held-out scenes: 'closed_loop' (log replay, the
   ablations in config.eval.closed_loop.ablations) and 'closed_loop_idm' (reactive agents, those
   in .reactive). Writes per-episode JSON and a table per kind to `out`.
@@ -159,7 +203,7 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
   Returns ({kind: {name: ci}}, {'<kind>/<name>': scenes/s}, {name: log-replay episodes}, scenes).
   """
   c = config.eval.closed_loop
-  scenes = closed_loop_scenes(config)
+  scenes = closed_loop_scenes(config) if scenes is None else scenes
   fcfg = FeatureConfig.from_config(config.data)
   ccfg = cl.ClosedLoopConfig(horizon=c.horizon, off_route=c.off_route,
                              local_map=model.net.cfg.encoder == 'vector',
@@ -193,7 +237,9 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
     agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'
     table4 = ol.table3(parts[kind], cl.TABLE4)
     with open(os.path.join(out, f'{kind}.md'), 'w') as f:
-      f.write(f'# Closed loop ({len(scenes)} held-out scenes, {ccfg.horizon} s, {agents})\n\n'
+      where = ('held-out synthetic scenes' if c.get('source', 'synthetic') == 'synthetic'
+               else f'{c.source} scenarios from {c.input}')
+      f.write(f'# Closed loop ({len(scenes)} {where}, {ccfg.horizon} s, {agents})\n\n'
               + table4)
     if progress:
       print(f'\nClosed loop, {agents} (Table IV; mean ± 95% CI)\n' + table4)

@@ -77,6 +77,13 @@ def check_config(config, num_devices: int = None):
     _need(bool(i.val_dir), 'input.val_dir', 'is required when input.source is "shards"', i.val_dir)
   e = config.eval
   _need(e.batch_size > 0, 'eval.batch_size', 'must be > 0', e.batch_size)
+  cl = e.closed_loop
+  _need(cl.get('source', 'synthetic') in ('synthetic', 'womd', 'av2'), 'eval.closed_loop.source',
+        "must be 'synthetic', 'womd' or 'av2'", cl.get('source'))
+  _need(cl.get('source', 'synthetic') == 'synthetic' or bool(cl.get('input')),
+        'eval.closed_loop.input', 'a glob of raw scenarios is required for a real source '
+        '(evaluate.py --input)', cl.get('input'))
+  _need(cl.get('gifs', 0) >= 0, 'eval.closed_loop.gifs', 'must be >= 0', cl.get('gifs'))
   _need(e.num_samples >= 1, 'eval.num_samples', 'must be >= 1', e.num_samples)
   _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
   _need(e.get('true_draws', 0) == 0 or e.true_draws >= 2, 'eval.true_draws',

@@ -1,10 +1,12 @@
 """The evaluation driver end to end at tiny size: tables, CSVs and figures are written and the
 numbers in them are the per-sample metrics' means."""
 import csv
+import glob
 import json
 import os
 
 import numpy as np
+import pytest
 
 from jaxplan.eval.run import evaluate, rerun_closed_loop
 
@@ -121,3 +123,73 @@ def test_fixed_weights_is_a_trained_model_not_a_test_time_swap(tiny):
   with pytest.raises(ValueError, match='learn_weights=False'):
     check_ablation('fixed_weights')
   check_ablation('swap_weights')
+
+
+REAL = os.path.join(os.path.dirname(__file__), '..', '..', '..', 'shared', 'data', 'real')
+
+
+@pytest.mark.skipif(not os.path.isdir(REAL), reason='../shared/data/real absent')
+def test_closed_loop_on_raw_womd_and_av2_scenarios(tiny, tmp_path):
+  """The closed loop on the shared raw WOMD and AV2 samples, through evaluate() (what
+  evaluate.py --noopen_loop --closed_loop_source ... --input ... runs): agents that appear
+  mid-episode, invalid states and real lanes crash nothing, every recorded plan is finite, the
+  tables have their columns, and every agent valid at a simulated step was checked for
+  collision."""
+  from jaxplan.eval.run import closed_loop_scenes
+  from jaxplan.scene import VALID
+  cases = {'womd': os.path.join(REAL, 'waymo', 'motion_data_one_scenario.tfrecord'),
+           'av2': os.path.join(REAL, 'av2', '*-*-*')}
+  for source, pattern in cases.items():
+    cfg = tiny['cfg'].copy_and_resolve_references()
+    c = cfg.eval.closed_loop
+    c.source, c.input, c.horizon, c.ablations, c.reactive = source, pattern, 1.0, ('ours',), ()
+    out = tmp_path / source
+    res = evaluate(cfg, str(tmp_path), ablations=('ours',), out=str(out), progress=False,
+                   model_params=(tiny['model'], tiny['params']), open_loop=False)
+    (sc,) = res['scenes']
+    if source == 'womd':
+      from jaxplan.data.womd import load_womd
+      (raw,) = list(load_womd(pattern))
+    else:
+      from jaxplan.data.av2 import load_av2
+      raw = load_av2(glob.glob(pattern)[0])
+    # the simulation starts at the first step with a full history, or the logged "now"
+    assert sc.current_index == max(cfg.data.history - 1, raw.current_index)
+    ep = res['closed_loop']['ours']
+    assert ep['success'][2] == 1 and ep['progress'][2] == 1
+    md = (out / 'closed_loop.md').read_text()
+    assert f'{source} scenarios' in md and 'Success %' in md and 'Progress m' in md
+    (gif,) = os.listdir(out / 'gifs')
+    saved = json.loads((out / 'closed_loop_ours.json').read_text())[0]
+    steps = saved['steps']
+    assert steps >= 1 and np.isfinite(saved['progress'])
+    valid = sc.tracks[:, sc.current_index + 1:sc.current_index + steps + 1, VALID] > 0.5
+    valid[sc.sdc_index] = False
+    assert saved['checked_agents'] == int(valid.any(1).sum()) > 0
+  # the recorded plans themselves: finite at every step (the GIF's frames)
+  from jaxplan.eval import baselines, closed_loop as cl
+  from jaxplan.data.features import FeatureConfig
+  import jax
+  fn = cl.model_plan_fn(tiny['model'], tiny['params'], baselines.METHODS['ours'],
+                        jax.random.key(0), cfg.eval.num_samples, cfg.eval.ddim_steps,
+                        with_predictions=True)
+  (e,) = cl.simulate(fn, closed_loop_scenes(cfg), FeatureConfig.from_config(cfg.data),
+                     cl.ClosedLoopConfig(horizon=0.5), record=1)
+  assert len(e['frames']) == e['steps'] and all(np.isfinite(f['plan']).all() for f in e['frames'])
+  with pytest.raises(FileNotFoundError, match='no av2 input matches'):
+    cfg.eval.closed_loop.input = str(tmp_path / 'nothing-*')
+    closed_loop_scenes(cfg)
+
+
+def test_evaluate_cli_names_a_bad_closed_loop_input(tmp_path):
+  import subprocess
+  import sys
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  base = [sys.executable, 'evaluate.py', '--config', 'configs/synthetic.py:smoke', '--workdir',
+          str(tmp_path), '--noopen_loop']
+  r = subprocess.run(base + ['--closed_loop_source', 'av2', '--input', str(tmp_path / 'no-*')],
+                     cwd=root, capture_output=True, text=True)
+  assert r.returncode == 2 and 'no av2 input matches' in r.stderr, r.stderr[-2000:]
+  r = subprocess.run(base + ['--closed_loop_source', 'womd'], cwd=root, capture_output=True,
+                     text=True)
+  assert r.returncode == 2 and 'eval.closed_loop.input' in r.stderr, r.stderr[-2000:]
