@@ -58,6 +58,11 @@ LEVERS = {
                      'planner against all 4 with CVaR', {'joint': True,
                                                          'train.joint_samples': 4,
                                                          'train.prediction_score': 'energy'}),
+    'joint_energy_ddim4': ('joint stage scoring 4 samples drawn by 4 DDIM steps (through '
+                           'the chain) by the energy score, the planner against all 4', {
+                               'joint': True, 'train.joint_samples': 4,
+                               'train.prediction_score': 'energy',
+                               'train.joint_sample_steps': 4}),
     'joint_l1_m4': ('joint stage with 4 single-step samples, each regressed onto the log '
                     '(the paper\'s loss), the planner against all 4', {
                         'joint': True, 'train.joint_samples': 4}),

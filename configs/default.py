@@ -145,6 +145,9 @@ def get_train_config() -> ml_collections.ConfigDict:
   # plans against all M with CVaR, as at test time (jaxplan.train.step.joint_loss).
   t.joint_samples = 1
   t.prediction_score = 'l1'
+  # 0: the joint-stage samples by one denoising step from pure noise (the paper); K: by K DDIM
+  # steps, differentiated through (what the planner sees at test time)
+  t.joint_sample_steps = 0
   t.cost_scale = 1e-3         # L_cost = cost_scale * mean planner cost (DIPP: 1e-3 / rows)
   t.include_ev = True         # L_pred scores the EV's predicted trajectory too
   t.include_agents = True     # L_pred scores the surrounding agents (the paper)

@@ -41,7 +41,7 @@ PAPER = {
     # Sec. III (DIPP's safety term): the closest agent ahead in the route's Frenet corridor
     'planner.safety': 'frenet',
     # Sec. III: L_pred regresses one single-step sample onto the log
-    'train.joint_samples': 1, 'train.prediction_score': 'l1',
+    'train.joint_samples': 1, 'train.prediction_score': 'l1', 'train.joint_sample_steps': 0,
 }
 # key -> why this config differs from the paper (also in the docstring above)
 DEVIATIONS = {
@@ -86,6 +86,7 @@ def paper_training(c):
   t.planner_grad_to_ev = True
   t.joint_samples = 1           # one single-step sample regressed onto the log (Sec. III)
   t.prediction_score = 'l1'
+  t.joint_sample_steps = 0
   t.learn_weights = True
   t.log_every = 100
   t.eval_every = 5000

@@ -43,6 +43,8 @@ def check_config(config, num_devices: int = None):
   for k in ('learn_weights', 'include_ev', 'include_agents', 'planner_grad_to_agents',
             'planner_grad_to_ev', 'ev_only'):
     _need(isinstance(t[k], bool), f'train.{k}', 'must be True or False', t[k])
+  _need(t.joint_sample_steps >= 0, 'train.joint_sample_steps', 'must be >= 0 (0: one step)',
+        t.joint_sample_steps)
   _need(t.joint_samples >= 1, 'train.joint_samples', 'must be >= 1', t.joint_samples)
   _need(t.prediction_score in ('l1', 'energy'), 'train.prediction_score',
         "must be 'l1' (the paper's) or 'energy'", t.prediction_score)

@@ -30,7 +30,8 @@ def joint_options(config) -> dict:
   return dict(include_ev=bool(t.include_ev), include_agents=bool(t.include_agents),
               planner_grad_to_agents=bool(t.planner_grad_to_agents),
               planner_grad_to_ev=bool(t.planner_grad_to_ev), ev_only=bool(t.ev_only),
-              joint_samples=int(t.joint_samples), prediction_score=str(t.prediction_score))
+              joint_samples=int(t.joint_samples), prediction_score=str(t.prediction_score),
+              joint_sample_steps=int(t.joint_sample_steps))
 
 
 def validate(eval_fn, params, source, config, key, truth=None):

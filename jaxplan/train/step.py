@@ -37,7 +37,8 @@ def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, e
 
 def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0,
                include_ev=True, include_agents=True, planner_grad_to_agents=True,
-               planner_grad_to_ev=True, joint_samples=1, prediction_score='l1', **unused):
+               planner_grad_to_ev=True, joint_samples=1, prediction_score='l1',
+               joint_sample_steps=0, **unused):
   """Returns (total, metrics) for one batch.
 
   loss_weights: mapping with prediction, cost, planning, denoise; L_cost = cost_scale * mean
@@ -48,12 +49,25 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   planner_grad_to_ev: let the planner's losses reach the predictor through the EV's predicted
   actions (the input of the control MLP; paper: yes). With both False the predictor trains on
   its own losses only, and the control MLP and cost weights on the planner's.
+  joint_samples: M samples per scene (the paper: 1); the planner plans against all of them with
+  its CVaR safety term, as at test time, its initial controls from sample 0's EV actions (the
+  samples are exchangeable).
+  prediction_score: L_pred as 'l1' (smooth-L1 of each sample against the log, averaged over the
+  samples: the paper's, which rewards every sample for sitting on the conditional median, i.e.
+  collapse) or 'energy' (the energy score of the M samples against the log, a proper scoring
+  rule: `losses.energy_prediction_loss`; needs M >= 2 to reward spread).
+  joint_sample_steps: 0 draws the samples by one denoising step from pure noise (the paper); K > 0
+  by the test-time sampler (DDIM) in K steps, differentiated through the chain, so L_pred scores
+  the distribution the planner sees at test time.
   """
   k_sample, k_denoise = jax.random.split(key)
   net = model.net
   enc = net.encode(params, batch)
-  actions = net.sample(params, enc, k_sample, num_samples=joint_samples,
-                       single_step=True)                                         # [B,M,A,T,5]
+  if joint_sample_steps:
+    actions = net.sample(params, enc, k_sample, num_samples=joint_samples,
+                         num_steps=joint_sample_steps)                           # [B,M,A,T,5]
+  else:
+    actions = net.sample(params, enc, k_sample, num_samples=joint_samples, single_step=True)
   plan_actions = actions
   if not planner_grad_to_agents:
     plan_actions = plan_actions.at[:, :, 1:].set(jax.lax.stop_gradient(actions[:, :, 1:]))

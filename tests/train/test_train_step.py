@@ -206,8 +206,9 @@ def test_moving_average_of_the_weights_follows_the_parameters_and_is_what_gets_e
 
 
 def test_energy_joint_stage_scores_all_samples(tiny):
-  """joint_samples = 3, prediction_score = 'energy': L_pred is the energy score of the three
-  single-step samples the predictor draws (from the first half of the step's key). (Forward
+  """joint_samples = 3, prediction_score = 'energy', joint_sample_steps = 2: L_pred is the
+  energy score of the three samples the predictor draws by 2 DDIM steps (from the first half of
+  the step's key). (Forward
   only: the gradient path is the M = 1 one tested above; the energy score's gradient at
   coinciding samples is checked in test_losses.py.)"""
   from jaxplan import diffusion
@@ -217,9 +218,10 @@ def test_energy_joint_stage_scores_all_samples(tiny):
 
   @jax.jit
   def both(p):
-    _, metrics = joint_loss(m, p, b, key, LW, 1e-3, joint_samples=3, prediction_score='energy')
+    _, metrics = joint_loss(m, p, b, key, LW, 1e-3, joint_samples=3, prediction_score='energy',
+                            joint_sample_steps=2)
     enc = m.net.encode(p, b)
-    actions = m.net.sample(p, enc, jax.random.split(key)[0], num_samples=3, single_step=True)
+    actions = m.net.sample(p, enc, jax.random.split(key)[0], num_samples=3, num_steps=2)
     states = diffusion.actions_to_states(enc.current[:, None], actions)
     return metrics, losses.energy_prediction_loss(states, b.future, b.future_valid,
                                                   b.agents_valid)
