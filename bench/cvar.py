@@ -65,9 +65,12 @@ def window(family, seed, p, num_draws, fcfg):
   return ref, np.stack(fut), np.stack(ok), risk.dangerous_mode(family, seed, p), np.array(modes)
 
 
-def make_rows(planner_cfg, settings, weights, names=None):
-  """row name -> jitted fn(batch, draws [B, J, A, T, 5]) -> metrics dict of [B] arrays (the
-  rows in `names`, default all)."""
+def make_rows(planner_cfg, settings, weights, names=None, learned=None):
+  """row name -> jitted fn(batch, draws [B, J, A, T, 5], key) -> metrics dict of [B] arrays
+  (the rows in `names`, default all). learned = (model, params, M): also the trained
+  predictor's rows, its M DDIM samples with CVaR (`learned cvar`, ours) and their medoid
+  (`learned medoid`, DIPP-style), planned exactly like the true-distribution rows (same
+  weights, same zero initial controls: only the futures differ)."""
   def plan_against(batch, futures, cfg):
     """futures [B, M, A, T, 5] (EV at 0, ignored): the plan [B, T, 4] from zero controls."""
     u0 = jnp.zeros(batch.future.shape[:1] + (batch.future.shape[2], 2))
@@ -92,18 +95,27 @@ def make_rows(planner_cfg, settings, weights, names=None):
                 acc=jnp.abs(acc).max(-1), jerk=jnp.abs(jerk).max(-1), converged=res.converged)
 
   def row(pick, cfg):
-    return jax.jit(lambda b, d: score(b, plan_against(b, pick(b, d), cfg)))
+    return jax.jit(lambda b, d, k: score(b, plan_against(b, pick(b, d, k), cfg)))
 
   def medoid(b, d):
     valid = b.agents_valid[:, :, -1:] & jnp.ones_like(b.future_valid)
     i = baselines.medoid(d, valid)
     return jnp.take_along_axis(d, i[:, None, None, None, None], 1)
 
-  rows = {f'cvar {d:g}': row(lambda b, dr: dr, dataclasses.replace(planner_cfg, cvar_delta=d))
-          for d in DELTAS}
-  rows['one draw'] = row(lambda b, dr: dr[:, :1], planner_cfg)
-  rows['medoid'] = row(medoid, planner_cfg)
-  rows['oracle'] = row(lambda b, dr: b.future[:, None], planner_cfg)
+  rows = {f'cvar {d:g}': row(lambda b, dr, k: dr,
+                             dataclasses.replace(planner_cfg, cvar_delta=d)) for d in DELTAS}
+  rows['one draw'] = row(lambda b, dr, k: dr[:, :1], planner_cfg)
+  rows['medoid'] = row(lambda b, dr, k: medoid(b, dr), planner_cfg)
+  rows['oracle'] = row(lambda b, dr, k: b.future[:, None], planner_cfg)
+  if learned is not None:
+    model, params, m = learned
+
+    def samples(b, k):
+      """The trained predictor's M joint futures as states [B, M, A, T, 5] (EV frame)."""
+      enc = model.net.encode(params, b)
+      return model.net.states(enc, model.net.sample(params, enc, k, num_samples=m))
+    rows['learned cvar'] = row(lambda b, dr, k: samples(b, k), planner_cfg)
+    rows['learned medoid'] = row(lambda b, dr, k: medoid(b, samples(b, k)), planner_cfg)
   unknown = set(names or ()) - set(rows)
   if unknown:
     raise ValueError(f'bench/cvar.py: unknown rows {sorted(unknown)}; known: {list(rows)}')
@@ -115,14 +127,16 @@ def _window(job):
 
 
 def run(families, ps, seeds, num_draws, batch_size, config, rows=None, workers=1,
-        progress=True):
-  """{(family, p): {row: {metric: [S] array}, '_dangerous': [S] log modes}}."""
+        progress=True, learned=None):
+  """{(family, p): {row: {metric: [S] array}, '_dangerous': [S] log modes}}. learned: see
+  `make_rows` (the learned rows sample with key fold_in(0, window index))."""
   fcfg = FeatureConfig()                         # configs/default.py's data section
   pcfg = PlannerConfig.from_config(config.planner)
   settings = SolverSettings.from_config(config.planner.test)
   weights = {k: jnp.asarray(v, jnp.float32) for k, v in constant_weights(config)
              if k in pcfg.terms}
-  rows = make_rows(pcfg, settings, weights, rows)
+  rows = make_rows(pcfg, settings, weights, rows, learned)
+  key = jax.random.key(0)
   out = {}
   for family in families:
     for p in ps:
@@ -141,7 +155,7 @@ def run(families, ps, seeds, num_draws, batch_size, config, rows=None, workers=1
         batch = collate([w[0] for w in chunk])
         draws = jnp.asarray(np.stack([w[1] for w in chunk]))
         for name, fn in rows.items():
-          for k, v in jax.device_get(fn(batch, draws)).items():
+          for k, v in jax.device_get(fn(batch, draws, jax.random.fold_in(key, lo))).items():
             res[name].setdefault(k, []).append(np.asarray(v)[:n])
       out[(family, p)] = {name: {k: np.concatenate(v) for k, v in r.items()}
                           for name, r in res.items()}
@@ -216,6 +230,17 @@ def report(out, args, seconds) -> str:
                               (_ci(o[r]['collision'].astype(float) - base) for r in rows
                                if r != 'one draw')])
   lines.append(table(['family', 'p'] + [r for r in rows if r != 'one draw'], t))
+  if 'learned cvar' in rows and 'learned medoid' in rows:
+    lines.append('\n### The learned predictor: `learned cvar` − `learned medoid` (pp, collision; '
+                 'mean ± 95 % interval)\n')
+    t = []
+    for (f, p), o in out.items():
+      d = {k: o['learned cvar'][k].astype(float) - o['learned medoid'][k].astype(float)
+           for k in ('collision', 'progress')}
+      m, h = _ci(d['collision'])
+      pm, ph = _ci(d['progress'])
+      t.append([f, f'{p:g}', f'{100 * m:+.1f} ± {100 * h:.1f}', f'{pm:+.2f} ± {ph:.2f}'])
+    lines.append(table(['family', 'p', 'collision pp', 'progress'], t))
   n = len(args.seeds)
   lines.append(f'\nPower: with n = {n} paired windows, a 95 % interval of a paired difference of '
                f'rates has half-width about 1.96 * sqrt(discordant share / n); telling 2 pp from 0 '
@@ -237,6 +262,10 @@ def main(argv=None):
   ap.add_argument('--workers', type=int, default=os.cpu_count() or 1,
                   help='processes generating the scenes')
   ap.add_argument('--rows', default=None, help='comma-separated subset of the rows')
+  ap.add_argument('--trained', default=None,
+                  help='a train.py workdir: add its predictor\'s rows (learned cvar / medoid)')
+  ap.add_argument('--config', default='configs/synthetic.py',
+                  help='the config the --trained run was trained with')
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'cvar.md'))
   args = ap.parse_args(argv)
   families = [f for f in args.families.split(',') if f]
@@ -247,9 +276,17 @@ def main(argv=None):
   config = default_config.get_config()
   config.planner.safety = args.safety
   args.seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+  learned = None
+  if args.trained:
+    from examples.common import load_config
+    from jaxplan.data import pipeline
+    from jaxplan.train.checkpoint import load_trained
+    tcfg = load_config(args.config)
+    model, params, _ = load_trained(tcfg, args.trained, pipeline.make_source(tcfg, 'train'))
+    learned = (model, params, tcfg.eval.num_samples)
   t0 = time.time()
   out = run(families, ps, args.seeds, args.draws, args.batch_size, config,
-            args.rows.split(',') if args.rows else None, args.workers)
+            args.rows.split(',') if args.rows else None, args.workers, learned=learned)
   text = report(out, args, time.time() - t0)
   fig = os.path.join(os.path.dirname(args.out), 'cvar', 'cvar_vs_p.png')
   figure(out, fig)

@@ -26,3 +26,38 @@ def test_cvar_bench_plans_against_true_draws_and_avoids_a_braking_lead_it_sees(t
                  '| lead_brake | 1 |', 'Paired difference from `one draw`', 'Power:'):
     assert needle in text, needle
   assert (tmp_path / 'cvar' / 'cvar_vs_p.png').stat().st_size > 5000
+
+
+class _LogPredictor:
+  """Stands in for a trained model's `net`: its M 'samples' are the logged future (an oracle
+  predictor), so the learned rows must plan exactly what the oracle row plans."""
+
+  @staticmethod
+  def encode(params, batch):
+    return batch
+
+  @staticmethod
+  def sample(params, enc, key, num_samples):
+    return num_samples
+
+  @staticmethod
+  def states(enc, m):
+    import jax.numpy as jnp
+    return jnp.repeat(enc.future[:, None], m, axis=1)
+
+
+def test_learned_rows_plan_against_the_predictors_samples():
+  import types
+
+  import numpy as np
+
+  from configs import default
+  model = types.SimpleNamespace(net=_LogPredictor())
+  out = cvar.run(['lead_brake'], [1.0], [100000, 100001], 2, 2, default.get_config(),
+                 rows=('oracle', 'learned cvar', 'learned medoid'), progress=False,
+                 learned=(model, None, 3))
+  o = out[('lead_brake', 1.0)]
+  for row in ('learned cvar', 'learned medoid'):
+    for k in ('collision', 'into'):
+      np.testing.assert_array_equal(o[row][k], o['oracle'][k], err_msg=(row, k))
+    np.testing.assert_allclose(o[row]['progress'], o['oracle']['progress'], rtol=1e-3)
