@@ -5,6 +5,8 @@
   python evaluate.py ... --noclosed_loop
   python evaluate.py ... --noopen_loop --closed_loop_source womd --input 'WOMD/validation/*'
   python evaluate.py ... --noopen_loop --closed_loop_source av2 --input 'AV2/val/*'
+  python evaluate.py ... --noopen_loop --closed_loop_source risk \
+      --config.eval.closed_loop.risk.family cut_in --config.eval.closed_loop.risk.p 0.3
 
 Writes workdir/eval/: per-sample CSVs, open_loop.md, closed_loop.md, results.json and figures.
 Known ablations: ours, dipp, il, il_prediction, ctrv, no_init, oracle, swap_weights, m5, m10,
@@ -24,7 +26,7 @@ flags.DEFINE_bool('closed_loop', True, 'also run the closed-loop simulation')
 flags.DEFINE_string('out', None, 'output folder (default: workdir/eval)')
 flags.DEFINE_enum('checkpoint', 'latest', ['latest', 'best'], 'which checkpoint to evaluate')
 flags.DEFINE_bool('open_loop', True, 'run the open-loop evaluation on the val split')
-flags.DEFINE_enum('closed_loop_source', None, ['synthetic', 'womd', 'av2'],
+flags.DEFINE_enum('closed_loop_source', None, ['synthetic', 'risk', 'womd', 'av2'],
                   'closed-loop scenes (default: config.eval.closed_loop.source)')
 flags.DEFINE_string('input', None, 'womd: a glob of Scenario TFRecord files; av2: a glob of '
                     'scenario directories (config.eval.closed_loop.input)')

@@ -200,10 +200,13 @@ def get_eval_config() -> ml_collections.ConfigDict:
       # step (evaluate.py writes <out>/gifs/closed_loop_<method>_<scenario>.gif); 0: none
       gifs=1,
       # where the closed-loop scenes come from: 'synthetic' (num_scenes held-out scenes from
-      # seed, generated `duration` s long) or raw real scenarios, 'womd' (input: a glob of
+      # seed, generated `duration` s long), 'risk' (below) or raw real scenarios, 'womd' (input: a glob of
       # Scenario TFRecord files) / 'av2' (input: a glob of scenario directories); real scenes
       # start at the first step with a full history (evaluate.py --closed_loop_source, --input)
       source='synthetic', input='',
+      # source 'risk': num_scenes scenes of a risk family (jaxplan.data.risk) from seed, its
+      # dangerous mode drawn with probability p in each log
+      risk=ml_collections.ConfigDict(dict(family='lead_brake', p=0.3)),
       idm=ml_collections.ConfigDict(dict(
           max_accel=2.0, comfort_decel=3.0, min_gap=2.0, headway=1.5, exponent=4.0,
           lookahead=40.0, lateral_margin=0.5))))

@@ -79,7 +79,7 @@ def true_distribution(config, model, params, src, key, progress: bool = False):
   return ci
 
 
-CLOSED_LOOP_SOURCES = ('synthetic', 'womd', 'av2')
+CLOSED_LOOP_SOURCES = ('synthetic', 'risk', 'womd', 'av2')
 
 
 def _real_scenes(source: str, pattern: str, history: int):
@@ -115,11 +115,15 @@ def closed_loop_scenes(config):
   if source not in CLOSED_LOOP_SOURCES:
     raise ValueError(f'eval.closed_loop.source must be one of {CLOSED_LOOP_SOURCES}, '
                      f'got {source!r}')
-  if source != 'synthetic':
+  if source in ('womd', 'av2'):
     return _real_scenes(source, c.input, config.data.history)
-  from jaxplan.data.synthetic import generate_scene
   kw = dict(config.data.synthetic)
   kw['duration'] = c.duration
+  if source == 'risk':
+    from jaxplan.data.risk import generate_risk_scene
+    return [generate_risk_scene(c.risk.family, c.seed + i, c.risk.p, **kw)
+            for i in range(c.num_scenes)]
+  from jaxplan.data.synthetic import generate_scene
   return [generate_scene(c.seed + i, **kw) for i in range(c.num_scenes)]
 
 
@@ -237,8 +241,10 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
     agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'
     table4 = ol.table3(parts[kind], cl.TABLE4)
     with open(os.path.join(out, f'{kind}.md'), 'w') as f:
-      where = ('held-out synthetic scenes' if c.get('source', 'synthetic') == 'synthetic'
-               else f'{c.source} scenarios from {c.input}')
+      source = c.get('source', 'synthetic')
+      where = {'synthetic': 'held-out synthetic scenes',
+               'risk': f'risk scenes ({c.risk.family}, p = {c.risk.p:g})'}.get(
+                   source, f'{source} scenarios from {c.input}')
       f.write(f'# Closed loop ({len(scenes)} {where}, {ccfg.horizon} s, {agents})\n\n'
               + table4)
     if progress:

@@ -80,9 +80,15 @@ def check_config(config, num_devices: int = None):
   e = config.eval
   _need(e.batch_size > 0, 'eval.batch_size', 'must be > 0', e.batch_size)
   cl = e.closed_loop
-  _need(cl.get('source', 'synthetic') in ('synthetic', 'womd', 'av2'), 'eval.closed_loop.source',
-        "must be 'synthetic', 'womd' or 'av2'", cl.get('source'))
-  _need(cl.get('source', 'synthetic') == 'synthetic' or bool(cl.get('input')),
+  _need(cl.get('source', 'synthetic') in ('synthetic', 'risk', 'womd', 'av2'),
+        'eval.closed_loop.source', "must be 'synthetic', 'risk', 'womd' or 'av2'",
+        cl.get('source'))
+  if cl.get('source') == 'risk':
+    from jaxplan.data.risk import FAMILIES
+    _need(cl.risk.family in FAMILIES, 'eval.closed_loop.risk.family', f'must be one of '
+          f'{FAMILIES}', cl.risk.family)
+    _need(0 <= cl.risk.p <= 1, 'eval.closed_loop.risk.p', 'must be in [0, 1]', cl.risk.p)
+  _need(cl.get('source', 'synthetic') in ('synthetic', 'risk') or bool(cl.get('input')),
         'eval.closed_loop.input', 'a glob of raw scenarios is required for a real source '
         '(evaluate.py --input)', cl.get('input'))
   _need(cl.get('gifs', 0) >= 0, 'eval.closed_loop.gifs', 'must be >= 0', cl.get('gifs'))

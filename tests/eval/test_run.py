@@ -193,3 +193,26 @@ def test_evaluate_cli_names_a_bad_closed_loop_input(tmp_path):
   r = subprocess.run(base + ['--closed_loop_source', 'womd'], cwd=root, capture_output=True,
                      text=True)
   assert r.returncode == 2 and 'eval.closed_loop.input' in r.stderr, r.stderr[-2000:]
+
+
+def test_risk_families_as_the_closed_loop_source(tiny):
+  """source 'risk': the closed-loop scenes are the risk family's logs (same tracks as the
+  generator's), and a bad family or p is refused by name."""
+  from jaxplan.data.risk import generate_risk_scene
+  from jaxplan.eval.run import closed_loop_scenes
+  from jaxplan.train.config_check import ConfigError, check_config
+  cfg = tiny['cfg'].copy_and_resolve_references()
+  c = cfg.eval.closed_loop
+  c.source, c.num_scenes, c.risk.family, c.risk.p = 'risk', 2, 'cut_in', 1.0
+  scenes = closed_loop_scenes(cfg)
+  for i, sc in enumerate(scenes):
+    want = generate_risk_scene('cut_in', c.seed + i, 1.0, duration=c.duration,
+                               **{k: v for k, v in cfg.data.synthetic.items() if k != 'duration'})
+    np.testing.assert_array_equal(sc.tracks, want.tracks)
+  check_config(cfg)
+  c.risk.family = 'merge'
+  with pytest.raises(ConfigError, match='eval.closed_loop.risk.family'):
+    check_config(cfg)
+  c.risk.family, c.risk.p = 'cut_in', 1.5
+  with pytest.raises(ConfigError, match='eval.closed_loop.risk.p'):
+    check_config(cfg)
