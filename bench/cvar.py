@@ -21,6 +21,7 @@ CVaR can buy with a perfect predictor (issue #16, item 1; the learned side is st
 """
 import argparse
 import dataclasses
+import functools
 import multiprocessing as mp
 import os
 import sys
@@ -110,12 +111,18 @@ def make_rows(planner_cfg, settings, weights, names=None, learned=None):
   if learned is not None:
     model, params, m = learned
 
-    def samples(b, k):
+    def samples(prm, b, k):
       """The trained predictor's M joint futures as states [B, M, A, T, 5] (EV frame)."""
-      enc = model.net.encode(params, b)
-      return model.net.states(enc, model.net.sample(params, enc, k, num_samples=m))
-    rows['learned cvar'] = row(lambda b, dr, k: samples(b, k), planner_cfg)
-    rows['learned medoid'] = row(lambda b, dr, k: medoid(b, samples(b, k)), planner_cfg)
+      enc = model.net.encode(prm, b)
+      return model.net.states(enc, model.net.sample(prm, enc, k, num_samples=m))
+
+    def learned_row(pick):
+      # the parameters enter as an argument (Flax modules cannot close over concrete arrays
+      # from outside the trace)
+      fn = jax.jit(lambda prm, b, d, k: score(b, plan_against(b, pick(prm, b, k), planner_cfg)))
+      return functools.partial(fn, params)
+    rows['learned cvar'] = learned_row(samples)
+    rows['learned medoid'] = learned_row(lambda prm, b, k: medoid(b, samples(prm, b, k)))
   unknown = set(names or ()) - set(rows)
   if unknown:
     raise ValueError(f'bench/cvar.py: unknown rows {sorted(unknown)}; known: {list(rows)}')
