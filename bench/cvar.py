@@ -285,7 +285,7 @@ def main(argv=None):
   args.seeds = list(range(args.first_seed, args.first_seed + args.seeds))
   learned = None
   if args.trained:
-    from examples.common import load_config
+    from jaxplan.cli import load_config
     from jaxplan.data import pipeline
     from jaxplan.train.checkpoint import load_trained
     tcfg = load_config(args.config)

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from bench.common import header, table, write  # noqa: E402
 from bench.cvar import _ci  # noqa: E402
-from examples.common import load_config  # noqa: E402
+from jaxplan.cli import load_config  # noqa: E402
 from jaxplan.data import pipeline, risk  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import closed_loop_runs  # noqa: E402

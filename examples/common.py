@@ -14,17 +14,6 @@ from jaxplan.train import state as state_lib  # noqa: E402
 from jaxplan.train.step import make_train_step  # noqa: E402
 
 
-def load_config(spec: str):
-  """'configs/default.py' or 'configs/synthetic.py:smoke' -> the config (as train.py's
-  --config reads it)."""
-  import importlib.util
-  path, _, arg = spec.partition(':')
-  mod_spec = importlib.util.spec_from_file_location('example_config', path)
-  mod = importlib.util.module_from_spec(mod_spec)
-  mod_spec.loader.exec_module(mod)
-  return mod.get_config(arg) if arg else mod.get_config()
-
-
 def small_config(cache_dir: str, encoder: str = 'graph'):
   """configs/synthetic.py:smoke with its synthetic pools cached in `cache_dir`."""
   c = synthetic.get_config('smoke')

@@ -21,7 +21,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from examples.common import load_config, pretrain, small_config  # noqa: E402
+from examples.common import pretrain, small_config  # noqa: E402
+from jaxplan.cli import load_config  # noqa: E402
 from jaxplan.data import pipeline  # noqa: E402
 from jaxplan.eval import open_loop  # noqa: E402
 

@@ -17,3 +17,14 @@ def flags_parser(argv):
                + [words[-1].rstrip("'")])
     print('error: ' + ' '.join(words), file=sys.stderr)
     sys.exit(2)
+
+
+def load_config(spec: str):
+  """'configs/default.py' or 'configs/synthetic.py:smoke' -> the config (as train.py's
+  --config reads it): for scripts that take a config path without absl's flags."""
+  import importlib.util
+  path, _, arg = spec.partition(':')
+  mod_spec = importlib.util.spec_from_file_location('jaxplan_config', path)
+  mod = importlib.util.module_from_spec(mod_spec)
+  mod_spec.loader.exec_module(mod)
+  return mod.get_config(arg) if arg else mod.get_config()
