@@ -77,6 +77,10 @@ def get_data_config() -> ml_collections.ConfigDict:
 def get_predictor_config() -> ml_collections.ConfigDict:
   """Predictor sizes (paper: 256 wide; the CPU default is small)."""
   p = ml_collections.ConfigDict()
+  # 'diffusion' (ours) or 'gameformer' (the baseline, jaxplan/nn/gameformer.py: level-k
+  # interactive decoding of `gameformer.modes` joint modes; it shares encoder, dim, heads,
+  # gat_layers, memory_stride, action_scale and the weight settings below)
+  p.kind = 'diffusion'
   p.encoder = 'graph'          # 'graph' (directed lane graph + GAT) or 'vector' (DIPP-style)
   p.dim = 64                   # embedding width
   p.heads = 4
@@ -93,6 +97,11 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.num_samples = 10           # M joint futures
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step
+  # GameFormer baseline (kind 'gameformer'): K interaction levels after level 0 (the reference
+  # trains 4 on WOMD), joint modes, loss constants of the reference (dipp-gameformer.md 2.3)
+  p.gameformer = ml_collections.ConfigDict(dict(
+      levels=2, modes=6, score_smoothing=0.2, log_sigma_clip=2.0, interaction_weight=0.1,
+      interaction_radius=3.0, best_mode_stride=5))
   # Learned planner weights = weight_scale * 7 * softmax(logits): the planner's defaults at init.
   p.weight_scale = get_planner_config().default_weights
   return p

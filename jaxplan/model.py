@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan import diffusion
-from jaxplan.nn import predictor as predictor_lib
+from jaxplan.nn import gameformer, predictor as predictor_lib
 from jaxplan.planner import PlannerConfig, plan as plan_fn
 
 
@@ -32,6 +32,13 @@ class SolverSettings(NamedTuple):
     return out
 
 
+def predictor_config(c):
+  """config.predictor -> PredictorConfig (kind 'diffusion', ours) or GameFormerConfig (kind
+  'gameformer', the baseline of jaxplan/nn/gameformer.py); raises ValueError on a bad field."""
+  pcfg = predictor_lib.PredictorConfig.from_config(c)
+  return gameformer.GameFormerConfig.from_config(c) if pcfg.kind == 'gameformer' else pcfg
+
+
 def ev_state(batch):
   """[B, 4] EV state (x, y, heading, speed) at the current step, EV frame."""
   cur = batch.agents[:, 0, -1]
@@ -47,7 +54,7 @@ def constant_weights(config) -> tuple:
 
 @dataclasses.dataclass(frozen=True)
 class PlanningModel:
-  net: predictor_lib.Predictor
+  net: predictor_lib.Predictor    # or gameformer.GameFormerPredictor (same interface)
   planner: PlannerConfig
   train: SolverSettings          # DIPP/paper: 2 iterations, step 0.4
   test: SolverSettings           # 50 iterations, step 0.2, tol 1e-2
@@ -58,11 +65,14 @@ class PlanningModel:
   @classmethod
   def create(cls, config, batch, key):
     """Builds the predictor for batches shaped like `batch`; returns (model, params)."""
-    pcfg = predictor_lib.PredictorConfig.from_config(config.predictor)
+    pcfg = predictor_config(config.predictor)
     # the fixed (never learned) weights have one home: config.planner.fixed_weights
     pcfg = dataclasses.replace(
         pcfg, fixed_weights=tuple(sorted(dict(config.planner.fixed_weights).items())))
-    net, params = predictor_lib.init(key, batch, pcfg)
+    if isinstance(pcfg, gameformer.GameFormerConfig):
+      net, params = gameformer.init(key, batch, pcfg, dt=float(config.data.dt))
+    else:
+      net, params = predictor_lib.init(key, batch, pcfg)
     return cls(net, PlannerConfig.from_config(config.planner),
                SolverSettings.from_config(config.planner.train),
                SolverSettings.from_config(config.planner.test),

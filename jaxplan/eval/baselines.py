@@ -21,6 +21,11 @@ one planner and one metric implementation; `METHODS` maps the names used by conf
 - oracle: the planner against the logged future of the surrounding agents (ground truth) as its
   one prediction, with ours' initial controls: what perfect prediction would give this planner
   and cost (only the futures the planner sees differ from ours).
+- gameformer: a GameFormer predictor (jaxplan/nn/gameformer.py, trained as its own model),
+  the same planner and cost against its most likely joint mode; initial controls from the
+  control MLP on that mode's EV actions (the seed paper's GameFormer row).
+- gameformer_modes: the same model, the planner against all its modes under CVaR (ours with a
+  GameFormer predictor), same initial controls.
 - swap_weights: ours with the planner's default weights swapped in at test time for the learned
   ones of a model trained with learned weights (`PlanningModel.fixed_weights`). Not the paper's
   "no learnable cost function", which is a model *trained* with constant weights
@@ -36,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan import diffusion
+from jaxplan.nn.gameformer import GameFormerPredictor
 from jaxplan.planner import wrap_angle
 
 
@@ -171,8 +177,39 @@ def oracle(model, params, batch, key, num_samples, ddim_steps):
   return Outcome(res.states, logged, res.converged.astype(jnp.float32), u0, res.ok)
 
 
+def _top_mode_u0(model, params, actions):
+  """GameFormer rows: the control MLP on the most likely joint mode's EV actions (sample 0:
+  `GameFormerPredictor.sample` returns modes by descending joint score)."""
+  return model.net.initial_controls(params, actions[:, 0, 0])
+
+
+def gameformer(model, params, batch, key, num_samples, ddim_steps):
+  """GameFormer baseline (a model with predictor.kind 'gameformer'): the planner, DIPP's cost,
+  against the most likely joint mode as its one prediction; minADE over all returned modes."""
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
+  u0 = _top_mode_u0(model, params, actions)
+  res, _ = model.plan(params, batch, actions[:, :1], model.test, u0=u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
+
+
+def gameformer_modes(model, params, batch, key, num_samples, ddim_steps):
+  """Ours with a GameFormer predictor: the planner against all its modes as samples under
+  CVaR, from the same initial controls as `gameformer`."""
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
+  u0 = _top_mode_u0(model, params, actions)
+  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
+
+
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,
-           'ctrv': ctrv_planner, 'no_init': no_init, 'oracle': oracle}
+           'ctrv': ctrv_planner, 'no_init': no_init, 'oracle': oracle, 'gameformer': gameformer,
+           'gameformer_modes': gameformer_modes}
+
+
+def primary_method(model) -> str:
+  """The row a model is validated and compared by: 'gameformer' for a GameFormer predictor
+  (its M modes are not samples, and it has no DIPP-style medoid), else 'ours'."""
+  return 'gameformer' if isinstance(model.net, GameFormerPredictor) else 'ours'
 
 
 @functools.lru_cache(maxsize=64)

@@ -16,6 +16,7 @@ from jaxplan.data.features import FeatureConfig
 from jaxplan.eval import baselines, closed_loop as cl, distribution as dist_lib, open_loop as ol
 from jaxplan.eval.reactive import IDMConfig
 from jaxplan.model import PlanningModel, constant_weights
+from jaxplan.nn.gameformer import GameFormerPredictor
 from jaxplan.train import sharding
 
 # name -> (method in baselines.METHODS, M override or None, planner weights constant?, CVaR delta
@@ -35,7 +36,10 @@ ABLATIONS = {
     'delta0.3': ('ours', None, False, 0.3),
     'delta0.5': ('ours', None, False, 0.5),
     'delta1.0': ('ours', None, False, 1.0),
+    'gameformer': ('gameformer', None, False, None),        # a predictor.kind 'gameformer' run
+    'gameformer_modes': ('gameformer_modes', None, False, None),
 }
+GAMEFORMER_ONLY = ('gameformer', 'gameformer_modes')
 
 
 def check_ablation(name: str):
@@ -50,6 +54,9 @@ def check_ablation(name: str):
 def resolve(config, model: PlanningModel, name: str):
   """(model, method name, M) for an ablation name."""
   check_ablation(name)
+  if name in GAMEFORMER_ONLY and not isinstance(model.net, GameFormerPredictor):
+    raise ValueError(f'ablation {name!r} plans with a GameFormer predictor: evaluate a run '
+                     f'trained with --config.predictor.kind=gameformer')
   method, m, fixed, delta = ABLATIONS[name]
   if fixed:
     model = dataclasses.replace(model, fixed_weights=constant_weights(config))

@@ -22,11 +22,13 @@ from jaxplan import diffusion
 from jaxplan.nn.denoiser import Denoiser
 from jaxplan.nn.encoders import ENCODERS, MLP
 
+PREDICTOR_KINDS = ('diffusion', 'gameformer')
 LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
 
 
 @dataclasses.dataclass(frozen=True)
 class PredictorConfig:
+  kind: str = 'diffusion'         # 'diffusion' (ours) or 'gameformer' (jaxplan/nn/gameformer.py)
   encoder: str = 'graph'          # 'graph' (paper) or 'vector' (DIPP-style ablation)
   dim: int = 64
   heads: int = 4
@@ -54,6 +56,8 @@ class PredictorConfig:
     names = {f.name for f in dataclasses.fields(cls)}
     values = {}
     for k in cfg.keys():
+      if k == 'gameformer':           # the GameFormer's own section (gameformer.GameFormerConfig)
+        continue
       if k not in names:
         raise ValueError(f'predictor config: unknown key {k!r}; known: {sorted(names)}')
       v = cfg[k]
@@ -62,6 +66,8 @@ class PredictorConfig:
       if key in cfg.keys():
         values[key] = tuple(sorted(dict(cfg[key]).items()))
     out = cls(**values)
+    if out.kind not in PREDICTOR_KINDS:
+      raise ValueError(f'predictor config: kind must be one of {PREDICTOR_KINDS}, got {out.kind!r}')
     if out.encoder not in ENCODERS:
       raise ValueError(f'predictor config: encoder must be one of {sorted(ENCODERS)}, '
                        f'got {out.encoder!r}')
@@ -147,13 +153,17 @@ class Predictor:
     mask = batch.future_valid & prev_valid & batch.agents_valid[:, :, -1:]
     return jnp.where(mask[..., None], self.normalise(actions), 0.0), mask
 
-  def loss(self, params, batch, key):
-    """DDPM loss in the x0 parameterisation over valid agent steps."""
-    enc = self.encode(params, batch)
+  def predictor_loss(self, params, enc: Encoding, batch, key):
+    """The predictor's own training loss given the encoding: DDPM in the x0 parameterisation
+    over valid agent steps. (loss, metrics)"""
     x0, mask = self.targets(batch)
     loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
                                   x0, mask[..., None], key)
     return loss, {'denoise_loss': loss}
+
+  def loss(self, params, batch, key):
+    """`predictor_loss` of a batch (pre-training)."""
+    return self.predictor_loss(params, self.encode(params, batch), batch, key)
 
   def sample(self, params, enc: Encoding, key, num_samples=None, num_steps=None, eta=None,
              single_step=False):
@@ -185,15 +195,19 @@ class Predictor:
     return self._net(params).controls(x).reshape(b, self.horizon, 2)
 
   def cost_weights(self, params):
-    """Planner weights. Learned: scale_i * n * softmax(MLP(dummy input 1))_i over the n learned
-    terms (equal to weight_scale when the logits are equal); collision (safety) and red-light
-    weights fixed from the config."""
-    raw = self._net(params).weights(jnp.ones((1, 1)))[0]
-    share = jax.nn.softmax(raw) * len(LEARNED_WEIGHTS)
-    scale = dict(self.cfg.weight_scale)
-    w = {n: scale[n] * share[i] for i, n in enumerate(LEARNED_WEIGHTS)}
-    w.update({n: jnp.asarray(v, jnp.float32) for n, v in self.cfg.fixed_weights})
-    return w
+    return learned_cost_weights(self._net(params).weights(jnp.ones((1, 1)))[0],
+                                self.cfg.weight_scale, self.cfg.fixed_weights)
+
+
+def learned_cost_weights(raw, weight_scale, fixed_weights) -> dict:
+  """Planner weights from the weight MLP's logits raw [n] (its output on the dummy input 1):
+  scale_i * n * softmax(raw)_i over the n learned terms (equal to weight_scale when the logits
+  are equal); collision (safety) and red-light weights fixed from the config."""
+  share = jax.nn.softmax(raw) * len(LEARNED_WEIGHTS)
+  scale = dict(weight_scale)
+  w = {n: scale[n] * share[i] for i, n in enumerate(LEARNED_WEIGHTS)}
+  w.update({n: jnp.asarray(v, jnp.float32) for n, v in fixed_weights})
+  return w
 
 
 def init(key, batch, cfg: PredictorConfig):

@@ -1,8 +1,7 @@
 """Checks a training config before anything compiles; errors name the key."""
 import jax
 
-from jaxplan.model import SolverSettings
-from jaxplan.nn.predictor import PredictorConfig
+from jaxplan.model import SolverSettings, predictor_config
 from jaxplan.planner import PlannerConfig
 
 LOSS_TERMS = ('prediction', 'cost', 'planning', 'denoise')
@@ -96,7 +95,16 @@ def check_config(config, num_devices: int = None):
   _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
   _need(e.get('true_draws', 0) == 0 or e.true_draws >= 2, 'eval.true_draws',
         'must be 0 (off) or >= 2', e.get('true_draws', 0))
-  for name, fn in (('predictor', lambda: PredictorConfig.from_config(config.predictor)),
+  if config.predictor.get('kind', 'diffusion') == 'gameformer':
+    modes = config.predictor.gameformer.modes
+    _need(e.num_samples <= modes, 'eval.num_samples', f'a GameFormer predicts '
+          f'predictor.gameformer.modes = {modes} joint modes: ask for at most that many '
+          '(configs/gameformer.py sets it)', e.num_samples)
+    _need(t.joint_samples <= modes, 'train.joint_samples', f'at most predictor.gameformer.modes '
+          f'= {modes} for a GameFormer', t.joint_samples)
+    _need(t.ev_only is False, 'train.ev_only', 'is the diffusion vanilla-IL network, not a '
+          'GameFormer option', t.ev_only)
+  for name, fn in (('predictor', lambda: predictor_config(config.predictor)),
                    ('planner', lambda: PlannerConfig.from_config(config.planner)),
                    ('planner.train', lambda: SolverSettings.from_config(config.planner.train)),
                    ('planner.test', lambda: SolverSettings.from_config(config.planner.test))):

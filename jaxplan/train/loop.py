@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxplan.data import pipeline
-from jaxplan.eval import distribution, open_loop
+from jaxplan.eval import baselines, distribution, open_loop
 from jaxplan.train import sharding
 from jaxplan.train.checkpoint import Checkpoints
 from jaxplan.train.config_check import ConfigError, check_config
@@ -165,7 +165,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
                                       config.train.cost_scale, config.train.ema_decay,
                                       **joint_options(config)),
                       donate_argnums=0) for s in ('pretrain', 'joint')}
-  eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps)
+  eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps,
+                                       baselines.primary_method(model))
   eval_key = jax.random.key(config.seed + 1)
   truth = true_draws(config, model, val_src, progress and lead)
   # a run restarting at step s logs steps > s (and step 0 when s = 0) again

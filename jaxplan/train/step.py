@@ -89,10 +89,8 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
       'cost': cost_scale * jnp.mean(res.cost),
       'planning': losses.planning_loss(res.states, batch.future[:, 0], batch.future_valid[:, 0]),
   }
-  if loss_weights.get('denoise', 0.0):
-    x0, mask = net.targets(batch)
-    terms['denoise'], _ = diffusion.ddpm_loss(lambda x, k: net.denoise(params, enc, x, k),
-                                              net.schedule, x0, mask[..., None], k_denoise)
+  if loss_weights.get('denoise', 0.0):     # the predictor's own loss (DDPM; GameFormer's GMM)
+    terms['denoise'], _ = net.predictor_loss(params, enc, batch, k_denoise)
   total = losses.total_loss(terms, loss_weights)
   return total, {'loss': total, **{f'{k}_loss': v for k, v in terms.items()}}
 
