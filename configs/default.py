@@ -101,7 +101,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # trains 4 on WOMD), joint modes, loss constants of the reference (dipp-gameformer.md 2.3)
   p.gameformer = ml_collections.ConfigDict(dict(
       levels=2, modes=6, score_smoothing=0.2, log_sigma_clip=2.0, interaction_weight=0.1,
-      interaction_radius=3.0, best_mode_stride=5))
+      interaction_radius=3.0, best_mode_stride=5,
+      # the future encoder and interaction loss read every 5th step (the reference: every
+      # step; at 1 each level costs as much as our whole pre-training step on 2 CPU cores)
+      future_stride=5))
   # Learned planner weights = weight_scale * 7 * softmax(logits): the planner's defaults at init.
   p.weight_scale = get_planner_config().default_weights
   return p

@@ -34,11 +34,17 @@ class MLP(nnx.Module):
 
 
 def masked_attention(mha, query, keys, key_mask, query_mask=None):
-  """Cross-attention [B, Q, D] x [B, K, D] honouring key_mask [B, K]; zero where a query has no
-  valid key or is itself padded."""
-  mask = key_mask[:, None, None, :]                                    # [B, 1, 1, K]
-  out = mha(query, jnp.where(key_mask[..., None], keys, 0.0), mask=mask, decode=False)
-  has_key = jnp.any(key_mask, -1)[:, None, None]
+  """Cross-attention [B, Q, D] x [B, K, D] honouring key_mask [B, K] (or per query [B, Q, K]);
+  zero where a query has no valid key or is itself padded."""
+  if key_mask.ndim == 3:                                               # per-query keys
+    mask = key_mask[:, None]                                           # [B, 1, Q, K]
+    keys = jnp.where(jnp.any(key_mask, 1)[..., None], keys, 0.0)
+    has_key = jnp.any(key_mask, -1)[..., None]                         # [B, Q, 1]
+  else:
+    mask = key_mask[:, None, None, :]                                  # [B, 1, 1, K]
+    keys = jnp.where(key_mask[..., None], keys, 0.0)
+    has_key = jnp.any(key_mask, -1)[:, None, None]
+  out = mha(query, keys, mask=mask, decode=False)
   out = jnp.where(has_key, out, 0.0)
   if query_mask is not None:
     out = jnp.where(query_mask[..., None], out, 0.0)

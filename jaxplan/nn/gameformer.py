@@ -67,6 +67,9 @@ class GameFormerConfig:
   interaction_weight: float = 0.1  # weight of the level-k potential-field loss
   interaction_radius: float = 3.0  # m, the potential acts below this distance
   best_mode_stride: int = 5       # best mode by the L2 at steps stride-1::stride
+  # the future encoder and the interaction loss read every k-th predicted step, ending at the
+  # last (the reference: every step; each level then costs as much as our whole denoiser step)
+  future_stride: int = 1
   action_scale: tuple = (1.0, 1.0, 0.05, 0.3, 0.3)
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   weight_scale: tuple = (('acc', 1.0), ('jerk', 1.0), ('lane_heading', 10.0), ('lane_xy', 2.0),
@@ -92,9 +95,10 @@ class GameFormerConfig:
                        f'got {out.encoder!r}')
     if out.dim % out.heads:
       raise ValueError(f'predictor config: dim {out.dim} not divisible by heads {out.heads}')
-    if out.levels < 0 or out.modes < 1 or out.log_sigma_clip <= 0 or out.best_mode_stride < 1:
+    if (out.levels < 0 or out.modes < 1 or out.log_sigma_clip <= 0 or out.best_mode_stride < 1
+        or out.future_stride < 1):
       raise ValueError(f'predictor.gameformer: needs levels >= 0, modes >= 1, log_sigma_clip > 0,'
-                       f' best_mode_stride >= 1; got {dict(section)}')
+                       f' best_mode_stride >= 1, future_stride >= 1; got {dict(section)}')
     if not 0 <= out.score_smoothing < 1 or out.interaction_weight < 0:
       raise ValueError('predictor.gameformer: score_smoothing in [0, 1), interaction_weight >= 0')
     return out
@@ -138,12 +142,18 @@ class FutureEncoder(nnx.Module):
     self.mlp = MLP([8, dim, dim], rngs=rngs)
     self.type_embed = nnx.Embed(4, dim, rngs=rngs)
 
-  def __call__(self, mu, current, size, agent_type, dt):
+  def __call__(self, mu, current, size, agent_type, dt, stride=1):
     states = trajectory_states(mu, current[:, :, None], dt)            # [B, A, M, T, 5]
+    states = states[..., _strided(states.shape[-2], stride), :]
     size = jnp.broadcast_to(size[:, :, None, None], states.shape[:-1] + (2,))
     feats = jnp.concatenate([states[..., :2], jnp.cos(states[..., 2:3]),
                              jnp.sin(states[..., 2:3]), states[..., 3:5], size], -1)
     return jnp.max(self.mlp(feats), axis=-2) + self.type_embed(agent_type)[:, :, None]
+
+
+def _strided(t: int, stride: int):
+  """Every stride-th of t steps, ending at the last one (static numpy indices)."""
+  return np.arange(t - 1, -1, -stride)[::-1]
 
 
 def trajectory_states(xy, current, dt):
@@ -154,12 +164,13 @@ def trajectory_states(xy, current, dt):
   prev = jnp.concatenate([current[..., None, :2], xy[..., :-1, :]], -2)
   d = xy - prev
   moving = jnp.sum(d * d, -1) > 0.05 ** 2                             # [..., T]
-  t = xy.shape[-2]
-  last = jax.lax.associative_scan(jnp.maximum, jnp.where(moving, jnp.arange(t), -1), axis=-1)
   safe = jnp.where(moving[..., None], d, jnp.ones_like(d))             # atan2'(0, 0) is nan
-  raw = jnp.arctan2(safe[..., 1], safe[..., 0])
-  held = jnp.take_along_axis(raw, jnp.maximum(last, 0), -1)
-  heading = jnp.where(last >= 0, held, current[..., None, 2])
+  raw = jnp.where(moving, jnp.arctan2(safe[..., 1], safe[..., 0]), current[..., None, 2])
+
+  def hold(earlier, later):      # the latest moving step's heading (a gather's scatter-add
+    (h0, m0), (h1, m1) = earlier, later    # backward is slow on CPU; a scan is not)
+    return jnp.where(m1, h1, h0), m0 | m1
+  heading, _ = jax.lax.associative_scan(hold, (raw, moving), axis=-1)
   return jnp.concatenate([xy, heading[..., None], d / dt], -1)
 
 
@@ -183,11 +194,12 @@ class GameFormerNet(nnx.Module):
 
 
 def _cross(block, query, keys, key_mask, query_mask):
-  """block(query [B, A, M, D], keys [B, A, K, D]) with a per-agent key mask [B, A, K]."""
+  """block(query [B, A, M, D], keys [B, K, D]) with a per-agent key mask [B, A, K]: every
+  scene's keys are projected once for all its agents' queries."""
   b, a, m, d = query.shape
-  q_mask = jnp.broadcast_to(query_mask[:, :, None], (b, a, m)).reshape(b * a, m)
-  out = block(query.reshape(b * a, m, d), keys.reshape(b * a, -1, d),
-              key_mask.reshape(b * a, -1), q_mask)
+  q_mask = jnp.broadcast_to(query_mask[:, :, None], (b, a, m)).reshape(b, a * m)
+  k_mask = jnp.broadcast_to(key_mask[:, :, None], (b, a, m, key_mask.shape[-1]))
+  out = block(query.reshape(b, a * m, d), keys, k_mask.reshape(b, a * m, -1), q_mask)
   return out.reshape(b, a, m, d)
 
 
@@ -214,9 +226,9 @@ class GameFormerPredictor:
                       obs[:, :, -1], batch.agents_size, batch.agents_type)
 
   def _keys(self, enc: GFEncoding):
+    """The scene context as keys [B, K, D] and its mask per agent [B, A, K]."""
     b, a = enc.agent_mask.shape
-    keys = jnp.broadcast_to(enc.context[:, None], (b, a) + enc.context.shape[1:])
-    return keys, jnp.broadcast_to(enc.context_mask[:, None], (b, a, enc.context.shape[1]))
+    return enc.context, jnp.broadcast_to(enc.context_mask[:, None], (b, a, enc.context.shape[1]))
 
   def level(self, params, enc: GFEncoding, k: int, prev: Level = None) -> Level:
     """Level k's output from the scene and level k - 1's output `prev` only (k >= 1), or
@@ -232,13 +244,13 @@ class GameFormerPredictor:
       mu, log_sigma, scores = net.head0(content)
       return Level(mu + origin, log_sigma, scores, content)
     i = k - 1
-    feats = net.futures[i](prev.mu, enc.current, enc.agents_size, enc.agents_type, self.dt)
+    feats = net.futures[i](prev.mu, enc.current, enc.agents_size, enc.agents_type, self.dt,
+                           self.cfg.future_stride)
     prob = jax.nn.softmax(prev.scores, -1)[..., None]                  # [B, A, M, 1]
     token = jnp.where(enc.agent_mask[..., None], jnp.sum(prob * feats, 2), 0.0)   # [B, A, D]
     token = net.mixers[i](token, token, enc.agent_mask, enc.agent_mask)
-    f_keys = jnp.broadcast_to(token[:, None], (b, a) + token.shape[1:])
     f_mask = ~jnp.eye(a, dtype=bool)[None] & enc.agent_mask[:, None, :]   # own token masked
-    content = _cross(net.decoders[i], prev.content + feats, jnp.concatenate([f_keys, keys], 2),
+    content = _cross(net.decoders[i], prev.content + feats, jnp.concatenate([token, keys], 1),
                      jnp.concatenate([f_mask, key_mask], 2), enc.agent_mask)
     mu, log_sigma, scores = net.heads[i](content)
     return Level(mu + origin, log_sigma, scores, content)
@@ -302,8 +314,9 @@ class GameFormerPredictor:
       total = total + nll + ce
       metrics[f'gmm_nll_{i}'], metrics[f'score_ce_{i}'] = nll, ce
       if i:
-        inter = interaction_loss(lv.mu, levels[i - 1].mu, enc.agent_mask,
-                                 self.cfg.interaction_radius)
+        steps = _strided(lv.mu.shape[-2], self.cfg.future_stride)
+        inter = interaction_loss(lv.mu[..., steps, :], levels[i - 1].mu[..., steps, :],
+                                 enc.agent_mask, self.cfg.interaction_radius)
         total = total + self.cfg.interaction_weight * inter
         metrics[f'interaction_{i}'] = inter
     metrics['gameformer_loss'] = total
@@ -326,7 +339,8 @@ def best_mode(mu, target, valid, stride: int):
 def level_loss(lv: Level, target, valid, cfg: GameFormerConfig):
   """(GMM NLL of the joint best mode, score cross-entropy, best [B]) for one level."""
   best = best_mode(jax.lax.stop_gradient(lv.mu), target, valid, cfg.best_mode_stride)
-  pick = lambda x: jnp.take_along_axis(x, best[:, None, None, None, None], 2)[:, :, 0]
+  onehot = jax.nn.one_hot(best, lv.mu.shape[2], dtype=lv.mu.dtype)[:, None, :, None, None]
+  pick = lambda x: jnp.sum(onehot * x, 2)              # not a gather: its backward is slow
   mu, log_sigma = pick(lv.mu), jnp.clip(pick(lv.log_sigma), -cfg.log_sigma_clip,
                                         cfg.log_sigma_clip)
   z = jnp.where(valid[..., None], (target - mu) * jnp.exp(-log_sigma), 0.0)
@@ -353,7 +367,8 @@ def interaction_loss(mu, prev_mu, agent_mask, radius: float):
   pair = agent_mask[:, :, None] & agent_mask[:, None, :] & ~jnp.eye(a, dtype=bool)[None]
   diff = mu[:, :, None] - prev_mu[:, None]                             # [B, A, A', M, T, 2]
   sq = jnp.sum(diff * diff, -1)
-  d = jnp.sqrt(jnp.where(pair[..., None, None] & (sq > 1e-12), sq, 1.0))  # norm' at 0 is nan
+  apart = sq > 1e-12                                                   # norm' at 0 is nan
+  d = jnp.where(apart, jnp.sqrt(jnp.where(apart, sq, 1.0)), 0.0)
   pot = jnp.where((d < radius) & pair[..., None, None], 1.0 / (d + 1.0), 0.0)
   per_agent = pot.sum(2).mean((-1, -2))                                # [B, A]
   w = agent_mask.astype(per_agent.dtype)
