@@ -22,14 +22,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from bench.common import across_seeds, code_version, config_hash, fmt, header  # noqa: E402
-from configs import synthetic  # noqa: E402
+from configs import gameformer, synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
 ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'swap_weights', 'oracle', 'm5',
        'm10', 'm20', 'delta0.3', 'delta1.0')
-SEEDED = ('ours', 'dipp')                       # evaluated on every seed
+SEEDED = ('ours', 'dipp', 'gameformer', 'gameformer_modes', 'gameformer_il')  # on every seed
+# rows of the GameFormer run (configs/gameformer.py): table row -> method in that run
+GAMEFORMER_ROWS = {'gameformer': 'gameformer', 'gameformer_modes': 'gameformer_modes',
+                   'gameformer_il': 'il'}
 # Table rows: internal name -> what the row is
 LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction: the medoid)',
           'vanilla_il': 'Vanilla IL (EV-only network, no planner)',
@@ -41,7 +44,10 @@ LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction:
           'swap_weights': 'ours, constant weights swapped in at test time (not the paper\'s row)',
           'oracle': 'planner + logged future, ours\' initial controls (uses the log)',
           'm5': 'ours, M = 5', 'm10': 'ours, M = 10', 'm20': 'ours, M = 20',
-          'delta0.3': 'ours, CVaR delta = 0.3', 'delta1.0': 'ours, CVaR delta = 1.0 (the mean)'}
+          'delta0.3': 'ours, CVaR delta = 0.3', 'delta1.0': 'ours, CVaR delta = 1.0 (the mean)',
+          'gameformer': 'GameFormer + planner (most likely joint mode)',
+          'gameformer_modes': 'GameFormer + planner, all 6 modes under CVaR',
+          'gameformer_il': 'GameFormer, EV of the most likely mode (no planner)'}
 # Joint-stage recipes (config overrides). 'default': configs/synthetic.py as is (the paper's joint
 # stage: L_pred on the single-step sample, planner gradients into the predictor through the EV's
 # actions; the surrounding agents' planner gradient is off, see configs/default.py). 'diverse':
@@ -74,6 +80,14 @@ def fixed_weights_config(size, seed):
   c = seed_config(size, seed)
   c.train.learn_weights = False
   c.eval.closed_loop.reactive = ()
+  return c
+
+
+def gameformer_config(size, seed):
+  """The GameFormer baseline (configs/gameformer.py): same data, encoder, planner and steps."""
+  c = gameformer.get_config(size)
+  c.seed = seed
+  c.input.shuffle_seed = seed
   return c
 
 
@@ -216,6 +230,56 @@ def paired_table(workdir, seed):
   return text + '\n'
 
 
+def paired_gameformer(workdir, seeds):
+  """ours minus the GameFormer rows (separately trained runs, the same held-out windows and
+  closed-loop scenes), paired per window / episode and pooled over the seeds."""
+  cols = (('collision', 'collision pp', 100), ('collision_ahead', 'drove into pp', 100),
+          ('plan_l2_5s', 'L2@5s m', 1), ('min_ade', 'minADE m', 1), ('min_fde', 'minFDE m', 1))
+  rows = []
+  for row in ('gameformer', 'gameformer_modes'):
+    a_all, b_all = {k: [] for k, _, _ in cols}, {k: [] for k, _, _ in cols}
+    for s in seeds:
+      pa = os.path.join(run_dir(workdir, 'default', s), 'eval', 'open_loop_ours.csv')
+      pb = os.path.join(workdir, 'gameformer', f'seed{s}', 'eval', f'open_loop_{row}.csv')
+      if not (os.path.exists(pa) and os.path.exists(pb)):
+        continue
+      a, b = read_csv(pa), read_csv(pb)
+      if len(a['collision']) != len(b['collision']):
+        raise ValueError(f'{pa} and {pb}: different windows ({len(a["collision"])} vs '
+                         f'{len(b["collision"])})')
+      for k, _, _ in cols:
+        a_all[k].append(a[k])
+        b_all[k].append(b[k])
+    if not a_all['collision']:
+      continue
+    cells = []
+    for k, _, scale in cols:
+      a, b = np.concatenate(a_all[k]), np.concatenate(b_all[k])
+      m, h, n = paired(a, b, np.isfinite(a) & np.isfinite(b))
+      cells.append(fmt(m, h, scale))
+    closed = []
+    for kind, agents in (('closed_loop', 'log replay'), ('closed_loop_idm', 'reactive')):
+      pairs = [(_eps_path(run_dir(workdir, 'default', s), kind, 'ours'),
+                _eps_path(os.path.join(workdir, 'gameformer', f'seed{s}'), kind, row))
+               for s in seeds]
+      pairs = [p for p in pairs if all(os.path.exists(x) for x in p)]
+      if pairs:
+        ca = np.concatenate([[e['collision'] for e in json.load(open(pa))] for pa, _ in pairs])
+        cb = np.concatenate([[e['collision'] for e in json.load(open(pb))] for _, pb in pairs])
+        mm, hh, nn = paired(ca, cb)
+        closed.append(f'{agents} {fmt(mm, hh, 100)} pp (n = {nn})')
+    rows.append(f'| {LABELS[row]} | ' + ' | '.join(cells) + f' | {n} | '
+                + ('; '.join(closed) or '–') + ' |\n')
+  if not rows:
+    return ''
+  return ('## ours − GameFormer (paired, all seeds)\n\nours (diffusion predictor, M samples, '
+          'CVaR) minus the GameFormer run of the same seed (configs/gameformer.py: same encoder, '
+          'planner, data and steps) on the same held-out windows, pooled over the seeds; mean ± '
+          '95% interval.\n\n| ours − | ' + ' | '.join(c[1] for c in cols)
+          + ' | n | closed-loop collision |\n' + '|---' * (len(cols) + 3) + '|\n'
+          + ''.join(rows) + '\n')
+
+
 def central(workdir, recipe, seeds):
   """The central question for one recipe: paired ours − dipp collision differences (all
   collisions, and those where the EV drove into the agent)."""
@@ -279,6 +343,8 @@ def main():
   ap.add_argument('--no_vanilla_il', action='store_true', help='skip the vanilla-IL network')
   ap.add_argument('--no_fixed_weights', action='store_true',
                   help='skip the run trained with constant cost weights')
+  ap.add_argument('--no_gameformer', action='store_true',
+                  help='skip the GameFormer baseline runs (one per seed)')
   ap.add_argument('--progress', action='store_true')
   args = ap.parse_args()
   seeds = [int(s) for s in args.seeds.split(',')]
@@ -293,6 +359,15 @@ def main():
                                                        run_dir(args.workdir, r, s), abl,
                                                        args.progress)
   main_res = results[recipes[0]]
+  if not args.no_gameformer:
+    for s in seeds:
+      res, train_time['gameformer', s] = train_and_eval(
+          gameformer_config(args.size, s), os.path.join(args.workdir, 'gameformer', f'seed{s}'),
+          tuple(gameformer.get_config(args.size).eval.ablations), args.progress)
+      for mode in ('open_loop', 'closed_loop', 'closed_loop_idm'):
+        for row, method in GAMEFORMER_ROWS.items():
+          if method in res.get(mode, {}):
+            main_res[s].setdefault(mode, {})[row] = res[mode][method]
   # separately trained seed-0 runs: (row name, config, method evaluated, skipped?)
   extra = (('vanilla_il', vanilla_il_config, 'il', args.no_vanilla_il),
            ('fixed_weights', fixed_weights_config, 'ours', args.no_fixed_weights))
@@ -329,7 +404,8 @@ def main():
   if KNOWN_DEFECTS:
     text += ('**Known defects these numbers still carry** (open issues):\n\n'
              + ''.join(f'- {d}\n' for d in KNOWN_DEFECTS) + '\n')
-  methods = ('ours', 'dipp', 'ours@first', 'vanilla_il', 'il', 'il_prediction', 'oracle')
+  methods = ('ours', 'dipp', 'gameformer', 'gameformer_modes', 'ours@first', 'vanilla_il', 'il',
+             'il_prediction', 'gameformer_il', 'oracle')
   groups = (('Open loop (Table III): methods', 'open_loop', ol.TABLE3, methods),
             ('Open loop (Table V): ablations', 'open_loop', ol.TABLE3,
              ('ours', 'ours@first', 'no_init', 'ctrv', 'fixed_weights', 'swap_weights')),
@@ -357,6 +433,7 @@ def main():
            'command.\n\n')
 
   text += paired_table(args.workdir, seeds[0])
+  text += paired_gameformer(args.workdir, seeds)
   text += '## Does planning against M samples with CVaR collide less than one prediction?\n\n'
   for r in recipes:
     text += central(args.workdir, r, seeds)

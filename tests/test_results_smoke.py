@@ -20,7 +20,7 @@ def test_results_pipeline_smoke(tmp_path):
   env = subprocess_env()
   r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
                       '--ablations', 'ours,dipp', '--recipes', 'default', '--no_vanilla_il',
-                      '--no_fixed_weights',
+                      '--no_fixed_weights', '--no_gameformer',
                       '--workdir', str(tmp_path / 'w'),
                       '--out', str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
                      timeout=1800)   # loaded 2-core CI: the run is ~4-8 min alone
@@ -82,3 +82,29 @@ def test_cached_runs_are_reused_only_by_the_code_and_config_that_made_them(tmp_p
   assert calls[5:] == [('train', 0), ('eval', 0)]              # other config: all redone
   with open(os.path.join(wd, 'eval', 'results.json')) as f:
     assert json.load(f)['provenance'] == {'code': 'def', 'config': synthetic.config_hash(cfg)}
+
+
+def test_ours_minus_gameformer_is_paired_per_window_over_seeds(tmp_path):
+  """bench/synthetic.py's GameFormer table: ours minus the separately trained GameFormer run
+  of the same seed, window by window, pooled over seeds (by hand on made-up CSVs)."""
+  from bench import synthetic
+  cols = ('collision', 'collision_ahead', 'plan_l2_5s', 'min_ade', 'min_fde')
+
+  def write(path, rows):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, 'w') as f:
+      f.write(','.join(cols) + '\n' + ''.join(','.join(str(v) for v in r) + '\n' for r in rows))
+
+  ours = {0: [(1, 1, 2.0, 1.0, 2.0), (0, 0, 1.0, 1.0, 2.0)], 1: [(0, 0, 3.0, 2.0, 4.0)]}
+  gf = {0: [(1, 0, 1.0, 2.0, 3.0), (1, 1, 2.0, 1.0, 2.0)], 1: [(1, 1, 1.0, 1.0, 1.0)]}
+  for s in (0, 1):
+    write(str(tmp_path / f'seed{s}' / 'eval' / 'open_loop_ours.csv'), ours[s])
+    write(str(tmp_path / 'gameformer' / f'seed{s}' / 'eval' / 'open_loop_gameformer.csv'), gf[s])
+  text = synthetic.paired_gameformer(str(tmp_path), [0, 1])
+  row = [r for r in text.splitlines() if r.startswith('| GameFormer + planner (most likely')][0]
+  cells = [c.strip() for c in row.split('|')[2:-1]]
+  # collision differences per window: 0, -1, -1 -> mean -66.7 pp; L2: 1, -1, 2 -> 0.67 m
+  assert cells[0].startswith('-66.67') and cells[2].startswith('0.67') and cells[5] == '3'
+  write(str(tmp_path / 'gameformer' / 'seed1' / 'eval' / 'open_loop_gameformer.csv'), gf[0])
+  with pytest.raises(ValueError, match='different windows'):
+    synthetic.paired_gameformer(str(tmp_path), [0, 1])
