@@ -46,7 +46,7 @@ LABELS = {'ours': 'ours (M samples, CVaR)', 'dipp': 'DIPP-style (one prediction:
           'm5': 'ours, M = 5', 'm10': 'ours, M = 10', 'm20': 'ours, M = 20',
           'delta0.3': 'ours, CVaR delta = 0.3', 'delta1.0': 'ours, CVaR delta = 1.0 (the mean)',
           'gameformer': 'GameFormer + planner (most likely joint mode)',
-          'gameformer_modes': 'GameFormer + planner, all 6 modes under CVaR',
+          'gameformer_modes': 'GameFormer + planner, all its modes under CVaR',
           'gameformer_il': 'GameFormer, EV of the most likely mode (no planner)'}
 # Joint-stage recipes (config overrides). 'default': configs/synthetic.py as is (the paper's joint
 # stage: L_pred on the single-step sample, planner gradients into the predictor through the EV's
@@ -133,7 +133,7 @@ def _load_json(path):
     return json.load(f)
 
 
-def train_and_eval(cfg, wd, ablations, progress):
+def train_and_eval(cfg, wd, ablations, progress, closed_loop=True):
   """Trains one run and evaluates it, reusing a finished training or evaluation only when the
   same code version and config made it (`provenance`; recorded in wd/provenance.json and in the
   evaluation's results.json). A run made by other code is deleted and redone. Returns (results,
@@ -154,7 +154,7 @@ def train_and_eval(cfg, wd, ablations, progress):
       json.dump(prov, f, indent=1)
   res = _reuse(wd, ablations, key)
   if res is None:
-    res = evaluate(cfg, wd, ablations, closed_loop=True, progress=progress)
+    res = evaluate(cfg, wd, ablations, closed_loop=closed_loop, progress=progress)
     path = os.path.join(wd, 'eval', 'results.json')
     saved = _load_json(path)
     saved['provenance'] = key

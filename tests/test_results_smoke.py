@@ -108,3 +108,13 @@ def test_ours_minus_gameformer_is_paired_per_window_over_seeds(tmp_path):
   write(str(tmp_path / 'gameformer' / 'seed1' / 'eval' / 'open_loop_gameformer.csv'), gf[0])
   with pytest.raises(ValueError, match='different windows'):
     synthetic.paired_gameformer(str(tmp_path), [0, 1])
+
+
+def test_table2_speed_is_the_median_logged_rate_per_stage(tmp_path):
+  from bench import table2
+  path = tmp_path / 'metrics.csv'
+  rows = [(25, 1.0), (50, 10.0), (75, 12.0), (100, 11.0), (125, 0.5), (150, 5.0), (175, 7.0)]
+  path.write_text('step,split,name,value\n' + ''.join(
+      f'{s},train,steps_per_s,{v}\n{s},train,loss,3.0\n{s},val,steps_per_s,99\n' for s, v in rows))
+  # the first value of each stage (it includes compiling) is left out
+  assert table2.stage_speed(str(path), pretrain_steps=100) == {'pretrain': 11.0, 'joint': 6.0}

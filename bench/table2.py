@@ -1,0 +1,117 @@
+"""Table II in full: the directed lane graph against the vectorized map, both halves (speed and
+prediction accuracy), trained with the same budget on the same data, several seeds.
+
+  python bench/table2.py                          # configs/default.py, 3 seeds per encoder
+  python bench/table2.py --config configs/synthetic.py --seeds 0   # the results run's size
+
+Each (encoder, seed) is one `train.py` run (resumed / reused when finished with the same code
+and config: bench.synthetic.train_and_eval) and one open-loop evaluation of ours on the held-out
+split. Seconds per epoch are the training's own measured steps per second (metrics.csv; the
+pre-training and joint stages separately), so both halves come from the same runs. Accuracy:
+minADE / minFDE over the M samples and, on synthetic data, the samples against the true draws
+of the future (coverage, precision, energy score). Across seeds: mean ± t-interval of the seed
+means; graph − vector is also paired per held-out window, pooled over the seeds.
+-> bench/results/table2.md
+"""
+import argparse
+import csv
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+from bench.common import across_seeds, fmt, header  # noqa: E402
+from bench.synthetic import paired, read_csv, train_and_eval  # noqa: E402
+from jaxplan.cli import load_config  # noqa: E402
+
+ENCODERS = ('graph', 'vector')
+ACCURACY = (('min_ade', 'minADE m', 1), ('min_fde', 'minFDE m', 1))
+TRUTH = (('coverage', 'coverage', 1), ('precision', 'precision', 1),
+         ('energy_score', 'energy score m', 1))
+
+
+def run_config(config_path, encoder, seed):
+  c = load_config(config_path)
+  c.seed = seed
+  c.input.shuffle_seed = seed
+  c.predictor.encoder = encoder
+  return c
+
+
+def stage_speed(metrics_csv, pretrain_steps):
+  """Median logged steps/s of the pre-training and the joint stage: {stage: steps/s}."""
+  per = {'pretrain': [], 'joint': []}
+  with open(metrics_csv) as f:
+    for r in csv.reader(f):
+      if len(r) == 4 and r[1] == 'train' and r[2] == 'steps_per_s':
+        per['pretrain' if int(r[0]) <= pretrain_steps else 'joint'].append(float(r[3]))
+  # the first logged value of a stage includes compiling its step
+  return {k: float(np.median(v[1:] if len(v) > 2 else v)) if v else float('nan')
+          for k, v in per.items()}
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--config', default='configs/default.py')
+  ap.add_argument('--seeds', default='0,1,2')
+  ap.add_argument('--workdir', default='runs/table2')
+  ap.add_argument('--out', default='bench/results/table2.md')
+  ap.add_argument('--progress', action='store_true')
+  args = ap.parse_args()
+  seeds = [int(s) for s in args.seeds.split(',')]
+  res, speed, minutes, csvs = {}, {}, {}, {}
+  for enc in ENCODERS:
+    for s in seeds:
+      cfg = run_config(args.config, enc, s)
+      cfg.eval.closed_loop.reactive = ()
+      wd = os.path.join(args.workdir, enc, f'seed{s}')
+      print(f'== {enc} seed {s}: {wd}', flush=True)
+      res[enc, s], minutes[enc, s] = train_and_eval(cfg, wd, ('ours',), args.progress,
+                                                    closed_loop=False)
+      speed[enc, s] = stage_speed(os.path.join(wd, 'metrics.csv'), cfg.train.pretrain_steps)
+      csvs[enc, s] = read_csv(os.path.join(wd, 'eval', 'open_loop_ours.csv'))
+  cfg = run_config(args.config, 'graph', seeds[0])
+  n_train = cfg.input.train_scenes * 3          # windows per scene (7 s windows, 1 s stride)
+  text = header('Table II: directed lane graph vs vectorized map')
+  text += (f'Config `{args.config}`: {cfg.train.num_steps} steps at batch {cfg.batch_size} '
+           f'({cfg.train.pretrain_steps} pre-training), seeds {seeds}; an epoch = '
+           f'{n_train} training windows. Speed from each run\'s logged steps/s (median); '
+           'accuracy of ours (M samples) on the held-out split; mean ± t-interval over the '
+           'seeds. Training minutes: ' + ', '.join(f'{e}/{s} {m:.1f}' for (e, s), m in
+                                                  minutes.items()) + '.\n\n')
+  cols = ['encoder', 's/epoch pre-training', 's/epoch joint']
+  cols += [c[1] for c in ACCURACY] + [c[1] for c in TRUTH] + ['seeds']
+  text += '| ' + ' | '.join(cols) + ' |\n' + '|---' * len(cols) + '|\n'
+  for enc in ENCODERS:
+    cells = [enc]
+    for stage in ('pretrain', 'joint'):
+      per = [n_train / cfg.batch_size / speed[enc, s][stage] for s in seeds]
+      cells.append(fmt(*across_seeds(per)[:2]))
+    for key, _, scale in ACCURACY:
+      cells.append(fmt(*across_seeds([res[enc, s]['open_loop']['ours'][key][0]
+                                      for s in seeds])[:2], scale))
+    for key, _, scale in TRUTH:
+      vals = [res[enc, s].get('true_distribution', {}).get(key) for s in seeds]
+      cells.append(fmt(*across_seeds([v[0] for v in vals])[:2], scale)
+                   if all(vals) else '–')
+    text += '| ' + ' | '.join(cells) + f' | {len(seeds)} |\n'
+  text += '\nvector / graph seconds per epoch: ' + ', '.join(
+      f'{stage} {np.mean([speed["graph", s][stage] / speed["vector", s][stage] for s in seeds]):.2f}x'
+      for stage in ('pretrain', 'joint')) + ' (the paper: 3.3x on WOMD, GPU).\n\n'
+  text += ('graph − vector, paired per held-out window and pooled over the seeds (the same '
+           'windows in both runs of a seed):\n\n| metric | graph − vector | n |\n|---|---|---|\n')
+  for key, name, scale in ACCURACY + (('collision', 'collision pp', 100),):
+    a = np.concatenate([csvs['graph', s][key] for s in seeds])
+    b = np.concatenate([csvs['vector', s][key] for s in seeds])
+    m, h, n = paired(a, b, np.isfinite(a) & np.isfinite(b))
+    text += f'| {name} | {fmt(m, h, scale)} | {n} |\n'
+  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  with open(args.out, 'w') as f:
+    f.write(text)
+  print(text)
+
+
+if __name__ == '__main__':
+  main()
