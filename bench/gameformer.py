@@ -17,7 +17,7 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import header  # noqa: E402
+from bench.common import header, write  # noqa: E402
 from bench.synthetic import GAMEFORMER_ROWS, paired_gameformer, table  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 
@@ -61,9 +61,7 @@ def main():
     if any(results[s].get(mode) for s in seeds):
       text += f'## {title}\n\n' + table(results, seeds, mode, cols, names)
   text += paired
-  with open(args.out, 'w') as f:
-    f.write(text)
-  print(text)
+  write(os.path.abspath(args.out), text)
 
 
 if __name__ == '__main__':

@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from bench.common import across_seeds, fmt, header  # noqa: E402
+from bench.common import across_seeds, fmt, header, write  # noqa: E402
 from bench.synthetic import paired, read_csv, train_and_eval  # noqa: E402
 from jaxplan.cli import load_config  # noqa: E402
 
@@ -107,10 +107,7 @@ def main():
     b = np.concatenate([csvs['vector', s][key] for s in seeds])
     m, h, n = paired(a, b, np.isfinite(a) & np.isfinite(b))
     text += f'| {name} | {fmt(m, h, scale)} | {n} |\n'
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  with open(args.out, 'w') as f:
-    f.write(text)
-  print(text)
+  write(os.path.abspath(args.out), text)
 
 
 if __name__ == '__main__':
