@@ -343,6 +343,8 @@ def main():
   ap.add_argument('--no_vanilla_il', action='store_true', help='skip the vanilla-IL network')
   ap.add_argument('--no_fixed_weights', action='store_true',
                   help='skip the run trained with constant cost weights')
+  ap.add_argument('--no_vector', action='store_true',
+                  help='skip Table II\'s vectorized-map runs (one per seed)')
   ap.add_argument('--no_gameformer', action='store_true',
                   help='skip the GameFormer baseline runs (one per seed)')
   ap.add_argument('--progress', action='store_true')
@@ -380,6 +382,15 @@ def main():
     for mode in ('open_loop', 'closed_loop'):
       if method in res[mode]:
         main_res[seeds[0]][mode][row] = res[mode][method]
+  vector = {}
+  if not args.no_vector:             # Table II: the vectorized-map encoder, same budget
+    for s in seeds:
+      c = seed_config(args.size, s)
+      c.predictor.encoder = 'vector'
+      c.eval.closed_loop.reactive = ()
+      wd = os.path.join(args.workdir, 'vector', f'seed{s}')
+      vector[s], train_time['vector', s] = train_and_eval(c, wd, ('ours',), args.progress,
+                                                          closed_loop=False)
   cfg0 = seed_config(args.size, seeds[0])
   fig_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic')
   os.makedirs(fig_dir, exist_ok=True)
@@ -427,10 +438,19 @@ def main():
     for r in recipes[1:]:
       if 'ours' in names and any(results[r][s].get(mode) for s in seeds):
         text += f'Recipe `{r}`, same scenes:\n\n' + table(results[r], seeds, mode, cols, SEEDED)
-  text += ('Table II (seconds per epoch, directed lane graph vs vectorized map) is measured by '
-           '`python bench/train.py` in `bench/results/train.md`; the vectorized map\'s accuracy '
-           'is a separately trained run (`--config.predictor.encoder vector`), not part of this '
-           'command.\n\n')
+  if vector:
+    from bench import table2         # imports this module
+    res2, speed, csvs = {}, {}, {}
+    for s in seeds:
+      for enc, wd in (('graph', run_dir(args.workdir, recipes[0], s)),
+                      ('vector', os.path.join(args.workdir, 'vector', f'seed{s}'))):
+        res2[enc, s] = main_res[s] if enc == 'graph' else vector[s]
+        speed[enc, s] = table2.stage_speed(os.path.join(wd, 'metrics.csv'),
+                                           cfg0.train.pretrain_steps)
+        csvs[enc, s] = read_csv(os.path.join(wd, 'eval', 'open_loop_ours.csv'))
+    text += ('## Table II: directed lane graph vs vectorized map\n\nRecipe '
+             f'`{recipes[0]}`, the graph rows are ours above. ' + table2.table_text(
+                 res2, speed, csvs, seeds, cfg0))
 
   text += paired_table(args.workdir, seeds[0])
   text += paired_gameformer(args.workdir, seeds)

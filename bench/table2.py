@@ -52,6 +52,43 @@ def stage_speed(metrics_csv, pretrain_steps):
           for k, v in per.items()}
 
 
+def table_text(res, speed, csvs, seeds, cfg) -> str:
+  """Table II's markdown from the runs of both encoders: res[(encoder, seed)] the evaluation
+  results, speed[(encoder, seed)] `stage_speed`, csvs[(encoder, seed)] ours' per-window CSV."""
+  n_train = cfg.input.train_scenes * 3          # windows per scene (7 s windows, 1 s stride)
+  text = (f'{cfg.train.num_steps} steps at batch {cfg.batch_size} ({cfg.train.pretrain_steps} '
+          f'pre-training), seeds {seeds}; an epoch = {n_train} training windows. Speed from '
+          'each run\'s logged steps/s (median); accuracy of ours (M samples) on the held-out '
+          'split; mean ± t-interval over the seeds.\n\n')
+  cols = ['encoder', 's/epoch pre-training', 's/epoch joint']
+  cols += [c[1] for c in ACCURACY] + [c[1] for c in TRUTH] + ['seeds']
+  text += '| ' + ' | '.join(cols) + ' |\n' + '|---' * len(cols) + '|\n'
+  for enc in ENCODERS:
+    cells = [enc]
+    for stage in ('pretrain', 'joint'):
+      per = [n_train / cfg.batch_size / speed[enc, s][stage] for s in seeds]
+      cells.append(fmt(*across_seeds(per)[:2]))
+    for key, _, scale in ACCURACY:
+      cells.append(fmt(*across_seeds([res[enc, s]['open_loop']['ours'][key][0]
+                                      for s in seeds])[:2], scale))
+    for key, _, scale in TRUTH:
+      vals = [(res[enc, s].get('true_distribution') or {}).get(key) for s in seeds]
+      cells.append(fmt(*across_seeds([v[0] for v in vals])[:2], scale)
+                   if all(vals) else '–')
+    text += '| ' + ' | '.join(cells) + f' | {len(seeds)} |\n'
+  text += '\nvector / graph seconds per epoch: ' + ', '.join(
+      f'{stage} {np.mean([speed["graph", s][stage] / speed["vector", s][stage] for s in seeds]):.2f}x'
+      for stage in ('pretrain', 'joint')) + ' (the paper: 3.3x on WOMD, GPU).\n\n'
+  text += ('graph − vector, paired per held-out window and pooled over the seeds (the same '
+           'windows in both runs of a seed):\n\n| metric | graph − vector | n |\n|---|---|---|\n')
+  for key, name, scale in ACCURACY + (('collision', 'collision pp', 100),):
+    a = np.concatenate([csvs['graph', s][key] for s in seeds])
+    b = np.concatenate([csvs['vector', s][key] for s in seeds])
+    m, h, n = paired(a, b, np.isfinite(a) & np.isfinite(b))
+    text += f'| {name} | {fmt(m, h, scale)} | {n} |\n'
+  return text + '\n'
+
+
 def main():
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   ap.add_argument('--config', default='configs/default.py')
@@ -73,40 +110,10 @@ def main():
       speed[enc, s] = stage_speed(os.path.join(wd, 'metrics.csv'), cfg.train.pretrain_steps)
       csvs[enc, s] = read_csv(os.path.join(wd, 'eval', 'open_loop_ours.csv'))
   cfg = run_config(args.config, 'graph', seeds[0])
-  n_train = cfg.input.train_scenes * 3          # windows per scene (7 s windows, 1 s stride)
   text = header('Table II: directed lane graph vs vectorized map')
-  text += (f'Config `{args.config}`: {cfg.train.num_steps} steps at batch {cfg.batch_size} '
-           f'({cfg.train.pretrain_steps} pre-training), seeds {seeds}; an epoch = '
-           f'{n_train} training windows. Speed from each run\'s logged steps/s (median); '
-           'accuracy of ours (M samples) on the held-out split; mean ± t-interval over the '
-           'seeds. Training minutes: ' + ', '.join(f'{e}/{s} {m:.1f}' for (e, s), m in
-                                                  minutes.items()) + '.\n\n')
-  cols = ['encoder', 's/epoch pre-training', 's/epoch joint']
-  cols += [c[1] for c in ACCURACY] + [c[1] for c in TRUTH] + ['seeds']
-  text += '| ' + ' | '.join(cols) + ' |\n' + '|---' * len(cols) + '|\n'
-  for enc in ENCODERS:
-    cells = [enc]
-    for stage in ('pretrain', 'joint'):
-      per = [n_train / cfg.batch_size / speed[enc, s][stage] for s in seeds]
-      cells.append(fmt(*across_seeds(per)[:2]))
-    for key, _, scale in ACCURACY:
-      cells.append(fmt(*across_seeds([res[enc, s]['open_loop']['ours'][key][0]
-                                      for s in seeds])[:2], scale))
-    for key, _, scale in TRUTH:
-      vals = [res[enc, s].get('true_distribution', {}).get(key) for s in seeds]
-      cells.append(fmt(*across_seeds([v[0] for v in vals])[:2], scale)
-                   if all(vals) else '–')
-    text += '| ' + ' | '.join(cells) + f' | {len(seeds)} |\n'
-  text += '\nvector / graph seconds per epoch: ' + ', '.join(
-      f'{stage} {np.mean([speed["graph", s][stage] / speed["vector", s][stage] for s in seeds]):.2f}x'
-      for stage in ('pretrain', 'joint')) + ' (the paper: 3.3x on WOMD, GPU).\n\n'
-  text += ('graph − vector, paired per held-out window and pooled over the seeds (the same '
-           'windows in both runs of a seed):\n\n| metric | graph − vector | n |\n|---|---|---|\n')
-  for key, name, scale in ACCURACY + (('collision', 'collision pp', 100),):
-    a = np.concatenate([csvs['graph', s][key] for s in seeds])
-    b = np.concatenate([csvs['vector', s][key] for s in seeds])
-    m, h, n = paired(a, b, np.isfinite(a) & np.isfinite(b))
-    text += f'| {name} | {fmt(m, h, scale)} | {n} |\n'
+  text += (f'Config `{args.config}`. Training minutes: ' + ', '.join(
+      f'{e}/{s} {m:.1f}' for (e, s), m in minutes.items()) + '.\n\n')
+  text += table_text(res, speed, csvs, seeds, cfg)
   write(os.path.abspath(args.out), text)
 
 

@@ -20,7 +20,7 @@ def test_results_pipeline_smoke(tmp_path):
   env = subprocess_env()
   r = subprocess.run([sys.executable, 'bench/synthetic.py', '--size', 'smoke', '--seeds', '0',
                       '--ablations', 'ours,dipp', '--recipes', 'default', '--no_vanilla_il',
-                      '--no_fixed_weights', '--no_gameformer',
+                      '--no_fixed_weights', '--no_gameformer', '--no_vector',
                       '--workdir', str(tmp_path / 'w'),
                       '--out', str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
                      timeout=1800)   # loaded 2-core CI: the run is ~4-8 min alone
@@ -118,3 +118,29 @@ def test_table2_speed_is_the_median_logged_rate_per_stage(tmp_path):
       f'{s},train,steps_per_s,{v}\n{s},train,loss,3.0\n{s},val,steps_per_s,99\n' for s, v in rows))
   # the first value of each stage (it includes compiling) is left out
   assert table2.stage_speed(str(path), pretrain_steps=100) == {'pretrain': 11.0, 'joint': 6.0}
+
+
+def test_table2_text_by_hand():
+  import ml_collections
+  import numpy as np
+  from bench import table2
+  cfg = ml_collections.ConfigDict(dict(
+      input=dict(train_scenes=10), batch_size=5,
+      train=dict(num_steps=30, pretrain_steps=20)))          # an epoch: 30 windows = 6 steps
+  res = {(e, s): {'open_loop': {'ours': {'min_ade': (ade, 0.1, 3), 'min_fde': (2 * ade, 0.1, 3)}},
+                  'true_distribution': None}
+         for (e, s), ade in ((('graph', 0), 1.0), (('graph', 1), 2.0), (('vector', 0), 3.0),
+                             (('vector', 1), 3.0))}
+  speed = {('graph', s): {'pretrain': 3.0, 'joint': 2.0} for s in (0, 1)}
+  speed.update({('vector', s): {'pretrain': 1.5, 'joint': 1.0} for s in (0, 1)})
+  row = lambda ade, col: {'min_ade': np.array(ade), 'min_fde': np.array(ade) * 2,
+                          'collision': np.array(col)}
+  csvs = {('graph', 0): row([1.0, 1.0], [0, 1]), ('graph', 1): row([2.0], [0]),
+          ('vector', 0): row([3.0, 2.0], [1, 1]), ('vector', 1): row([3.0], [0])}
+  text = table2.table_text(res, speed, csvs, [0, 1], cfg)
+  graph = [r for r in text.splitlines() if r.startswith('| graph |')][0].split(' | ')
+  assert graph[1].startswith('2.00') and graph[2].startswith('3.00')     # 6 steps / 3, / 2 per s
+  assert graph[3].startswith('1.50') and graph[-1] == '2 |' and graph[6] == '–'
+  assert 'pretrain 2.00x, joint 2.00x' in text
+  # paired minADE: (1 - 3), (1 - 2), (2 - 3) -> -1.33; collision: -1, 0, 0 -> -33.33 pp
+  assert '| minADE m | -1.33 ±' in text and '| collision pp | -33.33 ±' in text
