@@ -6,8 +6,10 @@ prediction accuracy), trained with the same budget on the same data, several see
 
 Each (encoder, seed) is one `train.py` run (resumed / reused when finished with the same code
 and config: bench.synthetic.train_and_eval) and one open-loop evaluation of ours on the held-out
-split. Seconds per epoch are the training's own measured steps per second (metrics.csv; the
-pre-training and joint stages separately), so both halves come from the same runs. Accuracy:
+split. Seconds per epoch twice: from the training's own logged steps per second (metrics.csv;
+the pre-training and joint stages separately: the same runs as the accuracy, but shared with
+whatever else ran on the machine) and from timed jitted train steps measured first, on the
+quiet machine (`timed_speed`, as bench/train.py). Accuracy:
 minADE / minFDE over the M samples and, on synthetic data, the samples against the true draws
 of the future (coverage, precision, energy score). Across seeds: mean ± t-interval of the seed
 means; graph − vector is also paired per held-out window, pooled over the seeds.
@@ -15,6 +17,7 @@ means; graph − vector is also paired per held-out window, pooled over the seed
 """
 import argparse
 import csv
+import json
 import os
 import sys
 
@@ -52,22 +55,44 @@ def stage_speed(metrics_csv, pretrain_steps):
           for k, v in per.items()}
 
 
-def table_text(res, speed, csvs, seeds, cfg) -> str:
+def timed_speed(cfg, repeats=5) -> dict:
+  """{(encoder, stage): seconds per jitted train step} at cfg's batch size, after compiling
+  (`bench.train.measure`; run on a quiet machine: the runs' logged rates share it with
+  whatever else runs)."""
+  from bench import train as train_bench
+  from jaxplan.data import pipeline
+  src = pipeline.make_source(cfg, 'train', progress=False)
+  out = {}
+  for enc in ENCODERS:
+    for stage in ('pretrain', 'joint'):
+      c = cfg.copy_and_resolve_references()
+      c.predictor.encoder = enc
+      out[enc, stage] = train_bench.measure(c, src, stage, cfg.batch_size, repeats)[1]
+      print(f'timed {enc} {stage}: {out[enc, stage] * 1e3:.0f} ms/step', flush=True)
+  return out
+
+
+def table_text(res, speed, csvs, seeds, cfg, timed=None) -> str:
   """Table II's markdown from the runs of both encoders: res[(encoder, seed)] the evaluation
-  results, speed[(encoder, seed)] `stage_speed`, csvs[(encoder, seed)] ours' per-window CSV."""
+  results, speed[(encoder, seed)] `stage_speed`, csvs[(encoder, seed)] ours' per-window CSV;
+  timed: optional `timed_speed` (columns of seconds per epoch from timed steps)."""
   n_train = cfg.input.train_scenes * 3          # windows per scene (7 s windows, 1 s stride)
   text = (f'{cfg.train.num_steps} steps at batch {cfg.batch_size} ({cfg.train.pretrain_steps} '
           f'pre-training), seeds {seeds}; an epoch = {n_train} training windows. Speed from '
           'each run\'s logged steps/s (median); accuracy of ours (M samples) on the held-out '
           'split; mean ± t-interval over the seeds.\n\n')
-  cols = ['encoder', 's/epoch pre-training', 's/epoch joint']
+  cols = ['encoder', 's/epoch pre-training (logged)', 's/epoch joint (logged)']
+  cols += ['s/epoch pre-training (timed)', 's/epoch joint (timed)'] if timed else []
   cols += [c[1] for c in ACCURACY] + [c[1] for c in TRUTH] + ['seeds']
   text += '| ' + ' | '.join(cols) + ' |\n' + '|---' * len(cols) + '|\n'
+  steps_per_epoch = n_train / cfg.batch_size
   for enc in ENCODERS:
     cells = [enc]
     for stage in ('pretrain', 'joint'):
-      per = [n_train / cfg.batch_size / speed[enc, s][stage] for s in seeds]
+      per = [steps_per_epoch / speed[enc, s][stage] for s in seeds]
       cells.append(fmt(*across_seeds(per)[:2]))
+    for stage in ('pretrain', 'joint') if timed else ():
+      cells.append(f'{timed[enc, stage] * steps_per_epoch:.2f}')
     for key, _, scale in ACCURACY:
       cells.append(fmt(*across_seeds([res[enc, s]['open_loop']['ours'][key][0]
                                       for s in seeds])[:2], scale))
@@ -76,9 +101,13 @@ def table_text(res, speed, csvs, seeds, cfg) -> str:
       cells.append(fmt(*across_seeds([v[0] for v in vals])[:2], scale)
                    if all(vals) else '–')
     text += '| ' + ' | '.join(cells) + f' | {len(seeds)} |\n'
-  text += '\nvector / graph seconds per epoch: ' + ', '.join(
+  text += '\nvector / graph seconds per epoch, logged: ' + ', '.join(
       f'{stage} {np.mean([speed["graph", s][stage] / speed["vector", s][stage] for s in seeds]):.2f}x'
-      for stage in ('pretrain', 'joint')) + ' (the paper: 3.3x on WOMD, GPU).\n\n'
+      for stage in ('pretrain', 'joint'))
+  if timed:
+    text += '; timed: ' + ', '.join(f'{stage} {timed["vector", stage] / timed["graph", stage]:.2f}x'
+                                    for stage in ('pretrain', 'joint'))
+  text += ' (the paper: 3.3x on WOMD, GPU).\n\n'
   text += ('graph − vector, paired per held-out window and pooled over the seeds (the same '
            'windows in both runs of a seed):\n\n| metric | graph − vector | n |\n|---|---|---|\n')
   for key, name, scale in ACCURACY + (('collision', 'collision pp', 100),):
@@ -95,25 +124,40 @@ def main():
   ap.add_argument('--seeds', default='0,1,2')
   ap.add_argument('--workdir', default='runs/table2')
   ap.add_argument('--out', default='bench/results/table2.md')
+  ap.add_argument('--no_timing', action='store_true', help='skip the timed train steps')
+  ap.add_argument('--from_runs', action='store_true',
+                  help='tabulate the finished runs in --workdir as they are, whatever code made '
+                  'them (their provenance.json is printed), without training or evaluating')
   ap.add_argument('--progress', action='store_true')
   args = ap.parse_args()
   seeds = [int(s) for s in args.seeds.split(',')]
-  res, speed, minutes, csvs = {}, {}, {}, {}
+  cfg = run_config(args.config, 'graph', seeds[0])
+  timed = None if args.no_timing else timed_speed(cfg)   # first, while nothing else runs here
+  res, speed, minutes, csvs, made_by = {}, {}, {}, {}, set()
   for enc in ENCODERS:
     for s in seeds:
-      cfg = run_config(args.config, enc, s)
-      cfg.eval.closed_loop.reactive = ()
+      c = run_config(args.config, enc, s)
+      c.eval.closed_loop.reactive = ()
       wd = os.path.join(args.workdir, enc, f'seed{s}')
       print(f'== {enc} seed {s}: {wd}', flush=True)
-      res[enc, s], minutes[enc, s] = train_and_eval(cfg, wd, ('ours',), args.progress,
-                                                    closed_loop=False)
-      speed[enc, s] = stage_speed(os.path.join(wd, 'metrics.csv'), cfg.train.pretrain_steps)
+      if args.from_runs:
+        with open(os.path.join(wd, 'provenance.json')) as f:
+          prov = json.load(f)
+        with open(os.path.join(wd, 'eval', 'results.json')) as f:
+          res[enc, s] = json.load(f)
+        minutes[enc, s] = prov['train_min']
+        made_by.add(prov['train']['code'])
+      else:
+        res[enc, s], minutes[enc, s] = train_and_eval(c, wd, ('ours',), args.progress,
+                                                      closed_loop=False)
+      speed[enc, s] = stage_speed(os.path.join(wd, 'metrics.csv'), c.train.pretrain_steps)
       csvs[enc, s] = read_csv(os.path.join(wd, 'eval', 'open_loop_ours.csv'))
-  cfg = run_config(args.config, 'graph', seeds[0])
   text = header('Table II: directed lane graph vs vectorized map')
+  if made_by:
+    text += f'The runs were made by code version(s) {sorted(made_by)} (`--from_runs`).\n\n'
   text += (f'Config `{args.config}`. Training minutes: ' + ', '.join(
       f'{e}/{s} {m:.1f}' for (e, s), m in minutes.items()) + '.\n\n')
-  text += table_text(res, speed, csvs, seeds, cfg)
+  text += table_text(res, speed, csvs, seeds, cfg, timed)
   write(os.path.abspath(args.out), text)
 
 
