@@ -8,7 +8,7 @@
 
 Same boundary as `predictor.Predictor` (encode / sample / loss / initial_controls /
 cost_weights), so the training loop, the planner, the evaluation and the configs run it
-unchanged (`config.predictor.kind = 'gameformer'`, `configs/default.py`).
+unchanged (`config.predictor.kind = 'gameformer'`; `configs/gameformer.py`).
 
 The decoder (`../shared/reference/dipp-gameformer.md` section 2.3):
 - level 0: query[a, m] = O_a + mode_emb[m] + agent_emb[a] cross-attends the scene context; a
@@ -34,7 +34,10 @@ the encoder's per-agent features at every memory_stride-th history step (the den
 memory). Modes are joint: mode m of every agent forms joint mode m (the reference's loss picks
 the best mode jointly), and the joint log-score of mode m is sum_a log_softmax(s_a)_m over the
 valid agents; `sample` returns modes in descending joint score, headings and velocities
-derived from the mean xy (heading held where an agent moves < 0.05 m in a step).
+derived from the mean xy (heading held where an agent moves < 0.05 m in a step). For CPU
+budgets the future encoder and the potential may read every `future_stride`-th step (the
+reference: every step; configs/default.py: 5, where each level otherwise cost as much as our
+whole pre-training step).
 """
 import dataclasses
 from typing import NamedTuple
