@@ -29,7 +29,9 @@ from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
 ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'swap_weights', 'oracle', 'm5',
        'm10', 'm20', 'delta0.3', 'delta1.0')
-SEEDED = ('ours', 'dipp', 'gameformer', 'gameformer_modes', 'gameformer_il')  # on every seed
+SEEDED = ('ours', 'dipp')          # the ours-run methods evaluated on every seed
+# table rows averaged over seeds: those, and the GameFormer run's rows (one run per seed)
+ROWS_PER_SEED = SEEDED + ('gameformer', 'gameformer_modes', 'gameformer_il')
 # rows of the GameFormer run (configs/gameformer.py): table row -> method in that run
 GAMEFORMER_ROWS = {'gameformer': 'gameformer', 'gameformer_modes': 'gameformer_modes',
                    'gameformer_il': 'il'}
@@ -164,7 +166,7 @@ def train_and_eval(cfg, wd, ablations, progress, closed_loop=True):
 
 
 def table(results, seeds, mode, cols, names):
-  """Markdown rows: names in SEEDED with several seeds as mean ± t-interval of the seed means;
+  """Markdown rows: names in ROWS_PER_SEED with several seeds as mean ± t-interval of the seed means;
   others from the first seed with their 95% CI over samples."""
   text = '| Method | ' + ' | '.join(c[0] for c in cols) + ' | seeds |\n'
   text += '|---' * (len(cols) + 2) + '|\n'
@@ -179,7 +181,7 @@ def table(results, seeds, mode, cols, names):
       if base in ('vanilla_il', 'oracle') and key in ('min_ade', 'min_fde'):
         cells.append('–')                       # no predicted agents / the log itself
         continue
-      if base in SEEDED and len(per) > 1:
+      if base in ROWS_PER_SEED and len(per) > 1:
         m, h, _ = across_seeds([p[key][0] for p in per if key in p])
       elif key in per[0]:
         m, h, _ = per[0][key]
