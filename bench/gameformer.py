@@ -18,7 +18,7 @@ import tempfile
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import header, write  # noqa: E402
-from bench.synthetic import GAMEFORMER_ROWS, paired_gameformer, table  # noqa: E402
+from bench.synthetic import merge_gameformer_rows, paired_gameformer, table  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 
 
@@ -44,12 +44,7 @@ def main():
       os.symlink(os.path.abspath(a), os.path.join(tmp, f'seed{s}'))
       os.makedirs(os.path.join(tmp, 'gameformer'), exist_ok=True)
       os.symlink(os.path.abspath(g), os.path.join(tmp, 'gameformer', f'seed{s}'))
-      res, gres = load(a), load(g)
-      for mode in ('open_loop', 'closed_loop', 'closed_loop_idm'):
-        for row, method in GAMEFORMER_ROWS.items():
-          if method in gres.get(mode, {}):
-            res.setdefault(mode, {})[row] = gres[mode][method]
-      results[s] = res
+      results[s] = merge_gameformer_rows(load(a), load(g))
     paired = paired_gameformer(tmp, seeds)
   names = ('ours', 'dipp', 'gameformer', 'gameformer_modes', 'il', 'gameformer_il')
   text = header('ours vs the GameFormer baseline')

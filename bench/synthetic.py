@@ -85,6 +85,15 @@ def fixed_weights_config(size, seed):
   return c
 
 
+def merge_gameformer_rows(res, gameformer_res):
+  """Adds a GameFormer run's rows (GAMEFORMER_ROWS) to ours' results of the same seed."""
+  for mode in ('open_loop', 'closed_loop', 'closed_loop_idm'):
+    for row, method in GAMEFORMER_ROWS.items():
+      if method in gameformer_res.get(mode, {}):
+        res.setdefault(mode, {})[row] = gameformer_res[mode][method]
+  return res
+
+
 def gameformer_config(size, seed):
   """The GameFormer baseline (configs/gameformer.py): same data, encoder, planner and steps."""
   c = gameformer.get_config(size)
@@ -266,8 +275,8 @@ def paired_gameformer(workdir, seeds):
                for s in seeds]
       pairs = [p for p in pairs if all(os.path.exists(x) for x in p)]
       if pairs:
-        ca = np.concatenate([[e['collision'] for e in json.load(open(pa))] for pa, _ in pairs])
-        cb = np.concatenate([[e['collision'] for e in json.load(open(pb))] for _, pb in pairs])
+        ca = np.concatenate([[e['collision'] for e in _load_json(pa)] for pa, _ in pairs])
+        cb = np.concatenate([[e['collision'] for e in _load_json(pb)] for _, pb in pairs])
         mm, hh, nn = paired(ca, cb)
         closed.append(f'{agents} {fmt(mm, hh, 100)} pp (n = {nn})')
     rows.append(f'| {LABELS[row]} | ' + ' | '.join(cells) + f' | {n} | '
@@ -368,10 +377,7 @@ def main():
       res, train_time['gameformer', s] = train_and_eval(
           gameformer_config(args.size, s), os.path.join(args.workdir, 'gameformer', f'seed{s}'),
           tuple(gameformer.get_config(args.size).eval.ablations), args.progress)
-      for mode in ('open_loop', 'closed_loop', 'closed_loop_idm'):
-        for row, method in GAMEFORMER_ROWS.items():
-          if method in res.get(mode, {}):
-            main_res[s].setdefault(mode, {})[row] = res[mode][method]
+      merge_gameformer_rows(main_res[s], res)
   # separately trained seed-0 runs: (row name, config, method evaluated, skipped?)
   extra = (('vanilla_il', vanilla_il_config, 'il', args.no_vanilla_il),
            ('fixed_weights', fixed_weights_config, 'ours', args.no_fixed_weights))

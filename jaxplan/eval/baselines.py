@@ -177,28 +177,26 @@ def oracle(model, params, batch, key, num_samples, ddim_steps):
   return Outcome(res.states, logged, res.converged.astype(jnp.float32), u0, res.ok)
 
 
-def _top_mode_u0(model, params, actions):
-  """GameFormer rows: the control MLP on the most likely joint mode's EV actions (sample 0:
+def _plan_modes(model, params, batch, key, num_samples, ddim_steps, top_only):
+  """GameFormer rows: the planner against the most likely joint mode (top_only) or all the
+  returned modes, from the control MLP on the most likely mode's EV actions (sample 0:
   `GameFormerPredictor.sample` returns modes by descending joint score)."""
-  return model.net.initial_controls(params, actions[:, 0, 0])
+  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
+  u0 = model.net.initial_controls(params, actions[:, 0, 0])
+  res, _ = model.plan(params, batch, actions[:, :1] if top_only else actions, model.test, u0=u0)
+  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
 def gameformer(model, params, batch, key, num_samples, ddim_steps):
   """GameFormer baseline (a model with predictor.kind 'gameformer'): the planner, DIPP's cost,
   against the most likely joint mode as its one prediction; minADE over all returned modes."""
-  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
-  u0 = _top_mode_u0(model, params, actions)
-  res, _ = model.plan(params, batch, actions[:, :1], model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
+  return _plan_modes(model, params, batch, key, num_samples, ddim_steps, top_only=True)
 
 
 def gameformer_modes(model, params, batch, key, num_samples, ddim_steps):
   """Ours with a GameFormer predictor: the planner against all its modes as samples under
   CVaR, from the same initial controls as `gameformer`."""
-  actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
-  u0 = _top_mode_u0(model, params, actions)
-  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
-  return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
+  return _plan_modes(model, params, batch, key, num_samples, ddim_steps, top_only=False)
 
 
 METHODS = {'ours': ours, 'dipp': dipp, 'il': il, 'il_prediction': il_prediction,

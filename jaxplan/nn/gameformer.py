@@ -207,15 +207,12 @@ def _cross(block, query, keys, key_mask, query_mask):
 
 
 @dataclasses.dataclass(frozen=True)
-class GameFormerPredictor:
+class GameFormerPredictor(predictor_lib.PlanningHeads):
   """Pure functions over `params`; hashable (a static argument or closure under jit)."""
   graphdef: nnx.GraphDef
   cfg: GameFormerConfig
   horizon: int
   dt: float = 0.1
-
-  def _net(self, params):
-    return nnx.merge(self.graphdef, params)
 
   def encode(self, params, batch) -> GFEncoding:
     net = self._net(params)
@@ -289,22 +286,6 @@ class GameFormerPredictor:
     cur = jnp.broadcast_to(enc.current[:, :, None], states.shape[:-2] + (5,))
     actions = diffusion.states_to_actions(cur, states)
     return jnp.moveaxis(actions, 2, 1)
-
-  def states(self, enc: GFEncoding, actions):
-    return diffusion.actions_to_states(enc.current[:, None], actions)
-
-  def normalise(self, actions):
-    return actions / jnp.asarray(self.cfg.action_scale)
-
-  def initial_controls(self, params, ev_actions):
-    """EV predicted actions [B, T, 5] (physical) -> initial controls [B, T, 2]."""
-    b = ev_actions.shape[0]
-    x = self.normalise(ev_actions).reshape(b, -1)
-    return self._net(params).controls(x).reshape(b, self.horizon, 2)
-
-  def cost_weights(self, params):
-    return predictor_lib.learned_cost_weights(self._net(params).weights(jnp.ones((1, 1)))[0],
-                                              self.cfg.weight_scale, self.cfg.fixed_weights)
 
   def predictor_loss(self, params, enc: GFEncoding, batch, key=None):
     """The reference's loss summed over levels (module docstring): (loss, metrics)."""

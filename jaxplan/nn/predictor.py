@@ -102,8 +102,35 @@ class PredictorNet(nnx.Module):
     self.weights = MLP([1, 32, len(LEARNED_WEIGHTS)], rngs=rngs)
 
 
+class PlanningHeads:
+  """What every predictor kind shares (ours, `gameformer.GameFormerPredictor`): merging its
+  params, the action normalisation, the control MLP and the cost-weight MLP. Needs `graphdef`,
+  `cfg` (action_scale, weight_scale, fixed_weights) and `horizon` fields, and `controls` /
+  `weights` MLPs in the network."""
+
+  def _net(self, params):
+    return nnx.merge(self.graphdef, params)
+
+  def normalise(self, actions):
+    return actions / jnp.asarray(self.cfg.action_scale)
+
+  def states(self, enc, actions):
+    """Actions [B, M, A, T, 5] -> states by cumulative sum from the current states."""
+    return diffusion.actions_to_states(enc.current[:, None], actions)
+
+  def initial_controls(self, params, ev_actions):
+    """EV predicted actions [B, T, 5] (physical) -> initial controls [B, T, 2]."""
+    b = ev_actions.shape[0]
+    x = self.normalise(ev_actions).reshape(b, -1)
+    return self._net(params).controls(x).reshape(b, self.horizon, 2)
+
+  def cost_weights(self, params):
+    return learned_cost_weights(self._net(params).weights(jnp.ones((1, 1)))[0],
+                                self.cfg.weight_scale, self.cfg.fixed_weights)
+
+
 @dataclasses.dataclass(frozen=True)
-class Predictor:
+class Predictor(PlanningHeads):
   """Pure functions over `params`; hashable, so it can be a static argument or a closure."""
   graphdef: nnx.GraphDef
   cfg: PredictorConfig
@@ -114,9 +141,6 @@ class Predictor:
   # that calls `sample` uses it (examples/swap_sampler.py). Training's single-step sample is
   # unaffected.
   sampler: Optional[Callable] = None
-
-  def _net(self, params):
-    return nnx.merge(self.graphdef, params)
 
   @property
   def schedule(self):
@@ -132,9 +156,6 @@ class Predictor:
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
     return self._net(params).denoiser(x_k, k, enc.memory, enc.memory_mask, enc.agent_mask,
                                       enc.agent_feat)
-
-  def normalise(self, actions):
-    return actions / jnp.asarray(self.cfg.action_scale)
 
   def unnormalise(self, x):
     return x * jnp.asarray(self.cfg.action_scale)
@@ -184,19 +205,6 @@ class Predictor:
     x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
     return self.unnormalise(jnp.moveaxis(x, 0, 1))
 
-  def states(self, enc: Encoding, actions):
-    """Actions [B, M, A, T, 5] -> states by cumulative sum from the current states."""
-    return diffusion.actions_to_states(enc.current[:, None], actions)
-
-  def initial_controls(self, params, ev_actions):
-    """EV predicted actions [B, T, 5] (physical) -> initial controls [B, T, 2]."""
-    b = ev_actions.shape[0]
-    x = self.normalise(ev_actions).reshape(b, -1)
-    return self._net(params).controls(x).reshape(b, self.horizon, 2)
-
-  def cost_weights(self, params):
-    return learned_cost_weights(self._net(params).weights(jnp.ones((1, 1)))[0],
-                                self.cfg.weight_scale, self.cfg.fixed_weights)
 
 
 def learned_cost_weights(raw, weight_scale, fixed_weights) -> dict:

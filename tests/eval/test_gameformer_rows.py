@@ -42,6 +42,8 @@ def test_rows_plan_against_the_most_likely_mode(tiny, gf):
   actions = model.net.sample(params, enc, None, num_samples=2)
   u0 = model.net.initial_controls(params, actions[:, 0, 0])
   ref, _ = jax.jit(lambda p: model.plan(p, batch, actions[:, :1], model.test, u0=u0))(params)
+  # two programs computing the same plan: float32 rounding, amplified by the tiny config's 3
+  # GN iterations (planner.test.iterations), stays far below the 1 cm allowed
   np.testing.assert_allclose(top.init, u0, rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(top.plan, ref.states, rtol=1e-3, atol=1e-2)
   assert top.predictions.shape[1] == 2 and np.all(np.isfinite(top.plan))
