@@ -27,15 +27,23 @@ def boxes_overlap(a, b, xp=np):
   return ~xp.any(sep, -1)
 
 
-def circle_centers(traj, size):
-  """DIPP's circle decomposition: up to 5 centres along the heading, [..., T, 5, 2] and a mask
-  [..., 5]: L < 4 -> 2 centres at +-(L - W)/2; 4 <= L < 8 -> 3 (centre too); L >= 8 -> 5
-  (also +-(L - W)/4). traj [..., T, >=3] (x, y, heading), size [..., 2] (length, width).
-  Circles of radius W / sqrt(3.8) at these centres cover the box (DIPP's collision test)."""
+def circle_offsets(size):
+  """DIPP's circle decomposition along a vehicle's axis: offsets [..., 5] of the centres from
+  the vehicle's centre (m, along its heading) and which are used [..., 5]: L < 4 -> 2 centres
+  at +-(L - W)/2; 4 <= L < 8 -> 3 (centre too); L >= 8 -> 5 (also +-(L - W)/4). size [..., 2]
+  (length, width). The used centres are evenly spaced."""
   length, width = size[..., 0], size[..., 1]
   off = (length - width)[..., None] * jnp.array([0.0, 0.5, -0.5, 0.25, -0.25])  # [..., 5]
   always = jnp.ones_like(length, bool)
-  use = jnp.stack([length >= 4, always, always, length >= 8, length >= 8], -1)
+  return off, jnp.stack([length >= 4, always, always, length >= 8, length >= 8], -1)
+
+
+def circle_centers(traj, size):
+  """DIPP's circle decomposition (`circle_offsets`): up to 5 centres along the heading,
+  [..., T, 5, 2] and a mask [..., 5]. traj [..., T, >=3] (x, y, heading), size [..., 2]
+  (length, width). Circles of radius W / sqrt(3.8) at these centres cover the box (DIPP's
+  collision test)."""
+  off, use = circle_offsets(size)
   h = traj[..., 2:3]
   c = traj[..., None, :2] + off[..., None, :, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
   return c, use

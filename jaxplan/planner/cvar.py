@@ -20,10 +20,12 @@ Two gap models (`PlannerConfig.safety`):
   ahead in the EV's own path also gets the frenet term's following distance (the gap is the
   larger of the two), so a plan that starts still behind a stopped lead sees it at once.
 """
+import functools
+
 import jax
 import jax.numpy as jnp
 
-from jaxplan.geometry import circle_centers
+from jaxplan.geometry import circle_offsets
 from jaxplan.planner.indexing import argmin_first, take_steps
 
 
@@ -129,46 +131,115 @@ def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_marg
   """
   sg = jax.lax.stop_gradient
   poses = take_steps(ctx.agents, step_idx, 2)                                # [M, N, K, 3]
-  ca, ua = circle_centers(poses, ctx.agents_size)                           # [M,N,K,5,2], [N,5]
-  ev_xy, ev_h = ev_pose[:, :2], ev_pose[:, 2]                              # [K, 2], [K]
-  ev_dir = jnp.stack([jnp.cos(ev_h), jnp.sin(ev_h)], -1)                   # [K, 2]
-  # The closest pair of circles is picked without gradient; only its distance is differentiated
-  # (the value and, away from ties, the gradient of a min over all pairs). The EV's circles are
-  # evenly spaced on its axis (2, 3 or 5 of them from -(L - W) / 2 to (L - W) / 2), so the one
-  # nearest to an agent's circle is the one nearest along the axis: 5 candidate pairs per
-  # agent and step, not 25.
+  ev_xy, ev_dir = ev_pose[:, :2], jnp.stack([jnp.cos(ev_pose[:, 2]), jnp.sin(ev_pose[:, 2])], -1)
+  e_xy, e_dir = sg(ev_xy), sg(ev_dir)                                       # [K, 2]
   length, width = ctx.ev_size[0], ctx.ev_size[1]
-  half = 0.5 * jnp.abs(length - width)    # the set of offsets is symmetric: |L - W| alike
-  count = jnp.where(length >= 8, 5, jnp.where(length >= 4, 3, 2))
-  spacing = jnp.maximum(2.0 * half / (count - 1), 1e-6)
-  rel_c = sg(ca - ev_xy[None, None, :, None])                               # [M, N, K, 5, 2]
-  along_c = jnp.sum(rel_c * sg(ev_dir)[None, None, :, None], -1)           # [M, N, K, 5]
-  lat_c2 = jnp.sum(rel_c * rel_c, -1) - along_c * along_c
-  slot = jnp.clip(jnp.round((along_c + half) / spacing), 0, count - 1)
-  off = slot * spacing - half                                               # nearest EV circle
-  d2 = jnp.where(ua[None, :, None], (along_c - off) ** 2 + lat_c2, jnp.inf)
-  best = argmin_first(d2)                                                   # [M, N, K]
-  pick = jax.nn.one_hot(best, 5, dtype=ca.dtype)                            # agent circle
-  off_ev = sg(jnp.sum(pick * off, -1))                                      # [M, N, K]
-  ca_sel = jnp.sum(pick[..., None] * ca, -2)                                # [M, N, K, 2]
-  # products and sums throughout: with [M, N, K] batch dimensions a dot or a gather of
-  # 5-vectors is slow on CPU, and XLA fuses these into the 4 forward-mode passes
-  gap_xy = ev_xy[None, None] + off_ev[..., None] * ev_dir[None, None] - ca_sel
-  d_min = jnp.sqrt(jnp.sum(gap_xy * gap_xy, -1) + 1e-9)                    # [M, N, K]
-  reach = ((width + ctx.agents_size[:, 1]) / jnp.sqrt(3.8) + margin)[None, :, None]
-  heading_dir = sg(ev_dir)[None, None]                                      # [1, 1, K, 2]
-  rel = sg(poses[..., :2] - ev_xy[None, None])                             # [M, N, K, 2]
-  along = jnp.sum(rel * heading_dir, -1)                                    # [M, N, K]
-  counted = (ctx.agents_valid[None, :, None] & ctx.sample_valid[:, None, None]
-             & (along > -0.5 * length))
-  gap = jax.nn.relu(reach - jnp.where(counted, d_min, 0.0))
+  half, spacing = _ev_circles(ctx.ev_size)
+  # 1. Without gradient, every sample, agent and step: the closest pair and its gap
+  # (`_pair_search`), and the agent with the largest gap, by one integer max reduction over the
+  # agents of a key: the gap's float bits with, in the lowest mantissa bits, the agent's index
+  # (reversed: the first agent wins ties), its circle, the EV's circle and whether the
+  # following distance gave the gap. Non-negative floats order like their bits, so gaps within
+  # 2^-(mantissa bits - code bits) relative of each other tie (float32, 10 agents: 2.4e-4); the
+  # chosen pair's gap is then recomputed exactly. One reduction with one output, so XLA:CPU
+  # runs the search once: separate max / argmax / selections were each fused with the whole
+  # search and recomputed it, and a variadic (value, index) reduction is not vectorised
+  # (bench/results/planner.md: the circles term 1.3x frenet before, 2.4x faster in training).
+  n = poses.shape[1]
+  base = ctx.agents_valid[None, :, None] & ctx.sample_valid[:, None, None]   # [M, N, 1]
+  gap, j, slot, use_follow = _pair_search(
+      e_xy[None, None], e_dir[None, None], sg(poses), ctx.agents_size[None, :, None], base,
+      ctx.ev_size, margin, follow_margin, lateral_margin)                  # each [M, N, K]
+  n_bits = max(1, (n - 1).bit_length())
+  mantissa = jnp.finfo(gap.dtype).nmant
+  if n_bits + 7 > mantissa - 8:
+    raise ValueError(f'circle_gaps: {n} agents leave too few mantissa bits of {gap.dtype} '
+                     'to rank their gaps')
+  as_int = {4: jnp.int32, 8: jnp.int64}[gap.dtype.itemsize]
+  code = (((n - 1 - jnp.arange(n, dtype=as_int))[None, :, None] << 7)
+          | (j.astype(as_int) << 4) | (slot.astype(as_int) << 1) | use_follow.astype(as_int))
+  low = (1 << (n_bits + 7)) - 1
+  key = (jax.lax.bitcast_convert_type(gap, as_int) & ~low) | code
+  key = jnp.max(key, 1)                                                     # [M, K]
+  best_n = (n - 1 - ((key & low) >> 7)).astype(jnp.int32)
+  # 2. The chosen pair only ([M, K]), with gradient: the forward-mode passes of the solver and
+  # the backward pass of training never touch the search.
+  pick = jax.nn.one_hot(best_n, n, axis=1, dtype=gap.dtype)                # [M, N, K]
+  select = lambda x: jnp.sum(pick[..., None] * x, 1)
+  a_pose = select(poses)                                                    # [M, K, 3]
+  a_size = select(jnp.broadcast_to(ctx.agents_size[None, :, None], pick.shape + (2,)))
+  offsets = circle_offsets(a_size)[0]                                       # [M, K, 5]
+  o_agent = jnp.sum(jax.nn.one_hot((key >> 4) & 7, 5, dtype=gap.dtype) * offsets, -1)
+  o_ev = ((key >> 1) & 7).astype(gap.dtype) * spacing - half
+  a_dir = jnp.stack([jnp.cos(a_pose[..., 2]), jnp.sin(a_pose[..., 2])], -1)
+  gap_xy = (ev_xy[None] + o_ev[..., None] * ev_dir[None]
+            - a_pose[..., :2] - o_agent[..., None] * a_dir)
+  d_min = jnp.sqrt(jnp.sum(gap_xy * gap_xy, -1) + 1e-9)                    # [M, K]
+  out = jax.nn.relu((width + a_size[..., 1]) / jnp.sqrt(3.8) + margin - d_min)
   if follow_margin is not None:
-    lateral = rel[..., 1] * heading_dir[..., 0] - rel[..., 0] * heading_dir[..., 1]
-    in_path = counted & (along > 0) & (jnp.abs(lateral) < (0.5 * (
-        width + ctx.agents_size[:, 1]) + lateral_margin)[None, :, None])
     # longitudinal distance, differentiated through the EV's and the agent's positions only:
     # the following gap asks to brake, not to swerve (the circles handle the sides)
-    ahead = jnp.sum((poses[..., :2] - ev_xy[None, None]) * heading_dir, -1)   # [M, N, K]
-    eps = (0.5 * (length + ctx.agents_size[:, 0]) + follow_margin)[None, :, None]
-    gap = jnp.maximum(gap, jnp.where(in_path, jax.nn.relu(eps - ahead), 0.0))
-  return jnp.max(jnp.where(counted, gap, 0.0), 1).T                         # [K, M]
+    ahead = jnp.sum((a_pose[..., :2] - ev_xy[None]) * e_dir[None], -1)
+    out = jnp.where((key & 1) > 0, jax.nn.relu(
+        0.5 * (length + a_size[..., 0]) + follow_margin - ahead), out)
+  return jnp.where(key > low, out, 0.0).T                                   # [K, M]
+
+
+def _ev_circles(ev_size):
+  """The EV's circle centres along its axis: -half, -half + spacing, ..., half (2, 3 or 5)."""
+  length, width = ev_size[0], ev_size[1]
+  half = 0.5 * jnp.abs(length - width)    # the set of offsets is symmetric: |L - W| alike
+  count = jnp.where(length >= 8, 5, jnp.where(length >= 4, 3, 2))
+  return half, jnp.maximum(2.0 * half / (count - 1), 1e-6)
+
+
+def _pair_search(e_xy, e_dir, a_pose, a_size, base, ev_size, margin, follow_margin,
+                 lateral_margin):
+  """The closest pair of circles between the EV and an agent, and the gap (no gradient).
+
+  In the EV's frame: the EV's circles are evenly spaced on its axis (`_ev_circles`), so the one
+  nearest to an agent's circle is the one nearest along the axis: 5 candidate pairs, not 25,
+  a loop over the 5 agent circles on whole arrays (a trailing axis of 5 made strided
+  reductions on CPU).
+
+  Args (broadcasting to one shape S): e_xy, e_dir [S, 2] EV position and heading vector;
+    a_pose [S, 3] agent pose; a_size [S, 2]; base [S] bool: valid agent in a valid sample.
+
+  Returns gap [S] (0 where not counted: base False or the agent's centre behind the EV's by
+  more than L / 2), the pair: the agent's circle j (`circle_offsets` order) and the EV's
+  circle slot (0 = rearmost) [S] int32, and use_follow [S] bool (the following distance, not
+  the circles, gave the gap).
+  """
+  length, width = ev_size[0], ev_size[1]
+  half, spacing = _ev_circles(ev_size)
+  count = jnp.round(2.0 * half / spacing) + 1
+  rel = a_pose[..., :2] - e_xy
+  along = rel[..., 0] * e_dir[..., 0] + rel[..., 1] * e_dir[..., 1]
+  lateral = rel[..., 1] * e_dir[..., 0] - rel[..., 0] * e_dir[..., 1]
+  a_cos, a_sin = jnp.cos(a_pose[..., 2]), jnp.sin(a_pose[..., 2])
+  cos_rel = a_cos * e_dir[..., 0] + a_sin * e_dir[..., 1]                # agent axis, EV frame
+  sin_rel = a_sin * e_dir[..., 0] - a_cos * e_dir[..., 1]
+  offsets, used = circle_offsets(a_size)                                    # [S, 5]
+  d2 = jnp.full(along.shape, jnp.inf, along.dtype)
+  best_j, best_slot = jnp.zeros(along.shape, jnp.int32), jnp.zeros(along.shape, jnp.int32)
+  for j in range(offsets.shape[-1]):
+    along_j = along + offsets[..., j] * cos_rel
+    lat_j = lateral + offsets[..., j] * sin_rel
+    slot = jnp.clip(jnp.round((along_j + half) / spacing), 0, count - 1)
+    d2_j = jnp.where(used[..., j], (along_j - (slot * spacing - half)) ** 2 + lat_j ** 2, jnp.inf)
+    closer = d2_j < d2                    # strict: the first closest pair wins ties
+    d2 = jnp.where(closer, d2_j, d2)
+    best_j = jnp.where(closer, j, best_j)
+    best_slot = jnp.where(closer, slot.astype(jnp.int32), best_slot)
+  counted = base & (along > -0.5 * length)
+  reach = (width + a_size[..., 1]) / jnp.sqrt(3.8) + margin
+  gap = jnp.where(counted, jax.nn.relu(reach - jnp.sqrt(d2 + 1e-9)), 0.0)
+  use_follow = jnp.zeros(gap.shape, bool)
+  if follow_margin is not None:
+    in_path = counted & (along > 0) & (jnp.abs(lateral) < 0.5 * (width + a_size[..., 1])
+                                       + lateral_margin)
+    follow = jnp.where(in_path, jax.nn.relu(0.5 * (length + a_size[..., 0]) + follow_margin
+                                            - along), 0.0)
+    use_follow = follow > gap
+    gap = jnp.maximum(gap, follow)
+  return gap, best_j, best_slot, use_follow

@@ -187,6 +187,35 @@ def test_circle_gaps_match_a_brute_force_reference_and_respect_masks(follow):
     np.testing.assert_allclose(np.asarray(grad)[tuple(np.array(entries).T)], fd, atol=1e-5)
 
 
+def test_circle_gaps_rank_many_agents_and_give_ties_to_the_first():
+  """20 agents (5 index bits in the ranking key), two of them identical copies: the values match
+  the brute force, and the gradient reaches only the first copy (the first agent wins ties, as
+  jnp.argmax would pick)."""
+  from jaxplan.planner.cvar import circle_gaps
+  rng = np.random.default_rng(11)
+  m, n, t = 2, 20, 4
+  agents = np.zeros((m, n, t, 3), np.float32)
+  agents[..., :2] = rng.uniform(-8, 8, (m, n, t, 2))
+  agents[..., 2] = rng.uniform(-np.pi, np.pi, (m, n, t))
+  sizes = np.c_[rng.uniform(2, 10, n), rng.uniform(1, 2.5, n)].astype(np.float32)
+  ev = np.zeros((2, 3), np.float32)
+  agents[:, 5], sizes[5] = [1.0, 1.0, 0.3], [4.5, 2.0]      # the worst intrusion, twice
+  agents[:, 12], sizes[12] = agents[:, 5], sizes[5]
+  valid = np.ones(n, bool)
+  ctx = make_context(np.zeros(4, np.float32), np.array([4.8, 2.0], np.float32), np.stack(
+      [np.linspace(-20, 80, 50), np.zeros(50), np.zeros(50)], -1).astype(np.float32), 10.0,
+      agents, sizes, valid, PlannerConfig(safety='circles'))
+  idx = (1, 3)
+  got = np.asarray(jax.jit(circle_gaps, static_argnums=(2, 3))(jnp.asarray(ev), ctx, idx, 1.0))
+  want = np.array([[max(_circle_gap_numpy(ev[k], (4.8, 2.0), agents[s, j, step], sizes[j], 1.0)
+                        for j in range(n)) for s in range(m)] for k, step in enumerate(idx)])
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  total = lambda a: jnp.sum(circle_gaps(jnp.asarray(ev), dataclasses.replace(ctx, agents=a),
+                                        idx, 1.0))
+  g = np.asarray(jax.jit(jax.grad(total))(ctx.agents))
+  assert np.abs(g[:, 5]).max() > 0.1 and not g[:, 12].any()
+
+
 def _junction_crossing(speed=10.0):
   """EV at 10 m/s on a straight route; one car crosses the route at 12 m/s at x = 35 m at
   t = 3.5 s (when the EV would be there), perpendicular: its centre is in the Frenet corridor
