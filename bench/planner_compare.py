@@ -8,7 +8,7 @@ checked out into a temporary git worktree and timed in its own process with its 
 same XLA flags (this tree's `jaxplan.xla_env`); the rounds alternate between revisions, and
 the table gives the median over rounds.
 
-Run: python bench/planner_compare.py [--revs 4981fbb] [--rounds 2]
+Run: python bench/planner_compare.py [--revs 4981fbb] [--circles REV ...] [--rounds 2]
      -> bench/results/planner_compare.md
 """
 import argparse
@@ -70,6 +70,8 @@ def main():
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   ap.add_argument('--revs', nargs='*', default=['4981fbb'],
                   help='earlier commits to compare with (default: the planner issue\'s "today")')
+  ap.add_argument('--circles', nargs='*', default=[],
+                  help='of --revs, those also timed with the circles gap model (they must know it)')
   ap.add_argument('--rounds', type=int, default=2)
   ap.add_argument('--out', default='bench/results/planner_compare.md')
   args = ap.parse_args()
@@ -81,6 +83,7 @@ def main():
     trees[rev] = path
   # (label, tree, safety): earlier revisions run their default; this tree both gap models
   runs = [(rev, path, 'frenet') for rev, path in trees.items()]
+  runs += [(f'{rev}, circles', trees[rev], 'circles') for rev in args.circles]
   runs += [('this tree, frenet', ROOT, 'frenet'), ('this tree, circles', ROOT, 'circles')]
   times = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
   compile_s = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
@@ -109,7 +112,7 @@ def main():
            f'{args.rounds} alternating rounds of the median per call. ms per plan, and the ratio '
            f'to `{base}`. Test setting: 50 GN iterations, step 0.2, tol 1e-2; train: forward + '
            f'backward through 2 iterations (grads w.r.t. initial controls, samples, weights). '
-           f'Earlier revisions plan with their own default safety term (the frenet corridor).\n\n')
+           f'Earlier revisions plan with the frenet corridor unless labelled circles.\n\n')
   text += table(['revision'] + [f'{s} ms / plan' for s in SETTINGS] + ['compile s (test B=32)'],
                 rows)
   text += ('\nThe planner issue (#14) set its targets on a machine where `4981fbb` measured '
