@@ -20,8 +20,6 @@ Two gap models (`PlannerConfig.safety`):
   ahead in the EV's own path also gets the frenet term's following distance (the gap is the
   larger of the two), so a plan that starts still behind a stopped lead sees it at once.
 """
-import functools
-
 import jax
 import jax.numpy as jnp
 
@@ -144,7 +142,7 @@ def circle_gaps(ev_pose, ctx, step_idx, margin, follow_margin=None, lateral_marg
   # chosen pair's gap is then recomputed exactly. One reduction with one output, so XLA:CPU
   # runs the search once: separate max / argmax / selections were each fused with the whole
   # search and recomputed it, and a variadic (value, index) reduction is not vectorised
-  # (bench/results/planner.md: the circles term 1.3x frenet before, 2.4x faster in training).
+  # (bench/results/planner_compare.md: the planner 1.2-1.3x faster to test, 2.6x to train).
   n = poses.shape[1]
   base = ctx.agents_valid[None, :, None] & ctx.sample_valid[:, None, None]   # [M, N, 1]
   gap, j, slot, use_follow = _pair_search(
