@@ -140,7 +140,8 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   """Runs the ablations; writes CSVs, tables (markdown) and figures to `out`
   (default workdir/eval); returns {'open_loop': {name: ci}, 'closed_loop': {name: ci},
   'closed_loop_idm': {name: ci} (reactive agents), ...}. open_loop=False runs the closed loop
-  alone (e.g. on real scenarios: config.eval.closed_loop.source)."""
+  alone (e.g. on real scenarios: config.eval.closed_loop.source). results.json also records
+  the planner's cost weights ('cost_weights': {term: value})."""
   from jaxplan.train.checkpoint import load_trained
   ablations = tuple(ablations or config.eval.ablations)
   for a in ablations:
@@ -156,11 +157,16 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     model, params, step = load_trained(config, workdir, src, checkpoint)
   else:
     (model, params), step = model_params, -1
+  # what the planner was given: the learned (or fixed) cost weights, one value per term
+  weights = {k: float(v) for k, v in model.weights(params).items()}
+  if progress:
+    print('cost weights: ' + ', '.join(f'{k} {v:.3g}' for k, v in weights.items()))
   # on the training mesh, as training's validation sees them: the same sharding makes the same
   # programs, which the compilation cache then serves to both
   params = sharding.replicate(params, sharding.make_mesh())
   key = jax.random.key(config.seed + 7)
-  res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'closed_loop_idm': {}, 'speed': {}}
+  res = {'step': step, 'open_loop': {}, 'closed_loop': {}, 'closed_loop_idm': {}, 'speed': {},
+         'cost_weights': weights}
   per_sample = {}
   for name in (ablations if open_loop else ()):
     m_model, method, m = resolve(config, model, name)
@@ -199,8 +205,9 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   res['figures'] = _figures(config, model, params, src if open_loop else [], key, out,
                             episodes, res.get('scenes', []))
   with open(os.path.join(out, 'results.json'), 'w') as f:
-    json.dump({k: res[k] for k in ('step', 'open_loop', 'closed_loop', 'closed_loop_idm',
-                                   'speed', 'true_distribution') if k in res}, f, indent=1)
+    json.dump({k: res[k] for k in ('step', 'cost_weights', 'open_loop', 'closed_loop',
+                                   'closed_loop_idm', 'speed', 'true_distribution') if k in res},
+              f, indent=1)
   return res
 
 

@@ -53,6 +53,11 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   # the open-loop results alone
   path = tmp_path / 'results.json'
   saved = json.loads(path.read_text())
+  # the weights the planner used, one per term (the tiny model's weight MLP)
+  want = tiny['model'].weights(tiny['params'])
+  assert set(saved['cost_weights']) == set(want) == set(tiny['model'].planner.terms)
+  np.testing.assert_allclose([saved['cost_weights'][k] for k in sorted(want)],
+                             [float(want[k]) for k in sorted(want)], rtol=1e-6)
   partial = {k: v for k, v in saved.items() if k != 'closed_loop_idm'}
   partial['open_loop']['ours']['marker'] = [1, 2, 3]
   path.write_text(json.dumps(partial))
