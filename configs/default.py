@@ -97,6 +97,16 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.num_samples = 10           # M joint futures
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step
+  # x0 relative to 'none' (the paper: the actions) or 'ctrv' (the residual to each agent's
+  # constant turn rate and velocity actions; not in the paper)
+  p.anchor = 'none'
+  p.dt = get_data_config().dt  # s, the CTRV anchor's step
+  # the DDPM loss on the per-step 'actions' (the paper) or on the 'states' they integrate to
+  p.loss_space = 'actions'
+  # EDM-style preconditioning of the denoiser for x0 of std sigma_data (normalised units; not in
+  # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
+  p.precondition = False
+  p.sigma_data = 0.5
   # GameFormer baseline (kind 'gameformer'): K interaction levels after level 0 (the reference
   # trains 4 on WOMD), joint modes, loss constants of the reference (dipp-gameformer.md 2.3)
   p.gameformer = ml_collections.ConfigDict(dict(

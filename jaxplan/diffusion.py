@@ -50,10 +50,29 @@ def q_sample(schedule: Schedule, x0, k, noise):
   return jnp.sqrt(ab) * x0 + jnp.sqrt(1.0 - ab) * noise
 
 
-def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key):
+def preconditioning(schedule: Schedule, k, sigma_data: float, ndim: int):
+  """EDM's (Karras et al. 2022) denoiser scalings in the variance-preserving form, for x0 of
+  standard deviation sigma_data and x_k = a x0 + b eps (a = sqrt(ab_k), b = sqrt(1 - ab_k)):
+  var = a^2 sigma_data^2 + b^2 (x_k's variance); c_in = 1 / sqrt(var); c_skip = a sigma_data^2
+  / var (the linear MMSE estimate of x0 is c_skip x_k); c_out = b sigma_data / sqrt(var) (the
+  standard deviation of what remains). k [B] -> three arrays [B, 1, ...] of rank ndim."""
+  ab = schedule.alpha_bar[k].reshape((-1,) + (1,) * (ndim - 1))
+  a, b = jnp.sqrt(ab), jnp.sqrt(1.0 - ab)
+  var = ab * sigma_data ** 2 + (1.0 - ab)
+  return 1.0 / jnp.sqrt(var), a * sigma_data ** 2 / var, b * sigma_data / jnp.sqrt(var)
+
+
+def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulative_axis=None):
   """x0-parameterised denoising loss: mean over valid entries of (denoise(x_k, k) - x0)^2.
 
   denoise_fn(x_k [B, ...], k [B]) -> x0_hat [B, ...]; mask broadcastable to x0 (1 = counts).
+  cumulative_axis: None scores the error of each entry. An axis (x0 holds per-step increments
+  along it, e.g. actions along time) scores the cumulative error instead, i.e. the error of the
+  states the increments integrate to: e_t = sum_{s <= t} mask_s (x0_hat_s - x0_s), divided by
+  sqrt((n + 1) / 2) so that i.i.d. per-step errors score as in the per-entry loss (n the axis'
+  length). A constant per-step bias then costs (2n + 1) / 3 times more than in the per-entry
+  loss, as it does in the integrated trajectory. The minimiser (the conditional mean of x0) is
+  the same; what changes is which errors a finite network and training budget reduce first.
   Returns (loss, x0_hat).
   """
   k_key, n_key = jax.random.split(key)
@@ -61,8 +80,11 @@ def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key):
   noise = jax.random.normal(n_key, x0.shape, x0.dtype)
   x0_hat = denoise_fn(q_sample(schedule, x0, k, noise), k)
   mask = jnp.broadcast_to(mask, x0.shape).astype(x0.dtype)
-  err = (x0_hat - x0) ** 2 * mask
-  return jnp.sum(err) / jnp.maximum(jnp.sum(mask), 1.0), x0_hat
+  err = (x0_hat - x0) * mask
+  if cumulative_axis is not None:
+    n = x0.shape[cumulative_axis]
+    err = jnp.cumsum(err, cumulative_axis) * mask / np.sqrt((n + 1) / 2)
+  return jnp.sum(err ** 2) / jnp.maximum(jnp.sum(mask), 1.0), x0_hat
 
 
 def ddim_timesteps(num_train: int, num_inference: int):

@@ -41,8 +41,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan import diffusion
+from jaxplan.ctrv import ctrv
 from jaxplan.nn.gameformer import GameFormerPredictor
-from jaxplan.planner import wrap_angle
 
 
 class Outcome(NamedTuple):
@@ -68,26 +68,6 @@ def medoid(states, valid):
   d = jnp.linalg.norm(xy[:, :, None] - xy[:, None], axis=-1)           # [B, M, M, N, T]
   d = (d * valid[:, None, None]).sum((-1, -2))
   return jnp.argmin(d.sum(-1), -1)
-
-
-def ctrv(batch, horizon: int, dt: float = 0.1):
-  """Constant turn rate and velocity futures of all agents from their last two history steps:
-  [B, A, T, 5] states (x, y, heading, vx, vy); yaw rate 0 where the previous step is invalid."""
-  cur, prev = batch.agents[:, :, -1], batch.agents[:, :, -2]
-  ok = batch.agents_valid[:, :, -1] & batch.agents_valid[:, :, -2]
-  speed = jnp.hypot(cur[..., 3], cur[..., 4])
-  yaw = jnp.where(ok, wrap_angle(cur[..., 2] - prev[..., 2]) / dt, 0.0)
-  vel_dir = jnp.arctan2(cur[..., 4], cur[..., 3])
-  direction = jnp.where(speed > 0.1, vel_dir, cur[..., 2])
-  k = jnp.arange(1, horizon + 1) * dt                                  # [T]
-  th = direction[..., None] + yaw[..., None] * k                       # [B, A, T]
-  # integrate with the midpoint heading of every step
-  mid = th - 0.5 * yaw[..., None] * dt
-  x = cur[..., None, 0] + jnp.cumsum(speed[..., None] * jnp.cos(mid) * dt, -1)
-  y = cur[..., None, 1] + jnp.cumsum(speed[..., None] * jnp.sin(mid) * dt, -1)
-  head = cur[..., None, 2] + yaw[..., None] * k
-  return jnp.stack([x, y, head, speed[..., None] * jnp.cos(th), speed[..., None] * jnp.sin(th)],
-                   -1)
 
 
 def _plan_states(model, params, batch, states, u0):

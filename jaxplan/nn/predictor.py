@@ -19,10 +19,13 @@ import jax.numpy as jnp
 from flax import nnx
 
 from jaxplan import diffusion
+from jaxplan.ctrv import ctrv
 from jaxplan.nn.denoiser import Denoiser
 from jaxplan.nn.encoders import ENCODERS, MLP
 
 PREDICTOR_KINDS = ('diffusion', 'gameformer')
+ANCHORS = ('none', 'ctrv')
+LOSS_SPACES = ('actions', 'states')
 LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
 
 
@@ -45,6 +48,20 @@ class PredictorConfig:
   num_samples: int = 10
   clip: float = 5.0
   action_scale: tuple = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dth, dvx, dvy)
+  # What the diffusion sample x0 is relative to: 'none' (the actions themselves, the paper) or
+  # 'ctrv' (the residual to each agent's constant turn rate and velocity actions, so x0 = 0 is
+  # CTRV; not in the paper); dt is the data's step (s), used by the CTRV extrapolation
+  anchor: str = 'none'
+  dt: float = 0.1
+  # DDPM loss on the per-step actions ('actions', the paper) or on the states they integrate to
+  # ('states': the cumulative error, diffusion.ddpm_loss(cumulative_axis); not in the paper)
+  loss_space: str = 'actions'
+  # Preconditioning of the denoiser (Karras et al. 2022, EDM, in the variance-preserving form):
+  # x0_hat = c_skip(k) x_k + c_out(k) F(c_in(k) x_k, k), so the network F sees unit-variance
+  # inputs and predicts a unit-variance correction to the linear MMSE estimate c_skip x_k, for
+  # x0 of standard deviation sigma_data (normalised units). False: x0_hat = F(x_k, k) (the paper)
+  precondition: bool = False
+  sigma_data: float = 0.5
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
   # they trade off against each other but cannot all collapse to 0 under the cost loss.
@@ -71,6 +88,13 @@ class PredictorConfig:
     if out.encoder not in ENCODERS:
       raise ValueError(f'predictor config: encoder must be one of {sorted(ENCODERS)}, '
                        f'got {out.encoder!r}')
+    if out.anchor not in ANCHORS:
+      raise ValueError(f'predictor config: anchor must be one of {ANCHORS}, got {out.anchor!r}')
+    if out.loss_space not in LOSS_SPACES:
+      raise ValueError(f'predictor config: loss_space must be one of {LOSS_SPACES}, '
+                       f'got {out.loss_space!r}')
+    if not out.sigma_data > 0:
+      raise ValueError(f'predictor config: sigma_data must be > 0, got {out.sigma_data}')
     if out.schedule not in diffusion.SCHEDULES:
       raise ValueError(f'predictor config: schedule must be one of {sorted(diffusion.SCHEDULES)}')
     if out.dim % out.heads:
@@ -90,6 +114,7 @@ class Encoding(NamedTuple):
   agent_mask: jax.Array     # [B, A] valid at the current step
   current: jax.Array        # [B, A, 5] current states (EV frame)
   agent_feat: jax.Array     # [B, A, D] encoder output at the current step (per-agent head)
+  anchor: jax.Array         # [B, A, T, 5] physical actions the samples are residuals to
 
 
 class PredictorNet(nnx.Module):
@@ -150,18 +175,36 @@ class Predictor(PlanningHeads):
     net = self._net(params)
     obs, agent_mask = net.encoder(batch)
     memory, mem_mask = net.denoiser.memory(obs, batch.agents_valid)
-    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], obs[:, :, -1])
+    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], obs[:, :, -1],
+                    self.anchor_actions(batch))
+
+  def anchor_actions(self, batch):
+    """[B, A, T, 5] physical actions x0 = 0 stands for: zeros ('none') or each agent's CTRV
+    actions ('ctrv'), zero for agents not valid now."""
+    b, a = batch.agents.shape[:2]
+    if self.cfg.anchor == 'none':
+      return jnp.zeros((b, a, self.horizon, 5), batch.agents.dtype)
+    cur = batch.agents[:, :, -1]
+    act = diffusion.states_to_actions(cur, ctrv(batch, self.horizon, self.cfg.dt))
+    return jnp.where(batch.agents_valid[:, :, -1, None, None], act, 0.0)
 
   def denoise(self, params, enc: Encoding, x_k, k):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
-    return self._net(params).denoiser(x_k, k, enc.memory, enc.memory_mask, enc.agent_mask,
-                                      enc.agent_feat)
+    net = self._net(params)
+    f = lambda x: net.denoiser(x, k, enc.memory, enc.memory_mask, enc.agent_mask, enc.agent_feat)
+    if not self.cfg.precondition:
+      return f(x_k)
+    c_in, c_skip, c_out = diffusion.preconditioning(self.schedule, k, self.cfg.sigma_data,
+                                                    x_k.ndim)
+    x0 = c_skip * x_k + c_out * f(c_in * x_k)
+    return jnp.where(enc.agent_mask[:, :, None, None], x0, 0.0)
 
   def unnormalise(self, x):
     return x * jnp.asarray(self.cfg.action_scale)
 
   def targets(self, batch):
-    """Normalised ground-truth actions x0 [B, A, T, 5] and their mask [B, A, T].
+    """Normalised ground-truth actions x0 [B, A, T, 5] (relative to `anchor_actions`) and
+    their mask [B, A, T].
 
     A step is valid when it and the step before it are logged (and the agent is valid now).
     x0 is 0 at every other step: differences of zero-padded states there are jumps of tens
@@ -170,6 +213,7 @@ class Predictor(PlanningHeads):
     as at sampling time, and nothing of the padded future reaches the network.
     """
     actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)
+    actions = actions - self.anchor_actions(batch)
     prev_valid = jnp.concatenate([batch.agents_valid[:, :, -1:], batch.future_valid[:, :, :-1]], -1)
     mask = batch.future_valid & prev_valid & batch.agents_valid[:, :, -1:]
     return jnp.where(mask[..., None], self.normalise(actions), 0.0), mask
@@ -178,8 +222,9 @@ class Predictor(PlanningHeads):
     """The predictor's own training loss given the encoding: DDPM in the x0 parameterisation
     over valid agent steps. (loss, metrics)"""
     x0, mask = self.targets(batch)
+    axis = 2 if self.cfg.loss_space == 'states' else None            # time, in [B, A, T, 5]
     loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
-                                  x0, mask[..., None], key)
+                                  x0, mask[..., None], key, cumulative_axis=axis)
     return loss, {'denoise_loss': loss}
 
   def loss(self, params, batch, key):
@@ -203,7 +248,7 @@ class Predictor(PlanningHeads):
                                    num_steps=num_steps or self.cfg.ddim_steps,
                                    eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip)
     x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
-    return self.unnormalise(jnp.moveaxis(x, 0, 1))
+    return self.unnormalise(jnp.moveaxis(x, 0, 1)) + enc.anchor[:, None]
 
 
 

@@ -65,3 +65,51 @@ def test_actions_states_round_trip_wraps_heading():
   back = diffusion.actions_to_states(cur, act)
   np.testing.assert_allclose(np.cos(back[..., 2]), np.cos(states[..., 2]), atol=1e-5)
   np.testing.assert_allclose(back[..., [0, 1, 3, 4]], states[..., [0, 1, 3, 4]], atol=1e-6)
+
+
+def test_cumulative_loss_scores_the_integrated_error_by_hand():
+  """A denoiser off by a constant eps per step: the per-entry loss is eps^2, the cumulative one
+  mean_t (t eps)^2 / ((T + 1) / 2) = eps^2 (2T + 1) / 3; i.i.d. errors score alike in both (in
+  expectation); masked entries count in neither."""
+  sched = diffusion.cosine_schedule(10)
+  b, t, eps = 3, 8, 0.1
+  x0 = jax.random.normal(jax.random.PRNGKey(0), (b, t, 2))
+  key = jax.random.PRNGKey(1)
+  biased = lambda x, k: x0 + eps
+  per_entry, _ = diffusion.ddpm_loss(biased, sched, x0, jnp.ones((b, t, 1)), key)
+  cumulative, _ = diffusion.ddpm_loss(biased, sched, x0, jnp.ones((b, t, 1)), key,
+                                      cumulative_axis=1)
+  np.testing.assert_allclose(float(per_entry), eps ** 2, rtol=1e-5)
+  np.testing.assert_allclose(float(cumulative), eps ** 2 * (2 * t + 1) / 3, rtol=1e-5)
+  # the last 3 steps masked: their (huge) errors are ignored, the first 5 count as t = 1..5
+  mask = jnp.ones((b, t, 1)).at[:, 5:].set(0.0)
+  wild = lambda x, k: x0 + eps + 1e3 * (jnp.arange(t) >= 5)[None, :, None]
+  masked, _ = diffusion.ddpm_loss(wild, sched, x0, mask, key, cumulative_axis=1)
+  np.testing.assert_allclose(float(masked), eps ** 2 * np.mean(np.arange(1, 6) ** 2) / 4.5,
+                             rtol=1e-5)
+  # i.i.d. unit errors over many draws: both losses ~1 (the cumulative one's normalisation)
+  noise = jax.random.normal(jax.random.PRNGKey(2), (4000, t, 1))
+  iid = lambda x, k: jnp.zeros((4000, t, 1)) + noise
+  zeros = jnp.zeros((4000, t, 1))
+  l_iid, _ = diffusion.ddpm_loss(iid, sched, zeros, jnp.ones((4000, t, 1)), key,
+                                 cumulative_axis=1)
+  assert abs(float(l_iid) - 1.0) < 0.05, float(l_iid)
+
+
+def test_preconditioning_is_the_linear_mmse_split_of_x0():
+  """For x0 ~ N(0, sd^2): c_skip is the least-squares coefficient of x0 on x_k, c_out^2 the
+  variance left, c_in x_k has unit variance (checked by sampling at a low, a middle and the
+  highest noise level)."""
+  sched = diffusion.cosine_schedule(100)
+  sd = 0.3
+  k = jnp.array([0, 50, 99])
+  x0 = sd * jax.random.normal(jax.random.PRNGKey(0), (3, 200_000))
+  x_k = diffusion.q_sample(sched, x0, k, jax.random.normal(jax.random.PRNGKey(1), x0.shape))
+  c_in, c_skip, c_out = (np.asarray(c)[:, 0] for c in diffusion.preconditioning(sched, k, sd, 2))
+  x0, x_k = np.asarray(x0), np.asarray(x_k)
+  coef = (x0 * x_k).mean(1) / (x_k ** 2).mean(1)
+  # sampling error of the coefficient: ~sd / sqrt(n) = 7e-4 where c_skip ~ 0
+  np.testing.assert_allclose(c_skip, coef, rtol=0.02, atol=3e-3)
+  np.testing.assert_allclose(c_out ** 2, ((x0 - c_skip[:, None] * x_k) ** 2).mean(1), rtol=0.02)
+  np.testing.assert_allclose(((c_in[:, None] * x_k) ** 2).mean(1), 1.0, rtol=0.02)
+  assert c_skip[0] > 0.99 and c_skip[2] < 1e-2 and c_out[2] > 0.99 * sd

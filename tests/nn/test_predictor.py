@@ -7,9 +7,11 @@ import optax
 import pytest
 
 from jaxplan.batch import collate
+from jaxplan.ctrv import ctrv
 from jaxplan.data.features import FeatureConfig, make_samples
 from jaxplan.data.synthetic import generate_scene
 from jaxplan.nn.predictor import PredictorConfig, init
+from jaxplan.planner import wrap_angle
 
 CFG = PredictorConfig(dim=32, heads=2, gat_layers=2, denoiser_layers=1, num_samples=4,
                       ddim_steps=5, memory_stride=4)
@@ -95,6 +97,36 @@ def test_sampling_shapes_keys_and_heads(batch, nets, jitted):
   assert u0.shape == (4, 50, 2)
   w = net.cost_weights(params)
   assert all(float(v) > 0 for v in w.values()) and float(w['safety']) == 10.0
+
+
+def test_ctrv_anchor_makes_a_zero_sample_the_ctrv_future(batch, nets):
+  """anchor 'ctrv': x0 = 0 is each agent's CTRV future, and the CTRV future as the log gives
+  zero targets (the two sides of the residual parameterisation agree)."""
+  net, params = nets['graph']
+  zero = lambda den, schedule, shape, key: jnp.zeros(shape)
+  anchored = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, anchor='ctrv'),
+                                 sampler=zero)
+  t = batch.future.shape[2]
+  expect = ctrv(batch, t, net.cfg.dt)                                   # [B, A, T, 5]
+  enc = anchored.encode(params, batch)
+  states = anchored.states(enc, anchored.sample(params, enc, jax.random.PRNGKey(0)))
+  valid = np.asarray(batch.agents_valid[:, :, -1])
+  assert valid.sum() > 10 and (~valid).sum() > 0
+  err = np.abs(np.asarray(states[:, 2] - expect))[valid]                # sample 2 of 4
+  err[..., 2] = np.abs(np.asarray(wrap_angle(jnp.asarray(err[..., 2]))))
+  # float32 cumulative sums of 50 steps of metre-scale positions: ~1e-5 relative
+  assert err.max() < 1e-3, err.max()
+  # padded agents: zero actions, so they stay at their (zero) current states
+  pad = np.asarray(anchored.sample(params, enc, jax.random.PRNGKey(0)))[:, :, -1]
+  np.testing.assert_array_equal(pad, 0.0)
+  # the CTRV future as the log: zero targets wherever they count
+  x0, mask = anchored.targets(batch.replace(future=expect))
+  assert np.asarray(mask).sum() > 100
+  assert float(jnp.abs(jnp.where(mask[..., None], x0, 0.0)).max()) < 1e-4
+  # and the paper's parameterisation (anchor 'none') with the same zero sample: standing still
+  plain = dataclasses.replace(net, sampler=zero)
+  np.testing.assert_array_equal(np.asarray(plain.sample(params, plain.encode(params, batch),
+                                                        jax.random.PRNGKey(0))), 0.0)
 
 
 def _train(net, params, batch, steps, lr=3e-3, key=0):
