@@ -75,6 +75,12 @@ LEVERS = {
         {'predictor.anchor': 'ctrv', 'predictor.loss_space': 'states',
          'predictor.precondition': True, 'predictor.sigma_data': 0.25,
          'train.pretrain_steps': lambda v: 2 * v, 'train.learning_rate': lambda v: 2 * v}),
+    'anchor_ctrv_state_unit_long_lr2e-3': (
+        'CTRV anchor, state loss, action_scale = the residuals\' std (unit-variance x0), '
+        'pre-training 2x longer at peak learning rate x2',
+        {'predictor.anchor': 'ctrv', 'predictor.loss_space': 'states',
+         'predictor.action_scale': (0.17, 0.14, 0.02, 0.07, 0.065),
+         'train.pretrain_steps': lambda v: 2 * v, 'train.learning_rate': lambda v: 2 * v}),
     'ema': ('evaluate a moving average of the weights (decay 0.999)',
             {'train.ema_decay': 0.999}),
     'joint': ('pre-training, then the config\'s joint stage (the paper\'s recipe)',
@@ -122,9 +128,21 @@ def lever_config(size: str, lever: str, seed: int):
     node[leaf[-1]] = value(node[leaf[-1]]) if callable(value) else value
   if not joint:
     c.train.num_steps = c.train.pretrain_steps
-  c.train.eval_every = c.train.num_steps
+  # joint levers validate at the end of pre-training too: that row is the shared pre-training's
+  c.train.eval_every = c.train.pretrain_steps if joint else c.train.num_steps
   c.train.checkpoint_every = c.train.num_steps
   return c
+
+
+def validation_at(workdir: str, step: int) -> dict:
+  """The validation metrics logged at `step` (metrics.csv), or {} if none were."""
+  import csv
+  out = {}
+  with open(os.path.join(workdir, 'metrics.csv')) as f:
+    for row in csv.DictReader(f):
+      if row['split'] == 'val' and int(row['step']) == step:
+        out[row['name']] = float(row['value'])
+  return out
 
 
 def run_lever(size: str, lever: str, seed: int, workroot: str):
@@ -139,6 +157,8 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   final, _ = train_and_evaluate(cfg, wd, progress=True)
   out = {'metrics': final, 'minutes': (time.time() - t0) / 60,
          'steps': (cfg.train.pretrain_steps, cfg.train.num_steps)}
+  if cfg.train.num_steps > cfg.train.pretrain_steps:
+    out['pretrain_metrics'] = validation_at(wd, cfg.train.pretrain_steps)
   with open(done, 'w') as f:
     json.dump(out, f, indent=1)
   return out
@@ -213,6 +233,11 @@ def main():
   for lv in levers:
     runs = [run_lever(args.size, lv, s, args.workdir) for s in seeds]
     pre, total = runs[0]['steps']
+    if all(r.get('pretrain_metrics') for r in runs):
+      rows.append([f'{lv} (step {pre})', 'its pre-training, before the joint stage',
+                   f'{pre} + 0', '–']
+                  + [_cell([r['pretrain_metrics'].get(k, float('nan')) for r in runs])
+                     for k in KEYS])
     rows.append([lv, LEVERS[lv][0], f'{pre} + {total - pre}',
                  _cell([r['minutes'] for r in runs])]
                 + [_cell([r['metrics'].get(k, float('nan')) for r in runs]) for k in KEYS])
