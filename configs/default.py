@@ -94,15 +94,17 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.schedule = 'cosine'        # or 'linear'
   p.ddim_steps = 20            # DDIM steps at test
   p.eta = 0.0                  # DDIM stochasticity
+  p.temperature = 1.0          # DDIM's initial-noise scale (1: DDIM; < 1: narrower samples)
   p.num_samples = 10           # M joint futures
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step
   # x0 relative to 'none' (the paper: the actions) or 'ctrv' (the residual to each agent's
-  # constant turn rate and velocity actions; not in the paper)
-  p.anchor = 'none'
+  # constant turn rate and velocity actions; not in the paper). With 'states' below: minADE
+  # 4.71 -> 1.85 m at 1200 pre-training steps (bench/results/predictor_quality.md)
+  p.anchor = 'ctrv'
   p.dt = get_data_config().dt  # s, the CTRV anchor's step
   # the DDPM loss on the per-step 'actions' (the paper) or on the 'states' they integrate to
-  p.loss_space = 'actions'
+  p.loss_space = 'states'
   # EDM-style preconditioning of the denoiser for x0 of std sigma_data (normalised units; not in
   # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
   p.precondition = False
@@ -145,11 +147,12 @@ def get_input_config() -> ml_collections.ConfigDict:
 def get_train_config() -> ml_collections.ConfigDict:
   """Optimisation and the two stages (pre-training the predictor, then joint training)."""
   t = ml_collections.ConfigDict()
-  t.num_steps = 900           # total optimiser steps (or -1: num_epochs over the training set)
-  t.pretrain_steps = 600      # steps of stage 1 (diffusion pre-training alone)
+  t.num_steps = 1500          # total optimiser steps (or -1: num_epochs over the training set)
+  t.pretrain_steps = 1200     # steps of stage 1 (diffusion pre-training alone; 600 was under-
+                              # trained: bench/results/predictor_quality.md)
   t.num_epochs = -1.0         # used when num_steps == -1 (paper: 100 epochs)
   t.pretrain_epochs = -1.0    # used when num_steps == -1 (paper: 80)
-  t.learning_rate = 1e-3      # peak (paper: 5e-4 at batch 512)
+  t.learning_rate = 2e-3      # peak (paper: 5e-4 at batch 512)
   t.warmup_steps = 50         # linear warm-up (paper: 2000), then cosine decay to end_lr_factor
   t.end_lr_factor = 0.05
   t.clip_norm = 5.0           # global-norm gradient clipping
@@ -185,7 +188,7 @@ def get_train_config() -> ml_collections.ConfigDict:
   # (planner.default_weights and fixed_weights): the Table V "no learnable cost function" model.
   t.learn_weights = True
   t.log_every = 25            # steps between logged training metrics
-  t.eval_every = 300          # steps between validations (and at the end)
+  t.eval_every = 750          # steps between validations (and at the end)
   t.checkpoint_every = 300    # steps between checkpoints (and at the end)
   t.keep_checkpoints = 2      # latest K kept, plus the best by validation loss
   t.async_checkpoints = True

@@ -15,8 +15,8 @@ this list):
 
 The CPU-scale choices of configs/default.py (per-agent denoiser head, the EV scored in L_pred,
 no planner gradient into the predicted agents, a DDPM term in the joint stage, coarser
-denoiser tokens and memory, the circle-clearance safety term) are all reset here to the
-paper's.
+denoiser tokens and memory, the circle-clearance safety term, samples as residuals to CTRV
+scored on the integrated states) are all reset here to the paper's.
 """
 from configs import default
 
@@ -38,6 +38,10 @@ PAPER = {
     'train.planner_grad_to_agents': True, 'train.planner_grad_to_ev': True,
     'train.learn_weights': True, 'predictor.agent_head': False, 'train.cost_scale': 1.0,
     'predictor.memory_stride': 1, 'predictor.steps_per_token': 1,
+    # Sec. III: the DDPM x0 loss on the joint future actions themselves (no CTRV anchor, no
+    # integrated-state loss, no preconditioning)
+    'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
+    'predictor.precondition': False,
     # Sec. III (DIPP's safety term): the closest agent ahead in the route's Frenet corridor
     'planner.safety': 'frenet',
     # Sec. III: L_pred regresses one single-step sample onto the log
@@ -60,6 +64,9 @@ def paper_predictor(c):
   p.memory_stride = 1
   p.steps_per_token = 1
   p.agent_head = False          # the paper's joint denoiser has no per-agent output head
+  p.anchor = 'none'             # x0 is the actions themselves, scored per step
+  p.loss_space = 'actions'
+  p.precondition = False
 
 
 def paper_training(c):

@@ -95,16 +95,18 @@ def ddim_timesteps(num_train: int, num_inference: int):
 
 
 def ddim_sample(denoise_fn: Callable, schedule: Schedule, shape, key, *, num_steps: int = 20,
-                eta: float = 0.0, clip: float = None):
+                eta: float = 0.0, clip: float = None, temperature: float = 1.0):
   """DDIM sampling from pure noise, as a `lax.scan` over the timesteps.
 
   denoise_fn(x_k, k [B]) -> x0_hat, same shape as x_k [B, ...]. Returns x0 [B, ...].
+  temperature scales the initial noise (1: DDIM; < 1 draws from a narrower distribution, 0 the
+  one deterministic path from x = 0).
   """
   steps = ddim_timesteps(schedule.num_steps, num_steps)
   prev = np.r_[steps[1:], -1]
   ab = schedule.alpha_bar
   noise_key, key = jax.random.split(key)
-  x = jax.random.normal(noise_key, shape)
+  x = temperature * jax.random.normal(noise_key, shape)
   b = shape[0]
 
   def body(x, inp):

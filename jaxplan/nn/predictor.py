@@ -62,6 +62,7 @@ class PredictorConfig:
   # x0 of standard deviation sigma_data (normalised units). False: x0_hat = F(x_k, k) (the paper)
   precondition: bool = False
   sigma_data: float = 0.5
+  temperature: float = 1.0        # DDIM's initial-noise scale at test (diffusion.ddim_sample)
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
   # they trade off against each other but cannot all collapse to 0 under the cost loss.
@@ -93,6 +94,8 @@ class PredictorConfig:
     if out.loss_space not in LOSS_SPACES:
       raise ValueError(f'predictor config: loss_space must be one of {LOSS_SPACES}, '
                        f'got {out.loss_space!r}')
+    if not out.temperature >= 0:
+      raise ValueError(f'predictor config: temperature must be >= 0, got {out.temperature}')
     if not out.sigma_data > 0:
       raise ValueError(f'predictor config: sigma_data must be > 0, got {out.sigma_data}')
     if out.schedule not in diffusion.SCHEDULES:
@@ -246,7 +249,8 @@ class Predictor(PlanningHeads):
         return self.sampler(den, self.schedule, shape, k)
       return diffusion.ddim_sample(den, self.schedule, shape, k,
                                    num_steps=num_steps or self.cfg.ddim_steps,
-                                   eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip)
+                                   eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip,
+                                   temperature=self.cfg.temperature)
     x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
     return self.unnormalise(jnp.moveaxis(x, 0, 1)) + enc.anchor[:, None]
 

@@ -113,3 +113,18 @@ def test_preconditioning_is_the_linear_mmse_split_of_x0():
   np.testing.assert_allclose(c_out ** 2, ((x0 - c_skip[:, None] * x_k) ** 2).mean(1), rtol=0.02)
   np.testing.assert_allclose(((c_in[:, None] * x_k) ** 2).mean(1), 1.0, rtol=0.02)
   assert c_skip[0] > 0.99 and c_skip[2] < 1e-2 and c_out[2] > 0.99 * sd
+
+
+def test_temperature_scales_the_initial_noise():
+  """With a linear denoiser (the exact one for x0 ~ N(0, sd^2)) DDIM is linear in its initial
+  noise, so temperature t scales every sample by t; t = 0 is the one path from x = 0."""
+  sched = diffusion.cosine_schedule(100)
+  sd = 0.4
+  linear = lambda x, k: diffusion.preconditioning(sched, k, sd, x.ndim)[1] * x
+  key = jax.random.PRNGKey(3)
+  run = lambda t: np.asarray(diffusion.ddim_sample(linear, sched, (4, 6, 2), key, num_steps=10,
+                                                   temperature=t))
+  full, half, cold = run(1.0), run(0.5), run(0.0)
+  assert full.std() > 0.1
+  np.testing.assert_allclose(half, 0.5 * full, rtol=1e-4, atol=1e-6)
+  np.testing.assert_array_equal(cold, 0.0)
