@@ -63,6 +63,10 @@ class PredictorConfig:
   precondition: bool = False
   sigma_data: float = 0.5
   temperature: float = 1.0        # DDIM's initial-noise scale at test (diffusion.ddim_sample)
+  # The denoiser sees sqrt(alpha_bar_k) x_k instead of x_k: the noisy sample scaled by its signal
+  # fraction, so at high noise (where x_k says nothing about x0) it enters near zero and its
+  # noise cannot become features through the untrained weights. Not in the paper.
+  signal_scaled_input: bool = False
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
   # they trade off against each other but cannot all collapse to 0 under the cost loss.
@@ -195,6 +199,12 @@ class Predictor(PlanningHeads):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
     net = self._net(params)
     f = lambda x: net.denoiser(x, k, enc.memory, enc.memory_mask, enc.agent_mask, enc.agent_feat)
+    if self.cfg.signal_scaled_input:
+      ab = self.schedule.alpha_bar[k].reshape((-1,) + (1,) * (x_k.ndim - 1))
+      if self.cfg.precondition:
+        raise ValueError('predictor config: signal_scaled_input and precondition both rescale '
+                         'the input; choose one')
+      return f(jnp.sqrt(ab) * x_k)
     if not self.cfg.precondition:
       return f(x_k)
     c_in, c_skip, c_out = diffusion.preconditioning(self.schedule, k, self.cfg.sigma_data,

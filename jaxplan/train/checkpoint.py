@@ -104,7 +104,11 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
   """(model, params, step) of a trained run: its latest checkpoint (the end of training, the
   default: 'best' by validation loss can be a pre-training checkpoint whose control MLP and
   cost weights were never trained) or 'best'."""
+  from jaxplan.train.loop import check_workdir_config
   from jaxplan.train.state import build, eval_params
+  # a run trained with another model config would load into the same shapes and mean something
+  # else (e.g. predictor.anchor): refuse, naming the keys
+  check_workdir_config(config, workdir)
   model, state, _, _, _ = build(config, source)
   ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
   if ckpt.latest_step() is None:

@@ -66,6 +66,13 @@ def true_draws(config, model, source, progress: bool = False):
 # shapes, what the weights mean): a run in that workdir with other values stops before writing.
 SHAPE_KEYS = ('predictor', 'data', 'planner.terms', 'planner.key_times', 'train.learn_weights',
               'train.ev_only', 'seed')
+# predictor keys that only change how a trained model is sampled: free to change between runs
+SAMPLING_KEYS = ('predictor.temperature', 'predictor.eta', 'predictor.ddim_steps',
+                 'predictor.num_samples', 'predictor.clip')
+# keys added after runs were saved without them: the value that reproduces such a run
+LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
+                   'predictor.precondition': False, 'predictor.sigma_data': 0.5,
+                   'predictor.dt': 0.1, 'predictor.signal_scaled_input': False}
 
 
 def _flat(d, prefix=''):
@@ -80,15 +87,17 @@ def _flat(d, prefix=''):
 
 def check_workdir_config(config, workdir: str):
   """Raises ConfigError naming every shape-relevant key (SHAPE_KEYS) whose value differs from the
-  config.json a previous run left in `workdir`; other keys (train.num_steps, logging, eval) may
-  change when a run is continued."""
+  config.json a previous run left in `workdir` (training, and evaluation: `load_trained`); other
+  keys (train.num_steps, logging, eval, how the predictor is sampled) may change when a run is
+  continued or evaluated. A key either config lacks counts as its LEGACY_DEFAULTS value."""
   path = os.path.join(workdir, 'config.json')
   if not os.path.exists(path):
     return
   with open(path) as f:
-    old = _flat(json.load(f))
-  new = _flat(json.loads(config.to_json()))
-  relevant = lambda k: any(k == p or k.startswith(p + '.') for p in SHAPE_KEYS)
+    old = {**LEGACY_DEFAULTS, **_flat(json.load(f))}
+  new = {**LEGACY_DEFAULTS, **_flat(json.loads(config.to_json()))}
+  relevant = lambda k: (any(k == p or k.startswith(p + '.') for p in SHAPE_KEYS)
+                        and k not in SAMPLING_KEYS)
   diff = sorted(k for k in set(old) | set(new) if relevant(k) and old.get(k) != new.get(k))
   if diff:
     raise ConfigError(f'{workdir} holds a run with another config: '

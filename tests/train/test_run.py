@@ -181,3 +181,28 @@ def test_config_errors_name_the_key(tiny):
   with pytest.raises(ConfigError, match='divisible by the 4 devices'):
     check_config(c, num_devices=4)
   check_config(default.get_config(), num_devices=1)
+
+
+def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
+  """load_trained (every evaluation) checks the run's config.json like training does: a model
+  key that changes what the parameters mean stops it, naming the key; a run saved before a key
+  existed counts as that key's legacy value (predictor.anchor 'none'); sampling keys may change."""
+  import copy
+  from configs import default
+  from jaxplan.train.checkpoint import load_trained
+  from jaxplan.train.config_check import ConfigError
+  from jaxplan.train.loop import check_workdir_config
+  cfg = default.get_config()
+  saved = json.loads(cfg.to_json())
+  for k in ('anchor', 'loss_space', 'dt', 'precondition', 'sigma_data', 'temperature'):
+    del saved['predictor'][k]                                    # a run from before these keys
+  (tmp_path / 'config.json').write_text(json.dumps(saved))
+  old = copy.deepcopy(cfg)
+  with old.unlocked():
+    old.predictor.anchor, old.predictor.loss_space = 'none', 'actions'
+    old.predictor.temperature = 0.5                              # sampling only: allowed
+  check_workdir_config(old, str(tmp_path))
+  with pytest.raises(ConfigError, match="config.predictor.anchor 'none' there, 'ctrv' now"):
+    check_workdir_config(cfg, str(tmp_path))
+  with pytest.raises(ConfigError, match='predictor.loss_space'):
+    load_trained(cfg, str(tmp_path), source=None)               # before any checkpoint is read
