@@ -1,7 +1,8 @@
 """The minGPT-style transformer denoiser (as Diffusion Policy's TransformerForDiffusion).
 
 Tokenisation: one token per `steps_per_token` future steps holding the joint action of all A
-agents over those steps (g x A x 5 numbers, (dx, dy, dtheta, dvx, dvy) per agent and step), so
+agents over those steps (g x A x 5 numbers, (dx, dy, dtheta, dvx, dvy) per agent and step, or
+their residuals to CTRV with predictor.anchor 'ctrv'), so
 the sequence is T / g tokens long whatever A is, and joint structure between agents is modelled
 inside each token. g = 1 is the paper's one token per step; the CPU default uses g = 2, which
 halves the sequence (and the sampling cost) at the price of a coarser causal mask. The diffusion step k enters

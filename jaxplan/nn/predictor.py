@@ -168,10 +168,10 @@ class Predictor(PlanningHeads):
   cfg: PredictorConfig
   horizon: int
   # Optional replacement of the multi-step sampler (default: DDIM with cfg.ddim_steps, cfg.eta):
-  # sampler(denoise_fn, schedule, shape, key) -> x0 [shape] (normalised actions), denoise_fn(x_k,
-  # k [B]) -> x0_hat. Swap it with dataclasses.replace(net, sampler=fn) and every evaluation
-  # that calls `sample` uses it (examples/swap_sampler.py). Training's single-step sample is
-  # unaffected.
+  # sampler(denoise_fn, schedule, shape, key) -> x0 [shape] (normalised, relative to the anchor:
+  # `sample` adds `anchor_actions`), denoise_fn(x_k, k [B]) -> x0_hat. Swap it with
+  # dataclasses.replace(net, sampler=fn) and every evaluation that calls `sample` uses it
+  # (examples/swap_sampler.py). Training's single-step sample is unaffected.
   sampler: Optional[Callable] = None
 
   @property
