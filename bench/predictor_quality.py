@@ -16,7 +16,6 @@ rows: CTRV, one true re-draw and the best of M true re-draws as predictions of t
 future (the floor no predictor can beat).
 """
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -82,8 +81,6 @@ LEVERS = {
         {'predictor.anchor': 'ctrv', 'predictor.loss_space': 'states',
          'predictor.action_scale': (0.17, 0.14, 0.02, 0.07, 0.065),
          'train.pretrain_steps': lambda v: 2 * v, 'train.learning_rate': lambda v: 2 * v}),
-    'signal_input': ('the denoiser sees sqrt(alpha_bar_k) x_k (predictor.signal_scaled_input)',
-                     {'predictor.signal_scaled_input': True}),
     'ema': ('evaluate a moving average of the weights (decay 0.999)',
             {'train.ema_decay': 0.999}),
     'joint': ('pre-training, then the config\'s joint stage (the paper\'s recipe)',
@@ -128,14 +125,6 @@ def lever_config(size: str, lever: str, seed: int):
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
       node = node[k]
-    if leaf[-1] not in node and leaf[0] == 'predictor':
-      # a predictor option not in the base config yet (its PredictorConfig default applies)
-      from jaxplan.nn.predictor import PredictorConfig
-      if leaf[-1] not in {f.name for f in dataclasses.fields(PredictorConfig)}:
-        raise KeyError(f'lever {lever}: no predictor option {leaf[-1]!r}')
-      with node.unlocked():
-        node[leaf[-1]] = value
-      continue
     node[leaf[-1]] = value(node[leaf[-1]]) if callable(value) else value
   if not joint:
     c.train.num_steps = c.train.pretrain_steps

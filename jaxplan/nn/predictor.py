@@ -63,10 +63,6 @@ class PredictorConfig:
   precondition: bool = False
   sigma_data: float = 0.5
   temperature: float = 1.0        # DDIM's initial-noise scale at test (diffusion.ddim_sample)
-  # The denoiser sees sqrt(alpha_bar_k) x_k instead of x_k: the noisy sample scaled by its signal
-  # fraction, so at high noise (where x_k says nothing about x0) it enters near zero and its
-  # noise cannot become features through the untrained weights. Not in the paper.
-  signal_scaled_input: bool = False
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
   # they trade off against each other but cannot all collapse to 0 under the cost loss.
@@ -199,12 +195,6 @@ class Predictor(PlanningHeads):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
     net = self._net(params)
     f = lambda x: net.denoiser(x, k, enc.memory, enc.memory_mask, enc.agent_mask, enc.agent_feat)
-    if self.cfg.signal_scaled_input:
-      ab = self.schedule.alpha_bar[k].reshape((-1,) + (1,) * (x_k.ndim - 1))
-      if self.cfg.precondition:
-        raise ValueError('predictor config: signal_scaled_input and precondition both rescale '
-                         'the input; choose one')
-      return f(jnp.sqrt(ab) * x_k)
     if not self.cfg.precondition:
       return f(x_k)
     c_in, c_skip, c_out = diffusion.preconditioning(self.schedule, k, self.cfg.sigma_data,
@@ -215,9 +205,9 @@ class Predictor(PlanningHeads):
   def unnormalise(self, x):
     return x * jnp.asarray(self.cfg.action_scale)
 
-  def targets(self, batch):
-    """Normalised ground-truth actions x0 [B, A, T, 5] (relative to `anchor_actions`) and
-    their mask [B, A, T].
+  def targets(self, batch, anchor=None):
+    """Normalised ground-truth actions x0 [B, A, T, 5] (relative to `anchor_actions`, or to
+    `anchor` [B, A, T, 5] where given: the encoding's) and their mask [B, A, T].
 
     A step is valid when it and the step before it are logged (and the agent is valid now).
     x0 is 0 at every other step: differences of zero-padded states there are jumps of tens
@@ -226,7 +216,7 @@ class Predictor(PlanningHeads):
     as at sampling time, and nothing of the padded future reaches the network.
     """
     actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)
-    actions = actions - self.anchor_actions(batch)
+    actions = actions - (self.anchor_actions(batch) if anchor is None else anchor)
     prev_valid = jnp.concatenate([batch.agents_valid[:, :, -1:], batch.future_valid[:, :, :-1]], -1)
     mask = batch.future_valid & prev_valid & batch.agents_valid[:, :, -1:]
     return jnp.where(mask[..., None], self.normalise(actions), 0.0), mask
@@ -234,7 +224,7 @@ class Predictor(PlanningHeads):
   def predictor_loss(self, params, enc: Encoding, batch, key):
     """The predictor's own training loss given the encoding: DDPM in the x0 parameterisation
     over valid agent steps. (loss, metrics)"""
-    x0, mask = self.targets(batch)
+    x0, mask = self.targets(batch, enc.anchor)
     axis = 2 if self.cfg.loss_space == 'states' else None            # time, in [B, A, T, 5]
     loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
                                   x0, mask[..., None], key, cumulative_axis=axis)
