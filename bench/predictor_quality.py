@@ -85,6 +85,8 @@ LEVERS = {
             {'train.ema_decay': 0.999}),
     'joint': ('pre-training, then the config\'s joint stage (the paper\'s recipe)',
               {'joint': True}),
+    'joint_data4x': ('4x training scenes, then the config\'s joint stage',
+                     {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
     'joint_energy': ('joint stage scoring 4 single-step samples by the energy score, the '
                      'planner against all 4 with CVaR', {'joint': True,
                                                          'train.joint_samples': 4,
@@ -101,10 +103,15 @@ LEVERS = {
                       'predictor', {'joint': True, 'train.loss_weights.prediction': 0.0,
                                     'train.planner_grad_to_ev': False}),
 }
+# against the draws that keep the hidden junction choices (true_*), then against those that draw
+# them again (true_redrawn_*: the future given the observable past; jaxplan.data.redraws)
 COLUMNS = ('minADE m', 'minFDE m', 'coverage', 'precision', 'diversity ratio',
-           'energy score m', 'sample diversity m')
+           'energy score m', 'sample diversity m', 'coverage (r)', 'precision (r)', 'ratio (r)',
+           'energy score (r) m')
+REDRAWN = ('true_redrawn_coverage', 'true_redrawn_precision', 'true_redrawn_diversity_ratio',
+           'true_redrawn_energy_score')
 KEYS = ('min_ade', 'min_fde', 'true_coverage', 'true_precision', 'true_diversity_ratio',
-        'true_energy_score', 'diversity')
+        'true_energy_score', 'diversity') + REDRAWN
 
 
 def base_config(size: str):
@@ -152,7 +159,12 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   done = os.path.join(wd, 'lever.json')
   if os.path.exists(done):
     with open(done) as f:
-      return json.load(f)
+      out = json.load(f)
+    if REDRAWN[0] not in out['metrics']:
+      out['metrics'].update(redrawn_metrics(cfg, wd))
+      with open(done, 'w') as f:
+        json.dump(out, f, indent=1)
+    return out
   t0 = time.time()
   final, _ = train_and_evaluate(cfg, wd, progress=True)
   out = {'metrics': final, 'minutes': (time.time() - t0) / 60,
@@ -164,14 +176,29 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   return out
 
 
+def redrawn_metrics(cfg, workdir: str) -> dict:
+  """true_redrawn_* of a finished run's final checkpoint (runs made before those draws
+  existed), with validation's key: the samples its true_* metrics scored."""
+  from jaxplan.eval.run import true_distribution
+  from jaxplan.train.checkpoint import load_trained
+  src = pipeline.make_source(cfg, 'val')
+  model, params, _ = load_trained(cfg, workdir, src)
+  ci = true_distribution(cfg, model, params, src, jax.random.key(cfg.seed + 1), routes='redrawn')
+  return {'true_redrawn_' + k: v[0] for k, v in ci.items()}
+
+
 def references(size: str):
   """name -> {metric: value} for CTRV and the true-draw floors on the size's held-out split."""
   cfg = base_config(size)
   e = cfg.eval
   src = pipeline.make_source(cfg, 'val')
-  red = redraws_lib.split_redraws(cfg, 'val', src.directory, e.true_draw_scenes, e.true_draws,
-                                  workers=cfg.input.workers)
-  redraws_lib.check_against_source(red, src)
+  reds = {}
+  for routes in redraws_lib.ROUTES:
+    reds[routes] = redraws_lib.split_redraws(cfg, 'val', src.directory, e.true_draw_scenes,
+                                             e.true_draws, workers=cfg.input.workers,
+                                             routes=routes)
+    redraws_lib.check_against_source(reds[routes], src)
+  red = reds['kept']
   horizon = red.future.shape[3]
   m = e.num_samples
 
@@ -192,20 +219,35 @@ def references(size: str):
   @jax.jit
   def ctrv_dist(batch, draws, valid, key):
     return _scored(baselines.ctrv(batch, horizon)[:, None], draws, valid, batch)
-  ci = _rows({'ctrv': ctrv_dist}, src, red, e.batch_size)['ctrv']
-  ctrv.update({f'true_{k}': v[0] for k, v in ci.items() if f'true_{k}' in KEYS})
-  ctrv['true_diversity_ratio'] = float('nan')
 
-  floors = {}
+  @jax.jit
+  def halves(batch, draws, valid, key):      # the truth as a sampler: half the draws vs the rest
+    h = draws.shape[1] // 2
+    return _scored(draws[:, :h], draws[:, h:], valid[:, h:], batch)
+
+  j = red.future.shape[1]
+  sampler = f'{j // 2} true re-draws as samples vs the other {j - j // 2}'
+  rows = {'CTRV (M = 1)': ctrv, f'{sampler} (kept routes)': {},
+          f'{sampler} (routes redrawn)': {}}
+  for routes, prefix in (('kept', 'true_'), ('redrawn', 'true_redrawn_')):
+    ci = _rows({'ctrv': ctrv_dist, 'halves': halves}, src, reds[routes], e.batch_size)
+    ctrv.update({f'{prefix}{k}': v[0] for k, v in ci['ctrv'].items()})
+    ctrv[f'{prefix}diversity_ratio'] = float('nan')
+    rows[f'{sampler} ({"kept routes" if routes == "kept" else "routes redrawn"})'].update(
+        {f'{prefix}{k}': v[0] for k, v in ci['halves'].items()})
+
   arrays = pipeline.stack([src[int(i)] for i in red.index])
   fut, fv = arrays['future'], arrays['future_valid'] & arrays['agents_valid'][:, :, -1:]
-  for name, k in (('one true re-draw (M = 1)', 1), (f'best of {min(m, red.future.shape[1])} '
-                                                    'true re-draws', m)):
-    ade, fde, ok = jax.device_get(M.min_ade_fde(
-        jnp.asarray(red.future[:, :k, 1:, :, :2]), jnp.asarray(fut[:, 1:, :, :2]),
-        jnp.asarray(fv[:, 1:])))
-    floors[name] = {'min_ade': float(ade[ok].mean()), 'min_fde': float(fde[ok].mean())}
-  return {'CTRV (M = 1)': ctrv, **floors}, len(src), len(red.index)
+  for routes, label in (('kept', 'kept routes'), ('redrawn', 'routes redrawn')):
+    draws = reds[routes].future
+    for name, k in (('one true re-draw (M = 1)', 1),
+                    (f'best of {min(m, draws.shape[1])} true re-draws', m)):
+      ade, fde, ok = jax.device_get(M.min_ade_fde(
+          jnp.asarray(draws[:, :k, 1:, :, :2]), jnp.asarray(fut[:, 1:, :, :2]),
+          jnp.asarray(fv[:, 1:])))
+      rows[f'{name}, {label}'] = {'min_ade': float(ade[ok].mean()),
+                                  'min_fde': float(fde[ok].mean())}
+  return rows, len(src), len(red.index)
 
 
 def _cell(values):

@@ -207,6 +207,10 @@ def get_eval_config() -> ml_collections.ConfigDict:
   # true_draw_scenes val scenes (<= 0: every scene); true_draws = 0 turns it off
   e.true_draws = 10
   e.true_draw_scenes = 12
+  # which draws (jaxplan.data.redraws.ROUTES): 'kept' (metrics true_*: the vehicles keep the
+  # junction choices drawn before now, which the past barely shows) and 'redrawn'
+  # (true_redrawn_*: those choices drawn again, the future given the observable past)
+  e.true_draw_routes = ('kept', 'redrawn')
   # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS); each is its own
   # compiled program, so the main job runs five (configs/synthetic.py, the results, all seven)
   e.ablations = ('ours', 'dipp', 'il', 'ctrv', 'oracle')

@@ -8,6 +8,14 @@ the split's first `num_scenes` scenes gets `num_draws` draws, featurised exactly
 (same agents, same EV frame: both are fixed by the past), and checked against the split's own
 sample (identical history, or an error naming the scene).
 
+Two kinds of draw (`ROUTES`): 'kept' re-draws every random decision after t, but a vehicle keeps
+the junction choice it drew before t for a lane it has not entered yet (the simulator draws it
+20 m ahead, and the past barely shows it): the spread of the future given the past *and* those
+hidden choices. 'redrawn' draws those choices again too (`generate_scene(redraw_routes=True)`):
+closer to the future given the observable past alone, which is all a predictor sees (on the
+held-out synthetic split the log itself is about as close to the 'redrawn' draws as one of them
+is to the others; see bench/results/predictor_quality.md).
+
 The cache file sits beside the split's pool folder; its key covers the draw counts, the feature and
 generator configs and the generator's source code, so a changed generator never reuses old draws.
 """
@@ -27,6 +35,9 @@ _GENERATOR_FILES = ('synthetic.py', 'traffic.py', 'layouts.py', 'features.py', '
                     'lane_graph.py')
 
 
+ROUTES = ('kept', 'redrawn')
+
+
 class Redraws(NamedTuple):
   index: np.ndarray          # [S] sample index of the window in the split's source
   future: np.ndarray         # [S, J, A, T, 5] true draws of the window's future (EV frame)
@@ -34,10 +45,13 @@ class Redraws(NamedTuple):
   history: np.ndarray        # [S, A, H, 5] the window's past (to check it against the source)
 
 
-def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dict):
+def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dict,
+                  routes: str = 'kept'):
   """(window step t, log sample, future [J, A, T, 5], future_valid [J, A, T], windows in the
   scene) for the window at the generator's current_index of scene `seed`. synthetic: duration,
-  current_index, warmup."""
+  current_index, warmup; routes: one of ROUTES."""
+  if routes not in ROUTES:
+    raise ValueError(f'true draws: routes must be one of {ROUTES}, got {routes!r}')
   kw = dict(duration=synthetic['duration'], warmup=synthetic['warmup'])
   t = int(synthetic['current_index'])
   log = generate_scene(seed, current_index=t, **kw)
@@ -45,7 +59,8 @@ def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dic
   ref = make_sample(log, t, fcfg, prep, local_map=False)
   fut, ok = [], []
   for j in range(num_draws):
-    s = make_sample(generate_scene(seed, current_index=t, future_seed=j, **kw), t, fcfg, prep,
+    s = make_sample(generate_scene(seed, current_index=t, future_seed=j,
+                                   redraw_routes=routes == 'redrawn', **kw), t, fcfg, prep,
                     local_map=False)
     if not (np.array_equal(s.agents, ref.agents) and np.array_equal(s.agents_valid,
                                                                     ref.agents_valid)):
@@ -57,17 +72,16 @@ def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dic
 
 
 def _one(args):
-  seed, fcfg, num_draws, synthetic = args
-  return scene_redraws(seed, fcfg, num_draws, synthetic)
+  return scene_redraws(*args)
 
 
-def _key(cfg, split, num_scenes, num_draws) -> str:
+def _key(cfg, split, num_scenes, num_draws, routes) -> str:
   here = os.path.dirname(os.path.abspath(__file__))
   src = hashlib.sha1()
   for name in _GENERATOR_FILES:
     with open(os.path.join(here, name), 'rb') as f:
       src.update(f.read())
-  key = json.dumps({'split': split, 'scenes': num_scenes, 'draws': num_draws,
+  key = json.dumps({'split': split, 'scenes': num_scenes, 'draws': num_draws, 'routes': routes,
                     'features': repr(FeatureConfig.from_config(cfg.data)),
                     'synthetic': dict(cfg.data.synthetic), 'source': src.hexdigest()},
                    sort_keys=True)
@@ -75,11 +89,14 @@ def _key(cfg, split, num_scenes, num_draws) -> str:
 
 
 def split_redraws(cfg, split: str, pool_dir: str, num_scenes: int, num_draws: int,
-                  workers: int = 1, progress: bool = True) -> Redraws:
+                  workers: int = 1, progress: bool = True, routes: str = 'kept') -> Redraws:
   """J true draws for the first window of the split's first `num_scenes` scenes (<= 0: all);
-  generated once into pool_dir/../redraws/ and reused (see the module docstring for the key)."""
+  generated once into pool_dir/../redraws/ and reused (see the module docstring for the key and
+  for `routes`, one of ROUTES)."""
   if num_draws < 2:
     raise ValueError(f'eval.true_draws must be >= 2 to describe a distribution, got {num_draws}')
+  if routes not in ROUTES:
+    raise ValueError(f'true draws: routes must be one of {ROUTES}, got {routes!r}')
   inp = cfg.input
   n, first = ((inp.train_scenes, inp.scene_seed) if split == 'train'
               else (inp.val_scenes, inp.val_seed))
@@ -87,19 +104,20 @@ def split_redraws(cfg, split: str, pool_dir: str, num_scenes: int, num_draws: in
   # beside the split's folder, not in it (every .npz there is read as a sample shard)
   folder = os.path.join(os.path.dirname(os.path.normpath(pool_dir)), 'redraws')
   os.makedirs(folder, exist_ok=True)
-  path = os.path.join(folder, f'{split}-{_key(cfg, split, num_scenes, num_draws)}.npz')
+  path = os.path.join(folder, f'{split}-{_key(cfg, split, num_scenes, num_draws, routes)}.npz')
   if os.path.exists(path):
     with np.load(path) as z:
       return Redraws(**{k: z[k] for k in Redraws._fields})
   fcfg = FeatureConfig.from_config(cfg.data)
   synthetic = dict(cfg.data.synthetic)
-  jobs = [(first + i, fcfg, num_draws, synthetic) for i in range(num_scenes)]
+  jobs = [(first + i, fcfg, num_draws, synthetic, routes) for i in range(num_scenes)]
   if workers > 1:
     with mp.get_context('spawn').Pool(workers) as pool:
-      out = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc=f'true draws ({split})',
-                      unit='scene', disable=not progress))
+      out = list(tqdm(pool.imap(_one, jobs), total=len(jobs),
+                      desc=f'true draws ({split}, {routes})', unit='scene',
+                      disable=not progress))
   else:
-    out = [_one(j) for j in tqdm(jobs, desc=f'true draws ({split})', unit='scene',
+    out = [_one(j) for j in tqdm(jobs, desc=f'true draws ({split}, {routes})', unit='scene',
                                  disable=not progress)]
   # every scene of a split has the same duration, so the same number of windows before it
   per_scene = out[0][4]

@@ -87,7 +87,7 @@ def _choose_ev(rng, layout, net, vehicles):
 
 def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: float = 0.1,
                    current_index: int = 19, warmup: float = 2.0, future_seed: int = None,
-                   layout_weights=None) -> Scene:
+                   layout_weights=None, redraw_routes: bool = False) -> Scene:
   """One synthetic Scene (world frame).
 
   Args:
@@ -97,7 +97,13 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
     current_index: step of "now"; decisions after it use `future_seed`'s stream.
     warmup: seconds simulated before recording starts (so histories are already consistent).
     future_seed: None to continue the past's stream, or an int to re-draw the future.
+    redraw_routes: with future_seed, also re-draw the junction choices made before now for
+      lanes a vehicle has not entered yet (the simulator draws them 20 m ahead; the past barely
+      shows them). Without it the re-draws share those hidden choices with the log, and their
+      spread is the future's given the past *and* the routes (traffic.Simulator).
   """
+  if redraw_routes and future_seed is None:
+    raise ValueError('synthetic: redraw_routes needs a future_seed (the log keeps its routes)')
   if layout is not None and layout not in LAYOUTS:
     raise ValueError(f'synthetic: unknown layout {layout!r}; known: {sorted(LAYOUTS)}')
   if not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -126,7 +132,7 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
   rng_past = np.random.default_rng([seed, 1])
   rng_future = rng_past if future_seed is None else np.random.default_rng([seed, 2, future_seed])
   sim = Simulator(net, vehicles, peds, dt, rng_past, rng_future,
-                  switch_step=n_warm + current_index - 1)
+                  switch_step=n_warm + current_index - 1, redraw_routes=redraw_routes)
   tracks = sim.run(n_warm, n_steps)                           # [A, S, 10]
   return Scene.build(tracks=tracks, track_ids=np.arange(tracks.shape[0]), sdc_index=0, dt=dt,
                      current_index=current_index, lanes=lay.lanes, crosswalks=lay.crosswalks,

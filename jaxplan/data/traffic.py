@@ -11,7 +11,10 @@ lanes when the adjacent lane is free. The EV is a vehicle with cautious settings
 
 Random draws made up to the scene's current step come from `rng_past`, later ones from
 `rng_future`: re-running with another future seed keeps the past identical and re-draws the
-future.
+future. A junction choice is drawn EXTEND_AT metres before the lane ends, so at the switch a
+vehicle may already hold a choice it has not acted on (the past shows at most weak traces of it:
+the turn's lower desired speed, yielding at its conflicts). `redraw_routes=True` forgets those
+choices at the switch, so they are drawn again from `rng_future` like every later decision.
 """
 import bisect
 import dataclasses
@@ -139,9 +142,10 @@ class Simulator:
   """Steps vehicles and pedestrians; `run` returns tracks [A, S, 10]."""
 
   def __init__(self, net: Network, vehicles, pedestrians, dt, rng_past, rng_future,
-               switch_step):
+               switch_step, redraw_routes: bool = False):
     self.net, self.veh, self.ped, self.dt = net, vehicles, pedestrians, dt
     self.rng_past, self.rng_future, self.switch_step = rng_past, rng_future, switch_step
+    self.redraw_routes = redraw_routes
     self.step_index = 0
     self._sizes = np.array([(v.length, v.width) for v in vehicles]).reshape(-1, 2)   # [V, 2]
 
@@ -211,6 +215,8 @@ class Simulator:
   # --- decisions --------------------------------------------------------------------------
   def step(self):
     dt = self.dt
+    if self.redraw_routes and self.step_index == self.switch_step + 1:
+      self._forget_unentered_lanes()
     for veh in self.veh:
       self._extend_drawn(veh)
     poses = np.array([self.position(v) for v in self.veh]).reshape(-1, 3)
@@ -226,6 +232,18 @@ class Simulator:
     for p in self.ped:
       self._ped_step(p, poses)
     self.step_index += 1
+
+  def _forget_unentered_lanes(self):
+    """Drops every drawn lane a vehicle has not entered yet (the EV's route, and a lane change
+    in progress, are kept): the next `_extend_drawn` draws them again."""
+    for veh in self.veh:
+      if veh.is_ev or veh.lc_target:
+        continue
+      k = self.lane_at(veh, veh.s)
+      if k + 1 < len(veh.path):
+        del veh.path[k + 1:]
+        del veh.offsets[k + 2:]
+        veh.ended = False
 
   def _extend_drawn(self, veh):
     # offsets has len(path) + 1 entries: the start of each lane and the end of the last one.

@@ -33,6 +33,8 @@ from tqdm import tqdm
 from jaxplan.eval.metrics import sample_diversity
 
 THRESHOLD = 2.0   # m, endpoint distance that counts as "the same mode"
+# metric-name prefix per kind of true draw (jaxplan.data.redraws.ROUTES)
+PREFIX = {'kept': 'true_', 'redrawn': 'true_redrawn_'}
 
 
 def _endpoint_distances(samples, draws):

@@ -66,16 +66,19 @@ def resolve(config, model: PlanningModel, name: str):
   return model, method, m or config.eval.num_samples
 
 
-def true_distribution(config, model, params, src, key, progress: bool = False):
+def true_distribution(config, model, params, src, key, progress: bool = False,
+                      routes: str = 'kept'):
   """The model's M samples against config.eval.true_draws true draws of the future on the val
-  split's first windows (`jaxplan.eval.distribution`): name -> (mean, 95% half-width, n), plus
-  'diversity_ratio'; None where the source is not synthetic or true_draws is 0."""
+  split's first windows (`jaxplan.eval.distribution`; routes: the kind of draw,
+  `jaxplan.data.redraws.ROUTES`): name -> (mean, 95% half-width, n), plus 'diversity_ratio';
+  None where the source is not synthetic or true_draws is 0."""
   e = config.eval
   if config.input.source != 'synthetic' or e.true_draws <= 0:
     return None
   from jaxplan.data import redraws as redraws_lib
   red = redraws_lib.split_redraws(config, 'val', src.directory, e.true_draw_scenes,
-                                  e.true_draws, workers=config.input.workers, progress=progress)
+                                  e.true_draws, workers=config.input.workers, progress=progress,
+                                  routes=routes)
   redraws_lib.check_against_source(red, src)
   fn = dist_lib.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
   rows = dist_lib.run_split(fn, params, src, red, jax.random.fold_in(key, 1), e.batch_size,
@@ -85,6 +88,13 @@ def true_distribution(config, model, params, src, key, progress: bool = False):
                            float('nan'), ci['diversity_true'][2])
   return ci
 
+
+# results.json key and table title per kind of true draw (jaxplan.data.redraws.ROUTES)
+TRUE_DISTRIBUTION = {'kept': 'true_distribution', 'redrawn': 'true_distribution_redrawn'}
+TRUE_DRAWS_TITLE = {
+    'kept': "True draws keeping the vehicles' hidden junction choices (true_*)",
+    'redrawn': 'True draws with the hidden junction choices drawn again: the future given the '
+               'observable past (true_redrawn_*)'}
 
 CLOSED_LOOP_SOURCES = ('synthetic', 'risk', 'womd', 'av2')
 
@@ -186,14 +196,18 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
       f.write(f'# Open loop ({len(src)} held-out samples, checkpoint step {step})\n\n' + table3)
     if progress:
       print('\nOpen loop (Table III; mean ± 95% CI)\n' + table3)
-  truth = true_distribution(config, model, params, src, key, progress) if open_loop else None
-  if truth is not None:
-    res['true_distribution'] = truth
-    table = dist_lib.table(truth)
+  text = ''
+  for routes in (config.eval.get('true_draw_routes', ('kept',)) if open_loop else ()):
+    truth = true_distribution(config, model, params, src, key, progress, routes)
+    if truth is None:
+      break
+    res[TRUE_DISTRIBUTION[routes]] = truth
+    text += f'## {TRUE_DRAWS_TITLE[routes]}\n\n' + dist_lib.table(truth) + '\n'
+  if text:
     with open(os.path.join(out, 'true_distribution.md'), 'w') as f:
-      f.write('# The predicted distribution against the true one\n\n' + table)
+      f.write('# The predicted distribution against the true one\n\n' + text)
     if progress:
-      print('\nPredicted vs true distribution (mean ± 95% CI)\n' + table)
+      print('\nPredicted vs true distribution (mean ± 95% CI)\n' + text)
 
   episodes = {}
   if closed_loop:
@@ -206,7 +220,8 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
                             episodes, res.get('scenes', []))
   with open(os.path.join(out, 'results.json'), 'w') as f:
     json.dump({k: res[k] for k in ('step', 'cost_weights', 'open_loop', 'closed_loop',
-                                   'closed_loop_idm', 'speed', 'true_distribution') if k in res},
+                                   'closed_loop_idm', 'speed', *TRUE_DISTRIBUTION.values())
+               if k in res},
               f, indent=1)
   return res
 

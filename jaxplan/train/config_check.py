@@ -95,6 +95,10 @@ def check_config(config, num_devices: int = None):
   _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
   _need(e.get('true_draws', 0) == 0 or e.true_draws >= 2, 'eval.true_draws',
         'must be 0 (off) or >= 2', e.get('true_draws', 0))
+  from jaxplan.data.redraws import ROUTES
+  routes = tuple(e.get('true_draw_routes', ('kept',)))
+  _need(len(routes) > 0 and len(set(routes)) == len(routes) and set(routes) <= set(ROUTES),
+        'eval.true_draw_routes', f'must be distinct entries of {ROUTES}', routes)
   if config.predictor.get('kind', 'diffusion') == 'gameformer':
     modes = config.predictor.gameformer.modes
     _need(e.num_samples <= modes, 'eval.num_samples', f'a GameFormer predicts '

@@ -34,32 +34,38 @@ def joint_options(config) -> dict:
               joint_sample_steps=int(t.joint_sample_steps))
 
 
-def validate(eval_fn, params, source, config, key, truth=None):
+def validate(eval_fn, params, source, config, key, truth=()):
   """Mean validation metrics over the whole val split (or eval.max_batches batches); with
-  truth = (fn, Redraws) (synthetic data) also the predicted-vs-true distribution metrics
-  (`jaxplan.eval.distribution`), prefixed 'true_'."""
+  truth = [(prefix, fn, Redraws)] (synthetic data, `true_draws`) also the predicted-vs-true
+  distribution metrics (`jaxplan.eval.distribution`) against each kind of draw, prefixed."""
   out = open_loop.aggregate(open_loop.run_split(eval_fn, params, source, config.eval.batch_size,
                                                 key, config.eval.max_batches))
-  if truth is not None:
-    fn, red = truth
+  for prefix, fn, red in truth or ():
+    # the same key for every kind: the same M samples scored against each
     means = open_loop.aggregate(distribution.run_split(fn, params, source, red,
                                                        jax.random.fold_in(key, 1),
                                                        config.eval.batch_size))
     means['diversity_ratio'] = distribution.diversity_ratio(means)
-    out.update({'true_' + k: v for k, v in means.items()})
+    out.update({prefix + k: v for k, v in means.items()})
   return out
 
 
-def true_draws(config, model, source, progress: bool = False):
-  """(fn, Redraws) for `validate` on synthetic data with config.eval.true_draws > 0, else None."""
+def true_draws(config, model, source, progress: bool = False) -> list:
+  """[(metric prefix, fn, Redraws)] for `validate`, one per config.eval.true_draw_routes, on
+  synthetic data with config.eval.true_draws > 0; else []."""
   e = config.eval
   if config.input.source != 'synthetic' or e.true_draws <= 0:
-    return None
+    return []
   from jaxplan.data import redraws
-  red = redraws.split_redraws(config, 'val', source.directory, e.true_draw_scenes, e.true_draws,
-                              workers=config.input.workers, progress=progress)
-  redraws.check_against_source(red, source)
-  return distribution.make_evaluate_fn(model, e.num_samples, e.ddim_steps), red
+  fn = distribution.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
+  out = []
+  for routes in e.get('true_draw_routes', ('kept',)):
+    red = redraws.split_redraws(config, 'val', source.directory, e.true_draw_scenes,
+                                e.true_draws, workers=config.input.workers, progress=progress,
+                                routes=routes)
+    redraws.check_against_source(red, source)
+    out.append((distribution.PREFIX[routes], fn, red))
+  return out
 
 
 # Keys whose change makes a workdir's checkpoints another model (parameter shapes, the data's

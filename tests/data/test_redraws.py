@@ -70,9 +70,25 @@ def test_validation_reports_the_true_distribution_metrics(tiny, red):
   cfg, model = tiny['cfg'], tiny['model']
   fn = distribution.make_evaluate_fn(model, 2, cfg.eval.ddim_steps)
   val = validate(open_loop.make_evaluate_fn(model, cfg.eval.num_samples, cfg.eval.ddim_steps),
-                 tiny['params'], tiny['val_src'], cfg, jax.random.key(0), (fn, red))
+                 tiny['params'], tiny['val_src'], cfg, jax.random.key(0),
+                 [('true_', fn, red), ('other_', fn, red._replace(future=red.future + 50.0))])
   for k in ('coverage', 'precision'):
     assert 0.0 <= val['true_' + k] <= 1.0
   assert val['true_energy_score'] > 0 and math.isfinite(val['true_diversity_ratio'])
   # an untrained model's samples are nowhere near the true futures
   assert val['true_energy_score'] > 1.0 and val['true_coverage'] < 0.5
+  # each kind of draw is scored on its own, against the same samples: draws 50 m away cost
+  # about 50 m more, with the same sample diversity
+  assert val['other_coverage'] == 0.0 and val['other_energy_score'] > val['true_energy_score'] + 40
+  assert val['other_diversity_samples'] == pytest.approx(val['true_diversity_samples'], rel=1e-6)
+
+
+def test_redrawn_routes_are_their_own_cached_draws_with_the_same_past(tiny, red):
+  cfg, src = tiny['cfg'], tiny['val_src']
+  rr = redraws.split_redraws(cfg, 'val', src.directory, 0, 3, progress=False, routes='redrawn')
+  redraws.check_against_source(rr, src)                       # the same past
+  assert rr.future.shape == red.future.shape
+  folder = os.path.join(os.path.dirname(src.directory), 'redraws')
+  assert len([f for f in os.listdir(folder) if f.startswith('val-')]) >= 2
+  with pytest.raises(ValueError, match="routes must be one of"):
+    redraws.split_redraws(cfg, 'val', src.directory, 0, 3, routes='some')

@@ -106,3 +106,53 @@ def test_scalar_pose_equals_the_vectorised_path_lookup():
   got = np.array([sim.pose(veh, float(x)) for x in s])
   assert len(path) >= 2 and np.ptp(want[:, 2]) > 0.5            # the path turns
   np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def _approach(redraw_routes: bool, future_seed: int, is_ev: bool = False):
+  """One vehicle 25 m before a junction4 entry lane's end at 8 m/s; the switch to the future's
+  stream comes after 1.5 s, when it has drawn its junction choice (20 m ahead) but not entered
+  it. Returns (positions before the switch [S, 3], the successor it drove into)."""
+  from jaxplan.data.layouts import LAYOUTS
+  from jaxplan.data.traffic import Network, Simulator, Vehicle
+  lay = LAYOUTS['junction4'](np.random.default_rng(0))
+  net = Network.create(lay)
+  lid = next(l for l in lay.entries if len(net.lanes[l].successors) >= 2)
+  end = float(net.cum[lid][-1])
+  veh = Vehicle(path=[lid], offsets=[0.0, end], s=end - 25.0, v=8.0, length=4.5, width=2.0,
+                v_factor=1.0, headway=1.5, a_max=1.5, b_comf=2.0, gap_accept=2.0, is_ev=is_ev)
+  sim = Simulator(net, [veh], [], 0.1, np.random.default_rng(0),
+                  np.random.default_rng([1, future_seed]), switch_step=15,
+                  redraw_routes=redraw_routes)
+  past = []
+  for _ in range(16):
+    sim.step()
+    past.append(sim.position(veh))
+  assert len(veh.path) == 2 and veh.s < end          # drawn, not entered, at the switch
+  for _ in range(30):
+    sim.step()
+  assert veh.s > end + 1.0                            # it did enter the junction
+  return np.array(past), veh.path[1], net.lanes[lid].successors
+
+
+def test_redraw_routes_draws_the_unentered_junction_choice_again():
+  """Kept (the default): every future takes the turn drawn before the switch. Redrawn: the turn
+  is drawn again after it (12 futures over >= 2 successors: all alike has probability <=
+  2^-11), and the past is the same bits either way. The EV keeps its route."""
+  runs = {(r, k): _approach(r, k) for r in (False, True) for k in range(12)}
+  past0, _, successors = runs[False, 0]
+  for past, _, _ in runs.values():
+    np.testing.assert_array_equal(past, past0)
+  kept = {runs[False, k][1] for k in range(12)}
+  redrawn = {runs[True, k][1] for k in range(12)}
+  assert len(kept) == 1 and redrawn <= set(successors) and len(redrawn) >= 2, (kept, redrawn)
+  assert {_approach(True, k, is_ev=True)[1] for k in range(6)} == kept
+
+
+def test_generator_redraw_routes_keeps_the_log_past():
+  log = generate_scene(3, layout='junction4')
+  t = 19
+  for j in range(2):
+    s = generate_scene(3, layout='junction4', future_seed=j, redraw_routes=True)
+    np.testing.assert_array_equal(s.tracks[:, :t + 1], log.tracks[:, :t + 1])
+  with pytest.raises(ValueError, match='redraw_routes needs a future_seed'):
+    generate_scene(3, redraw_routes=True)

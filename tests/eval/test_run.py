@@ -48,6 +48,13 @@ def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   assert truth['coverage'][2] == min(cfg.input.val_scenes, cfg.eval.true_draw_scenes)
   assert 0 <= truth['coverage'][0] <= 1 and truth['energy_score'][0] > 0
   assert 'Energy score m' in (tmp_path / 'true_distribution.md').read_text()
+  # and against the draws with the hidden junction choices drawn again: the same samples (the
+  # same sample diversity), scored against other draws
+  other = res['true_distribution_redrawn']
+  assert other['coverage'][2] == truth['coverage'][2]
+  np.testing.assert_allclose(other['diversity_samples'][0], truth['diversity_samples'][0],
+                             rtol=1e-5)
+  assert 'drawn again' in (tmp_path / 'true_distribution.md').read_text()
 
   # re-running only the reactive part (e.g. after a simulator change) restores it and leaves
   # the open-loop results alone

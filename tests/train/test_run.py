@@ -168,6 +168,7 @@ def test_config_errors_name_the_key(tiny):
                           ('planner.cvar_delta', 2.0, 'cvar_delta'),
                           ('planner.test.step_size', 0.0, 'planner.test'),
                           ('predictor.encoder', 'cnn', 'encoder'),
+                          ('eval.true_draw_routes', ('kept', 'hidden'), 'true_draw_routes'),
                           ('train.ev_only', True, 'train.ev_only.*pretrain_steps')):
     c = default.get_config()
     node, leaf = c, key.split('.')
