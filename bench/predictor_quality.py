@@ -247,7 +247,24 @@ def references(size: str):
           jnp.asarray(fv[:, 1:])))
       rows[f'{name}, {label}'] = {'min_ade': float(ade[ok].mean()),
                                   'min_fde': float(fde[ok].mean())}
-  return rows, len(src), len(red.index)
+  typical = {routes: log_typicality(src, reds[routes]) for routes in redraws_lib.ROUTES}
+  return rows, len(src), len(red.index), typical
+
+
+def log_typicality(src, red) -> dict:
+  """Is the log a typical member of the true draws? Per agent (valid at the last step in the
+  log and in every draw), the endpoint distance to the nearest of draws 0..J-2, for the log and
+  for draw J-1 (itself a draw). Equal distributions: the draws describe the log's distribution;
+  the log far closer: the draws share something with the log that the past does not show."""
+  arrays = pipeline.stack([src[int(i)] for i in red.index])
+  log = arrays['future'][:, 1:, -1, :2]
+  ok = arrays['future_valid'][:, 1:, -1] & arrays['agents_valid'][:, 1:, -1]
+  draws = red.future[:, :, 1:, -1, :2]
+  ok = ok & red.future_valid[:, :, 1:, -1].all(1)
+  d_log = np.linalg.norm(draws[:, :-1] - log[:, None], axis=-1).min(1)[ok]
+  d_draw = np.linalg.norm(draws[:, :-1] - draws[:, -1:], axis=-1).min(1)[ok]
+  return {'agents': int(ok.sum()), 'log': (float(d_log.mean()), float((d_log > 2).mean())),
+          'draw': (float(d_draw.mean()), float((d_draw > 2).mean()))}
 
 
 def _cell(values):
@@ -270,7 +287,7 @@ def main():
     if lv not in LEVERS:
       raise SystemExit(f'unknown lever {lv!r}; known: {", ".join(LEVERS)}')
   seeds = [int(s) for s in args.seeds.split(',')]
-  refs, n_val, n_true = references(args.size)
+  refs, n_val, n_true, typical = references(args.size)
   rows = []
   for lv in levers:
     runs = [run_lever(args.size, lv, s, args.workdir) for s in seeds]
@@ -296,7 +313,18 @@ def main():
            f'ratio and energy score on the first window of {n_true} held-out scenes against '
            f'{cfg.eval.true_draws} true re-draws of the future. The true-draw floors score '
            'draws of the future against the logged one on those windows.\n\n')
+  text += ('Columns marked (r) score the same samples against draws whose hidden junction '
+           'choices (drawn 20 m before a junction, before "now", not yet acted on) are drawn '
+           'again (`jaxplan.data.redraws`): the unmarked ones condition on choices the past '
+           'barely shows.\n\n')
   text += table(('lever', 'what', 'steps (pre + joint)', 'train min') + COLUMNS, rows)
+  text += ('\nIs the log a typical true draw? Endpoint distance of each agent (valid at the '
+           f'last step everywhere) to the nearest of {cfg.eval.true_draws - 1} draws, for the '
+           'log and for one more draw:\n\n')
+  text += table(('draws', 'agents', 'log: mean m', 'log: > 2 m', 'a draw: mean m',
+                 'a draw: > 2 m'),
+                [[routes, str(t['agents']), f'{t["log"][0]:.2f}', f'{t["log"][1]:.3f}',
+                  f'{t["draw"][0]:.2f}', f'{t["draw"][1]:.3f}'] for routes, t in typical.items()])
   write(args.out, text)
 
 
