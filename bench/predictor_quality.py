@@ -87,6 +87,9 @@ LEVERS = {
               {'joint': True}),
     'joint_data4x': ('4x training scenes, then the config\'s joint stage',
                      {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
+    'joint_half': ('pre-training 3/4 as long, the joint stage filling the same total steps '
+                   '(configs/synthetic.py: 1500 + 1500 instead of 2000 + 1000)',
+                   {'joint': True, 'train.pretrain_steps': lambda v: v * 3 // 4}),
     'joint_energy': ('joint stage scoring 4 single-step samples by the energy score, the '
                      'planner against all 4 with CVaR', {'joint': True,
                                                          'train.joint_samples': 4,
