@@ -155,10 +155,21 @@ def validation_at(workdir: str, step: int) -> dict:
   return out
 
 
+def run_hash(cfg) -> str:
+  """config_hash without eval.true_draw_routes: which true draws validation scores against
+  does not change the training, and a run made before the redrawn kind existed gets its
+  true_redrawn_* metrics from its final checkpoint (`redrawn_metrics`)."""
+  c = cfg.copy_and_resolve_references()
+  with c.unlocked():
+    if 'true_draw_routes' in c.eval:
+      del c.eval['true_draw_routes']
+  return config_hash(c)
+
+
 def run_lever(size: str, lever: str, seed: int, workroot: str):
   """(final validation metrics, training minutes) of one lever and seed; reused when done."""
   cfg = lever_config(size, lever, seed)
-  wd = os.path.join(workroot, size, f'{lever}-s{seed}-{config_hash(cfg)}')
+  wd = os.path.join(workroot, size, f'{lever}-s{seed}-{run_hash(cfg)}')
   done = os.path.join(wd, 'lever.json')
   if os.path.exists(done):
     with open(done) as f:
