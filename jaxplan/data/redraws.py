@@ -12,9 +12,10 @@ Two kinds of draw (`ROUTES`): 'kept' re-draws every random decision after t, but
 the junction choice it drew before t for a lane it has not entered yet (the simulator draws it
 20 m ahead, and the past barely shows it): the spread of the future given the past *and* those
 hidden choices. 'redrawn' draws those choices again too (`generate_scene(redraw_routes=True)`):
-closer to the future given the observable past alone, which is all a predictor sees (on the
-held-out synthetic split the log itself is about as close to the 'redrawn' draws as one of them
-is to the others; see bench/results/predictor_quality.md).
+closer to the future given the observable past alone, which is all a predictor sees. On the
+held-out synthetic split the log is as close to the 'redrawn' draws as one of them is to the
+others (bench/results/predictor_quality.md): drawing the choices again does not contradict the
+past, while it widens the true spread five-fold.
 
 The cache file sits beside the split's pool folder; its key covers the draw counts, the feature and
 generator configs and the generator's source code, so a changed generator never reuses old draws.
