@@ -1,0 +1,115 @@
+"""How a trained model is sampled, one setting at a time, on the held-out synthetic split:
+
+  python bench/sampler_sweep.py --run DIR [--config configs/synthetic.py] \
+      [--settings 20,0,1 50,0,1 20,1,1] [--out bench/results/sampler_sweep.md]
+
+A setting is `ddim_steps,eta,temperature` (predictor.eta: DDIM stochasticity; temperature: the
+initial-noise scale). No training: the run's final checkpoint, M = eval.num_samples samples.
+Columns: joint minADE / minFDE over every held-out window against the log, and coverage,
+precision, diversity ratio and energy score against both kinds of true draw
+(`jaxplan.data.redraws.ROUTES`) on the first window of eval.true_draw_scenes scenes; the same key
+for every setting.
+"""
+import argparse
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bench.common import header, table, write  # noqa: E402
+from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
+from jaxplan.eval import baselines, distribution as D, metrics as M  # noqa: E402
+from jaxplan.train.checkpoint import load_trained  # noqa: E402
+from jaxplan.train.loop import check_workdir_config  # noqa: E402
+
+KEYS = ('coverage', 'precision', 'ratio', 'energy_score')
+
+
+def _config(path: str, run: str):
+  import importlib.util
+  import json
+  spec = importlib.util.spec_from_file_location('cfg', os.path.join(ROOT, path))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  c = mod.get_config()
+  with open(os.path.join(run, 'config.json')) as f:
+    saved = json.load(f)
+  c.seed = saved['seed']                        # the run's seed (checked with the model keys)
+  check_workdir_config(c, run)
+  return c
+
+
+def evaluate_setting(cfg, run, src, reds, batches, steps: int, eta: float, temperature: float):
+  """{'min_ade', 'min_fde', (routes, key): value} of one sampling setting."""
+  cfg.predictor.eta, cfg.predictor.temperature = eta, temperature
+  model, params, _ = load_trained(cfg, run, src)
+  m = cfg.eval.num_samples
+
+  @jax.jit
+  def sample(params, batch, key):
+    return baselines.sample_futures(model, params, batch, key, m, steps)[1]
+
+  out = {}
+  ades, fdes = [], []
+  for i, b in enumerate(batches):
+    st = sample(params, b, jax.random.key(100 + i))
+    a, f, ok = jax.device_get(M.min_ade_fde(st[:, :, 1:, :, :2], b.future[:, 1:, :, :2],
+                                            b.future_valid[:, 1:] & b.agents_valid[:, 1:, -1:]))
+    ades.append(a[ok])
+    fdes.append(f[ok])
+  out['min_ade'], out['min_fde'] = (float(np.concatenate(ades).mean()),
+                                    float(np.concatenate(fdes).mean()))
+  for routes, red in reds.items():
+    batch = pipeline.to_batch(pipeline.stack([src[int(i)] for i in red.index]))
+    st = sample(params, batch, jax.random.key(0))
+    res = jax.device_get(D.sample_metrics(st, batch, jnp.asarray(red.future),
+                                          jnp.asarray(red.future_valid)))
+    mean = {k: float(res[k][res[k + '_valid']].mean()) for k in res if not k.endswith('_valid')}
+    mean['ratio'] = D.diversity_ratio(mean)
+    out.update({(routes, k): mean[k] for k in KEYS})
+  return out
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  ap.add_argument('--run', required=True, help='a finished training run (its workdir)')
+  ap.add_argument('--config', default='configs/synthetic.py')
+  ap.add_argument('--settings', nargs='+', default=['20,0,1', '50,0,1', '20,0.5,1', '20,1,1',
+                                                     '100,1,1', '20,0,0.6'])
+  ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'sampler_sweep.md'))
+  args = ap.parse_args()
+  cfg = _config(args.config, args.run)
+  e = cfg.eval
+  src = pipeline.make_source(cfg, 'val')
+  reds = {}
+  for routes in redraws_lib.ROUTES:
+    reds[routes] = redraws_lib.split_redraws(cfg, 'val', src.directory, e.true_draw_scenes,
+                                             e.true_draws, workers=cfg.input.workers,
+                                             routes=routes)
+    redraws_lib.check_against_source(reds[routes], src)
+  batches = [pipeline.to_batch(a) for a, _ in pipeline.eval_batches(src, e.batch_size, -1)]
+  rows = []
+  for s in args.settings:
+    steps, eta, temp = s.split(',')
+    r = evaluate_setting(cfg, args.run, src, reds, batches, int(steps), float(eta), float(temp))
+    rows.append([steps, eta, temp, f'{r["min_ade"]:.2f}', f'{r["min_fde"]:.2f}']
+                + [f'{r[routes, k]:.2f}' for routes in reds for k in KEYS])
+    print(rows[-1], flush=True)
+  text = header('Sampling a trained model: DDIM steps, eta, temperature')
+  text += (f'Run `{args.run}` (config `{args.config}`, seed {cfg.seed}), M = {e.num_samples}; '
+           f'minADE / minFDE over {len(src)} held-out windows, the distribution columns on '
+           f'the first window of {len(reds["kept"].index)} scenes against {e.true_draws} true '
+           'draws keeping the hidden junction choices (kept) or drawing them again '
+           '(redrawn).\n\n')
+  text += table(('DDIM steps', 'eta', 'temperature', 'minADE m', 'minFDE m')
+                + tuple(f'{k} ({routes})' for routes in reds for k in KEYS), rows)
+  write(args.out, text)
+
+
+if __name__ == '__main__':
+  main()
