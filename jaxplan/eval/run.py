@@ -202,7 +202,7 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
     if truth is None:
       break
     res[TRUE_DISTRIBUTION[routes]] = truth
-    text += f'## {TRUE_DRAWS_TITLE[routes]}\n\n' + dist_lib.table(truth) + '\n'
+    text += f'## {TRUE_DRAWS_TITLE[routes]}\n\n' + dist_lib.table(truth).rstrip('\n') + '\n\n'
   if text:
     with open(os.path.join(out, 'true_distribution.md'), 'w') as f:
       f.write('# The predicted distribution against the true one\n\n' + text)
