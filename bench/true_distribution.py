@@ -62,6 +62,8 @@ def main():
   ap.add_argument('--trained', default=os.path.join(ROOT, 'runs', 'synthetic'))
   ap.add_argument('--draws', type=int, default=10)
   ap.add_argument('--scenes', type=int, default=40)
+  ap.add_argument('--routes', default='kept', choices=redraws_lib.ROUTES,
+                  help="'redrawn': the hidden junction choices drawn again (jaxplan.data.redraws)")
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'true_distribution.md'))
   args = ap.parse_args()
   config = synthetic_config.get_config()       # the run's config (its seed does not matter here)
@@ -72,7 +74,7 @@ def main():
                     '--workdir', args.trained], cwd=ROOT, check=True)
   t0 = time.time()
   red = redraws_lib.split_redraws(config, 'val', src.directory, args.scenes, args.draws,
-                                  workers=config.input.workers)
+                                  workers=config.input.workers, routes=args.routes)
   redraws_lib.check_against_source(red, src)
   gen_s = time.time() - t0
   model, params, step = load_trained(config, args.trained, src)
@@ -113,14 +115,15 @@ def main():
     pass
   lines = ['# The predicted distribution against the true one', '',
            f'- command: `python bench/true_distribution.py --trained {args.trained} --draws '
-           f'{args.draws} --scenes {args.scenes}`',
+           f'{args.draws} --scenes {args.scenes} --routes {args.routes}`',
            f'- machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, '
            f'jax {jax.__version__} ({jax.default_backend()})',
            f'- date: {time.strftime("%Y-%m-%d")}, commit {commit}; trained run at step {step}; '
            f'{args.draws} true draws of {len(red.index)} held-out windows generated in '
            f'{gen_s:.0f} s (cached)', '',
            'Each window is the first of a held-out scene (the generator\'s "now"); the true '
-           'draws re-draw every decision after it from the same past. The reference rows '
+           'draws re-draw every decision after it from the same past (routes '
+           f'{args.routes!r}: see jaxplan/data/redraws.py). The reference rows '
            'score part of the true draws against the others: with fewer true draws in the '
            'truth than the model is scored against, they are a slightly pessimistic floor.', '',
            '| predictor | ' + ' | '.join(t for t, _, _ in D.TABLE) + ' | windows |',
