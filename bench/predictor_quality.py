@@ -206,12 +206,7 @@ def references(size: str):
   cfg = base_config(size)
   e = cfg.eval
   src = pipeline.make_source(cfg, 'val')
-  reds = {}
-  for routes in redraws_lib.ROUTES:
-    reds[routes] = redraws_lib.split_redraws(cfg, 'val', src.directory, e.true_draw_scenes,
-                                             e.true_draws, workers=cfg.input.workers,
-                                             routes=routes)
-    redraws_lib.check_against_source(reds[routes], src)
+  reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
   red = reds['kept']
   horizon = red.future.shape[3]
   m = e.num_samples

@@ -86,12 +86,7 @@ def main():
   cfg = _config(args.config, args.run)
   e = cfg.eval
   src = pipeline.make_source(cfg, 'val')
-  reds = {}
-  for routes in redraws_lib.ROUTES:
-    reds[routes] = redraws_lib.split_redraws(cfg, 'val', src.directory, e.true_draw_scenes,
-                                             e.true_draws, workers=cfg.input.workers,
-                                             routes=routes)
-    redraws_lib.check_against_source(reds[routes], src)
+  reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
   batches = [pipeline.to_batch(a) for a, _ in pipeline.eval_batches(src, e.batch_size, -1)]
   rows = []
   for s in args.settings:

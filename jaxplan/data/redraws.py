@@ -133,6 +133,16 @@ def split_redraws(cfg, split: str, pool_dir: str, num_scenes: int, num_draws: in
   return red
 
 
+def val_redraws(cfg, source, routes: str = 'kept', progress: bool = True) -> Redraws:
+  """The config's true draws (eval.true_draws for eval.true_draw_scenes scenes) of the val
+  split `source`, of kind `routes`, checked against it."""
+  e = cfg.eval
+  red = split_redraws(cfg, 'val', source.directory, e.true_draw_scenes, e.true_draws,
+                      workers=cfg.input.workers, progress=progress, routes=routes)
+  check_against_source(red, source)
+  return red
+
+
 def check_against_source(red: Redraws, source, atol: float = 1e-4):
   """Raises ValueError if a window's history in `source` is not the one the draws were made for
   (a source built from other seeds or features)."""

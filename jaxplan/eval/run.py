@@ -76,10 +76,7 @@ def true_distribution(config, model, params, src, key, progress: bool = False,
   if config.input.source != 'synthetic' or e.true_draws <= 0:
     return None
   from jaxplan.data import redraws as redraws_lib
-  red = redraws_lib.split_redraws(config, 'val', src.directory, e.true_draw_scenes,
-                                  e.true_draws, workers=config.input.workers, progress=progress,
-                                  routes=routes)
-  redraws_lib.check_against_source(red, src)
+  red = redraws_lib.val_redraws(config, src, routes, progress)
   fn = dist_lib.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
   rows = dist_lib.run_split(fn, params, src, red, jax.random.fold_in(key, 1), e.batch_size,
                             progress)

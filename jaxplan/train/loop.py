@@ -60,10 +60,7 @@ def true_draws(config, model, source, progress: bool = False) -> list:
   fn = distribution.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
   out = []
   for routes in e.get('true_draw_routes', ('kept',)):
-    red = redraws.split_redraws(config, 'val', source.directory, e.true_draw_scenes,
-                                e.true_draws, workers=config.input.workers, progress=progress,
-                                routes=routes)
-    redraws.check_against_source(red, source)
+    red = redraws.val_redraws(config, source, routes, progress)
     out.append((distribution.PREFIX[routes], fn, red))
   return out
 
