@@ -71,15 +71,15 @@ def test_validation_reports_the_true_distribution_metrics(tiny, red):
   fn = distribution.make_evaluate_fn(model, 2, cfg.eval.ddim_steps)
   val = validate(open_loop.make_evaluate_fn(model, cfg.eval.num_samples, cfg.eval.ddim_steps),
                  tiny['params'], tiny['val_src'], cfg, jax.random.key(0),
-                 [('true_', fn, red), ('other_', fn, red._replace(future=red.future + 50.0))])
+                 [('true_', fn, red), ('other_', fn, red._replace(future=red.future + 500.0))])
   for k in ('coverage', 'precision'):
     assert 0.0 <= val['true_' + k] <= 1.0
   assert val['true_energy_score'] > 0 and math.isfinite(val['true_diversity_ratio'])
   # an untrained model's samples are nowhere near the true futures
   assert val['true_energy_score'] > 1.0 and val['true_coverage'] < 0.5
-  # each kind of draw is scored on its own, against the same samples: draws 50 m away cost
-  # about 50 m more, with the same sample diversity
-  assert val['other_coverage'] == 0.0 and val['other_energy_score'] > val['true_energy_score'] + 40
+  # each kind of draw is scored on its own, against the same samples: draws moved by (500, 500)
+  # m cost at least 707 m - 2 E||X - y|| more (triangle inequality), whatever the samples
+  assert val['other_coverage'] == 0.0 and val['other_energy_score'] > val['true_energy_score'] + 400
   assert val['other_diversity_samples'] == pytest.approx(val['true_diversity_samples'], rel=1e-6)
 
 
