@@ -49,10 +49,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLASSES = ('unavoidable', 'unseen', 'between rows', 'not converged', 'cost traded')
 
 
-def variant(model, safety: str, weights: str, safety_weight: float, config):
+# Test-setting solvers: the config's fixed-step Gauss-Newton (DIPP's), and with --adaptive its
+# Levenberg-Marquardt step control (`gauss_newton.solve(adaptive=True)`) at the config's step
+# and at full steps.
+SOLVERS = {'gn': {}, 'lm': {'adaptive': True}, 'lm α=1': {'adaptive': True, 'step_size': 1.0}}
+
+
+def variant(model, safety: str, weights: str, safety_weight: float, config, solver='gn'):
   """The model with the planner's gap model and weights set: 'default' (config's constant
-  weights) or 'trained' (the weight MLP's), the fixed safety weight at safety_weight."""
+  weights) or 'trained' (the weight MLP's), the fixed safety weight at safety_weight, and the
+  test-setting solver (SOLVERS)."""
   planner = dataclasses.replace(model.planner, safety=safety)
+  model = dataclasses.replace(model, test=model.test._replace(**SOLVERS[solver]))
   if weights == 'default':
     w = dict(constant_weights(config))
     w['safety'] = safety_weight
@@ -148,8 +156,8 @@ def run_rows(model, params, src, rows, batch_size, key):
   sample = jax.jit(lambda p, b: learned_u0(model, p, b, key))
   u0 = {'learned': [sample(params, b) for b, _ in tqdm(batches, desc='initial controls')]}
   u0['zero'] = [jnp.zeros_like(u) for u in u0['learned']]
-  for safety, init, weights, sw in rows:
-    m = variant(model, safety, weights, sw, CONFIG)
+  for safety, init, weights, sw, solver in rows:
+    m = variant(model, safety, weights, sw, CONFIG, solver)
     fn = jax.jit(lambda p, b, u, m=m: evaluate_row(m, p, b, u))
     acc = collections.defaultdict(list)
     for (batch, valid), u in tqdm(list(zip(batches, u0[init])),
@@ -157,19 +165,20 @@ def run_rows(model, params, src, rows, batch_size, key):
       out = jax.device_get(fn(params, batch, u))
       for k, v in out.items():
         acc[k].append(np.asarray(v)[np.asarray(valid)])
-    results[(safety, init, weights, sw)] = {k: np.concatenate(v) for k, v in acc.items()}
+    results[(safety, init, weights, sw, solver)] = {k: np.concatenate(v)
+                                                    for k, v in acc.items()}
   return results
 
 
 def report(results, n_windows, trained_note) -> str:
   pct = lambda x: f'{100 * np.mean(x):.1f}'
-  cols = ('safety', 'init', 'weights', 'w_safety', 'collision %', 'drove into %',
+  cols = ('safety', 'solver', 'init', 'weights', 'w_safety', 'collision %', 'drove into %',
           'avoidable into %', 'reversing %', 'min speed m/s', 'progress (median, of log)',
           'converged %', 'drove-into classes')
   lines = []
-  for (safety, init, weights, sw), r in results.items():
+  for (safety, init, weights, sw, solver), r in results.items():
     cls = collections.Counter(classify(r))
-    lines.append((safety, init, weights, f'{sw:g}', pct(r['collision']), pct(r['into']),
+    lines.append((safety, solver, init, weights, f'{sw:g}', pct(r['collision']), pct(r['into']),
                   pct(r['avoidable']), pct(r['reversing']), f"{np.min(r['min_speed']):.2f}",
                   f"{np.nanmedian(r['progress']):.2f}", pct(r['converged']),
                   ', '.join(f'{c} {cls[c]}' for c in CLASSES if cls[c]) or '–'))
@@ -177,7 +186,8 @@ def report(results, n_windows, trained_note) -> str:
   text += (f'{n_windows} held-out synthetic windows (configs/synthetic.py validation seeds, '
            'junctions and roads); the planner plans against the logged future of the '
            'surrounding agents (M = 1, invalid logged steps hold the last valid state), test '
-           f'setting (50 GN iterations). {trained_note}\n\n')
+           f'setting (50 GN iterations; solver gn: the fixed step of DIPP, lm: with '
+           'Levenberg-Marquardt step control). {trained_note}\n\n')
   text += table(cols, lines)
   text += ('\nClasses of drove-into collisions (first matching): unavoidable (braking at a_max '
            'from the first step hits an agent too), unseen (the safety term saw no gap to the '
@@ -196,6 +206,8 @@ def main():
   ap.add_argument('--scenes', type=int, default=120, help='held-out scenes (3 windows each)')
   ap.add_argument('--batch_size', type=int, default=40)
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'planner_safety.md'))
+  ap.add_argument('--adaptive', action='store_true',
+                  help="also the circles rows with Levenberg-Marquardt step control (SOLVERS)")
   args = ap.parse_args()
   cfg = synthetic_config.get_config()
   cfg.input.val_scenes = args.scenes
@@ -206,8 +218,11 @@ def main():
     subprocess.run([sys.executable, 'train.py', '--config', 'configs/synthetic.py',
                     '--workdir', args.trained], cwd=ROOT, check=True)
   model, params, step = load_trained(cfg, args.trained, src)
-  rows = [(s, i, w, sw) for s in ('frenet', 'circles') for w in ('default', 'trained')
+  rows = [(s, i, w, sw, 'gn') for s in ('frenet', 'circles') for w in ('default', 'trained')
           for i in ('zero', 'learned') for sw in (10.0, 50.0)]
+  if args.adaptive:
+    rows += [('circles', i, w, sw, solver) for solver in ('lm', 'lm α=1')
+             for w in ('default', 'trained') for i in ('zero', 'learned') for sw in (10.0, 50.0)]
   results = run_rows(model, params, src, rows, args.batch_size, jax.random.key(0))
   note = (f'Learned initial controls and trained weights: {args.trained} at step {step}; '
           'default weights: configs/default.py planner.default_weights.')

@@ -22,10 +22,15 @@ class SolverSettings(NamedTuple):
   iterations: int
   step_size: float
   tol: float
+  adaptive: bool = False   # Levenberg-Marquardt step control (planner.gauss_newton.solve)
 
   @classmethod
   def from_config(cls, c) -> 'SolverSettings':
-    out = cls(int(c.iterations), float(c.step_size), float(c.tol))
+    adaptive = c.get('adaptive', False)
+    if not isinstance(adaptive, bool):
+      raise ValueError(f'planner config: solver setting adaptive must be True or False, got '
+                       f'{adaptive!r}')
+    out = cls(int(c.iterations), float(c.step_size), float(c.tol), adaptive)
     if out.iterations < 1 or not 0 < out.step_size <= 1 or out.tol < 0:
       raise ValueError(f'planner config: solver settings need iterations >= 1, 0 < step_size <= 1, '
                        f'tol >= 0; got {dict(c)}')
@@ -104,5 +109,5 @@ class PlanningModel:
                   batch.agents_valid[:, 1:, -1], batch.route, batch.speed_limit,
                   self.weights(params), cfg=self.planner, ev_size=batch.agents_size[:, 0],
                   iterations=settings.iterations, step_size=settings.step_size, tol=settings.tol,
-                  sample_valid=sample_valid)
+                  adaptive=settings.adaptive, sample_valid=sample_valid)
     return res, states

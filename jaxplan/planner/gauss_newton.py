@@ -77,7 +77,7 @@ def normal_fn_from_residual(residual_fn: Callable) -> Callable:
 
 def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: float = 1.0,
           tol: float = 0.0, damping: float = 1e-6, normal_fn: Optional[Callable] = None,
-          track_best: bool = False) -> Solution:
+          track_best: bool = False, adaptive: bool = False) -> Solution:
   """Minimises 1/2 ||residual_fn(u, args)||^2 from u0.
 
   Args:
@@ -91,6 +91,8 @@ def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: f
     normal_fn: optional (u_flat, args) -> (cost, J^T J [n, n], J^T r [n]) exploiting structure;
       by default built from residual_fn with a forward-mode Jacobian.
     track_best: return the lowest-cost iterate seen instead of the last (DIPP's test setting).
+    adaptive: Levenberg-Marquardt step control (`_adaptive_step`): a step that raises the cost
+      is undone and the damping raised, an accepted one lowers it again; the cost never rises.
 
   Returns:
     Solution(u, cost, converged, stats).
@@ -118,6 +120,10 @@ def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: f
     return (u + du, cost, done, best_u, best_cost), stats
 
   inf = jnp.asarray(jnp.inf, u.dtype)
+  if adaptive:
+    u, cost, done, stats = _adaptive_solve(flat_res, normal_fn, u, args, iterations, step_size,
+                                           tol, damping)
+    return Solution(u.reshape(shape), cost, done, stats)
   init = (u, inf, jnp.asarray(False), u, inf)
   (u, _, done, best_u, best_cost), stats = jax.lax.scan(step, init, None, length=iterations)
   r = flat_res(u, args)
@@ -127,3 +133,54 @@ def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: f
     u = jnp.where(better, u, best_u)
     cost = jnp.where(better, cost, best_cost)
   return Solution(u.reshape(shape), cost, done, SolveStats(*stats))
+
+
+# Levenberg-Marquardt step control: factors on the damping after a rejected / accepted step, and
+# its largest multiple of `damping` (a step that many times damped is ~ a tiny gradient step).
+REJECT_FACTOR, ACCEPT_FACTOR, MAX_SCALE = 10.0, 0.1, 1e8
+
+
+def _adaptive_solve(flat_res, normal_fn, u, args, iterations, step_size, tol, damping):
+  """The damped Gauss-Newton loop with Levenberg-Marquardt step control.
+
+  Each iteration evaluates the normal equations once, at the candidate u_acc + alpha du of the
+  previous iteration: if its cost is not above the accepted iterate's, it becomes the accepted
+  iterate and the damping scale falls 10x (not below 1: `damping` itself); otherwise the
+  candidate is dropped, the accepted iterate's normal equations (kept in the carry, no
+  re-evaluation) are solved again with 10x the damping. So the cost never rises and a step
+  that overshoots a kink of the cost (a circle pair or a CVaR sample switching) is shortened
+  instead of taken: the fixed-step loop can cycle between two sides of such a kink until its
+  iteration limit. Converged once an accepted step changes the cost by less than tol.
+  Same cost per iteration as the fixed-step loop. Returns (u, cost, converged, SolveStats).
+  """
+  n = u.shape[0]
+  eye = jnp.eye(n, dtype=u.dtype)
+
+  def step(carry, _):
+    u_acc, cost_acc, jtj_acc, jtr_acc, du, scale, done = carry
+    cand = u_acc + du
+    cost, jtj, jtr = normal_fn(cand, args)
+    accept = (cost <= cost_acc) & jnp.isfinite(cost)
+    done = done | (accept & (jnp.abs(cost_acc - cost) < tol))
+    pick = lambda a, b: jnp.where(accept, a, b)
+    u_acc, cost_acc = pick(cand, u_acc), pick(cost, cost_acc)
+    jtj_acc, jtr_acc = pick(jtj, jtj_acc), pick(jtr, jtr_acc)
+    scale = jnp.clip(scale * pick(ACCEPT_FACTOR, REJECT_FACTOR), 1.0, MAX_SCALE)
+    lam = scale * damping * (jnp.trace(jtj_acc) / n + 1.0)
+    new = -spd_solve(jtj_acc + lam * eye, jtr_acc)
+    finite = jnp.all(jnp.isfinite(new))
+    new = jnp.where(finite & ~done, step_size * new, 0.0)
+    stats = (cost_acc, jnp.sqrt(jnp.sum(new * new)), done, finite)
+    return (u_acc, cost_acc, jtj_acc, jtr_acc, new, scale, done), stats
+
+  inf = jnp.asarray(jnp.inf, u.dtype)
+  init = (u, inf, jnp.zeros((n, n), u.dtype), jnp.zeros((n,), u.dtype), jnp.zeros_like(u),
+          jnp.asarray(1.0, u.dtype), jnp.asarray(False))
+  (u_acc, cost_acc, _, _, du, _, done), stats = jax.lax.scan(step, init, None,
+                                                             length=iterations)
+  cand = u_acc + du                  # the last step, kept only if it does not raise the cost
+  r = flat_res(cand, args)
+  cost = 0.5 * jnp.sum(r * r)
+  keep = cost <= cost_acc
+  return (jnp.where(keep, cand, u_acc), jnp.where(keep, cost, cost_acc), done,
+          SolveStats(*stats))

@@ -199,24 +199,24 @@ def _select_rows(js, partials, steps):
 
 def solve_scene(ctx: PlanContext, u0, weights, cfg: PlannerConfig, *, iterations: int,
                 step_size: float, tol: float = 0.0, track_best: bool = False,
-                structured: bool = True) -> Solution:
+                structured: bool = True, adaptive: bool = False) -> Solution:
   """Plans one scene: u0 [T, 2] -> Solution (vmap for a batch)."""
   residual_fn = make_residual_fn(cfg)
   if not structured:
     return solve(residual_fn, u0, (ctx, weights), iterations=iterations, step_size=step_size,
-                 tol=tol, damping=cfg.damping, track_best=track_best)
+                 tol=tol, damping=cfg.damping, track_best=track_best, adaptive=adaptive)
   linear_part, normal_fn = make_structured_normal_fn(cfg)
   lp = linear_part(ctx, weights, u0.shape[0], u0.dtype)
   sol = solve(lambda u, a: residual_fn(u, a[:2]), u0, (ctx, weights, lp),
               iterations=iterations, step_size=step_size, tol=tol, damping=cfg.damping,
-              normal_fn=normal_fn, track_best=track_best)
+              normal_fn=normal_fn, track_best=track_best, adaptive=adaptive)
   return sol
 
 
 def plan(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit, weights, *,
          cfg: PlannerConfig, ev_size, iterations: int, step_size: float, tol: float = 0.0,
          track_best: bool = False, sample_valid: Optional[jax.Array] = None,
-         stop_s: Optional[jax.Array] = None) -> PlanResult:
+         stop_s: Optional[jax.Array] = None, adaptive: bool = False) -> PlanResult:
   """Plans a batch of scenes against all M sampled futures.
 
   Args:
@@ -227,7 +227,8 @@ def plan(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit, we
     route: [B, R, 3] reference line. speed_limit: [B].
     weights: dict term -> scalar (shared by the batch).
     cfg: PlannerConfig (static). ev_size: [B, 2].
-    iterations, step_size, tol, track_best: solver settings (cfg's train / test sections).
+    iterations, step_size, tol, track_best, adaptive: solver settings (cfg's train / test
+      sections; adaptive: Levenberg-Marquardt step control, `gauss_newton.solve`).
     sample_valid: optional [B, M] bool. stop_s: optional [B] red-light stop arc length.
 
   Returns:
@@ -247,7 +248,7 @@ def plan(ev_state, u0, agents, agents_size, agents_valid, route, speed_limit, we
   def one(ev, u, ag, size, valid, rt, lim, evs, sv, ss):
     ctx = make_context(ev, evs, rt, lim, ag, size, valid, cfg, sv, ss)
     sol = solve_scene(ctx, u, weights, cfg, iterations=iterations, step_size=step_size, tol=tol,
-                      track_best=track_best)
+                      track_best=track_best, adaptive=adaptive)
     return sol, rollout(ctx.ev_state, sol.u, cfg.bicycle)
 
   sol, states = jax.vmap(one)(ev_state, u0, agents, agents_size, agents_valid, route,

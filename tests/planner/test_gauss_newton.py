@@ -43,6 +43,29 @@ def test_cost_non_increasing_on_a_mildly_nonlinear_problem():
       assert costs[-1] < 1e-6
 
 
+def test_adaptive_step_control_never_raises_the_cost_where_full_steps_diverge():
+  """r(x) = atan(x) from x0 = 2: the full Gauss-Newton step x - atan(x) (1 + x^2) overshoots
+  to -3.5, then further (|x| grows, the cost rises). With Levenberg-Marquardt step control the
+  overshooting steps are rejected and damped until the cost falls: it reaches x = 0."""
+  res = lambda x, a: jnp.arctan(x)
+  with jax.enable_x64(True):
+    x0 = jnp.array([2.0])
+    plain = solve(res, x0, None, iterations=5, step_size=1.0, damping=1e-6)
+    assert np.any(np.diff(np.asarray(plain.stats.cost)) > 0)       # the fixed step diverges
+    assert abs(float(plain.u[0])) > 2.0
+    lm = solve(res, x0, None, iterations=60, step_size=1.0, damping=1e-6, adaptive=True,
+               tol=1e-20)
+    costs = np.r_[np.asarray(lm.stats.cost), float(lm.cost)]
+    assert np.all(np.diff(costs) <= 0), costs
+    np.testing.assert_allclose(lm.u, [0.0], atol=1e-8)
+    # a well-behaved problem is solved to the same point as by the fixed step
+    lin = lambda x, a: jnp.stack([x[0] + 2 * x[1] - 1.0, x[0] - x[1], 0.5 * x[1] + 2.0])
+    ref = solve(lin, jnp.zeros(2), None, iterations=3, step_size=1.0, damping=1e-12)
+    got = solve(lin, jnp.zeros(2), None, iterations=3, step_size=1.0, damping=1e-12,
+                adaptive=True)
+    np.testing.assert_allclose(got.u, ref.u, atol=1e-9)
+
+
 def test_singular_system_is_damped_and_converged_problems_stop():
   # Only one of two variables appears: J^T J is singular without damping.
   res = lambda x, args: jnp.stack([x[0] - 3.0])
