@@ -78,7 +78,8 @@ def make_rows(planner_cfg, settings, weights, names=None, learned=None):
     return plan(ev_state(batch), u0, futures[:, :, 1:, :, :3], batch.agents_size[:, 1:],
                 batch.agents_valid[:, 1:, -1], batch.route, batch.speed_limit, weights, cfg=cfg,
                 ev_size=batch.agents_size[:, 0], iterations=settings.iterations,
-                step_size=settings.step_size, tol=settings.tol, adaptive=settings.adaptive)
+                step_size=settings.step_size, tol=settings.tol, adaptive=settings.adaptive,
+                track_best=settings.track_best)
 
   def score(batch, res):
     st = res.states

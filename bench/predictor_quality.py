@@ -158,13 +158,16 @@ def validation_at(workdir: str, step: int) -> dict:
 
 
 def run_hash(cfg) -> str:
-  """config_hash without eval.true_draw_routes: which true draws validation scores against
-  does not change the training, and a run made before the redrawn kind existed gets its
-  true_redrawn_* metrics from its final checkpoint (`redrawn_metrics`)."""
+  """config_hash without eval.true_draw_routes and planner.test.track_best: which true draws
+  validation scores against and which iterate the test-setting planner returns change neither
+  the training nor this bench's prediction metrics; a run made before the redrawn kind existed
+  gets its true_redrawn_* metrics from its final checkpoint (`redrawn_metrics`)."""
   c = cfg.copy_and_resolve_references()
   with c.unlocked():
     if 'true_draw_routes' in c.eval:
       del c.eval['true_draw_routes']
+    if 'track_best' in c.planner.test:
+      del c.planner.test['track_best']
   return config_hash(c)
 
 

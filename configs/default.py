@@ -43,7 +43,10 @@ def get_planner_config() -> ml_collections.ConfigDict:
   p.default_weights = ml_collections.ConfigDict(dict(
       speed=1.0, acc=1.0, jerk=1.0, steer=1.0, steer_rate=1.0, lane_xy=2.0, lane_heading=10.0))
   p.train = ml_collections.ConfigDict(dict(iterations=2, step_size=0.4, tol=0.0))
-  p.test = ml_collections.ConfigDict(dict(iterations=50, step_size=0.2, tol=1e-2))
+  # DIPP's test planner: Theseus GaussNewton, 50 iterations, step 0.2, abs_err_tolerance 1e-2,
+  # and the best solution seen (track_best_solution), not the last iterate
+  p.test = ml_collections.ConfigDict(dict(iterations=50, step_size=0.2, tol=1e-2,
+                                          track_best=True))
   return p
 
 

@@ -30,6 +30,7 @@ PAPER = {
     'train.loss_weights.prediction': 1.0, 'train.loss_weights.cost': 1.0,
     'train.loss_weights.planning': 1.0, 'train.loss_weights.denoise': 0.0,
     'planner.test.step_size': 0.2, 'planner.test.iterations': 50, 'planner.cvar_delta': 0.1,
+    'planner.test.track_best': True,
     'eval.ddim_steps': 20, 'train.clip_norm': 5.0,
     # Sec. III: L_pred on the surrounding agents; planner gradients into the predicted agents and
     # through the EV's actions; learned cost weights; one joint denoiser (no per-agent head);

@@ -23,14 +23,15 @@ class SolverSettings(NamedTuple):
   step_size: float
   tol: float
   adaptive: bool = False   # Levenberg-Marquardt step control (planner.gauss_newton.solve)
+  track_best: bool = False  # return the lowest-cost iterate, not the last (DIPP's test setting)
 
   @classmethod
   def from_config(cls, c) -> 'SolverSettings':
-    adaptive = c.get('adaptive', False)
-    if not isinstance(adaptive, bool):
-      raise ValueError(f'planner config: solver setting adaptive must be True or False, got '
-                       f'{adaptive!r}')
-    out = cls(int(c.iterations), float(c.step_size), float(c.tol), adaptive)
+    flags = {k: c.get(k, False) for k in ('adaptive', 'track_best')}
+    for k, v in flags.items():
+      if not isinstance(v, bool):
+        raise ValueError(f'planner config: solver setting {k} must be True or False, got {v!r}')
+    out = cls(int(c.iterations), float(c.step_size), float(c.tol), **flags)
     if out.iterations < 1 or not 0 < out.step_size <= 1 or out.tol < 0:
       raise ValueError(f'planner config: solver settings need iterations >= 1, 0 < step_size <= 1, '
                        f'tol >= 0; got {dict(c)}')
@@ -62,7 +63,7 @@ class PlanningModel:
   net: predictor_lib.Predictor    # or gameformer.GameFormerPredictor (same interface)
   planner: PlannerConfig
   train: SolverSettings          # DIPP/paper: 2 iterations, step 0.4
-  test: SolverSettings           # 50 iterations, step 0.2, tol 1e-2
+  test: SolverSettings           # 50 iterations, step 0.2, tol 1e-2, the best iterate
   # ((name, value), ...): constant planner weights instead of the weight MLP's (a model trained
   # with config.train.learn_weights = False; the weight MLP is then unused and gets no gradient)
   fixed_weights: Optional[tuple] = None
@@ -109,5 +110,6 @@ class PlanningModel:
                   batch.agents_valid[:, 1:, -1], batch.route, batch.speed_limit,
                   self.weights(params), cfg=self.planner, ev_size=batch.agents_size[:, 0],
                   iterations=settings.iterations, step_size=settings.step_size, tol=settings.tol,
-                  adaptive=settings.adaptive, sample_valid=sample_valid)
+                  adaptive=settings.adaptive, track_best=settings.track_best,
+                  sample_valid=sample_valid)
     return res, states

@@ -91,7 +91,7 @@ def solve(residual_fn: Callable, u0, args=None, *, iterations: int, step_size: f
     normal_fn: optional (u_flat, args) -> (cost, J^T J [n, n], J^T r [n]) exploiting structure;
       by default built from residual_fn with a forward-mode Jacobian.
     track_best: return the lowest-cost iterate seen instead of the last (DIPP's test setting).
-    adaptive: Levenberg-Marquardt step control (`_adaptive_step`): a step that raises the cost
+    adaptive: Levenberg-Marquardt step control (`_adaptive_solve`): a step that raises the cost
       is undone and the damping raised, an accepted one lowers it again; the cost never rises.
 
   Returns:

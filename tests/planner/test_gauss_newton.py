@@ -58,6 +58,10 @@ def test_adaptive_step_control_never_raises_the_cost_where_full_steps_diverge():
     costs = np.r_[np.asarray(lm.stats.cost), float(lm.cost)]
     assert np.all(np.diff(costs) <= 0), costs
     np.testing.assert_allclose(lm.u, [0.0], atol=1e-8)
+    # DIPP's test setting returns the best iterate seen: here the start (the steps diverge)
+    best = solve(res, x0, None, iterations=5, step_size=1.0, damping=1e-6, track_best=True)
+    np.testing.assert_allclose(best.u, x0)
+    np.testing.assert_allclose(best.cost, 0.5 * np.arctan(2.0) ** 2)
     # a well-behaved problem is solved to the same point as by the fixed step
     lin = lambda x, a: jnp.stack([x[0] + 2 * x[1] - 1.0, x[0] - x[1], 0.5 * x[1] + 2.0])
     ref = solve(lin, jnp.zeros(2), None, iterations=3, step_size=1.0, damping=1e-12)

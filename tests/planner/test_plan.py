@@ -73,6 +73,24 @@ def test_cost_non_increasing_on_smooth_lane_keeping():
   assert np.all(np.diff(costs) <= 1e-3 * costs[0])
 
 
+def test_track_best_returns_the_lowest_cost_iterate_of_a_cycling_solve():
+  """DIPP's test setting keeps the best solution seen: with full steps the circles term makes
+  this problem's cost cycle (the last iterate is 6x the best), and track_best returns the
+  iterate of the lowest cost, whose re-evaluated cost is that minimum."""
+  p = batch(random_problem(np.random.default_rng(2)), 1)
+  cfg = PlannerConfig(terms=TERMS, safety='circles')
+  run = jax.jit(lambda p, tb: plan(
+      p['ev_state'], p['u0'], p['agents'], p['agents_size'], p['agents_valid'], p['route'],
+      p['speed_limit'], W, cfg=cfg, ev_size=p['ev_size'], iterations=12, step_size=1.0,
+      track_best=tb), static_argnums=1)
+  last, best = run(p, False), run(p, True)
+  history = np.asarray(last.cost_history[0])
+  assert float(last.cost[0]) > 2.0 * history.min()               # it really cycles
+  np.testing.assert_allclose(float(best.cost[0]), history.min(), rtol=1e-6)
+  again = run(dict(p, u0=np.asarray(best.controls)), False).cost_history[0, 0]
+  np.testing.assert_allclose(float(again), history.min(), rtol=1e-4)
+
+
 def test_gradients_match_central_finite_differences():
   rng = np.random.default_rng(2)
   with jax.enable_x64(True):
