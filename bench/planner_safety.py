@@ -186,7 +186,7 @@ def report(results, n_windows, trained_note) -> str:
   text += (f'{n_windows} held-out synthetic windows (configs/synthetic.py validation seeds, '
            'junctions and roads); the planner plans against the logged future of the '
            'surrounding agents (M = 1, invalid logged steps hold the last valid state), test '
-           f'setting (50 GN iterations; solver gn: the fixed step of DIPP, lm: with '
+           f'setting (50 GN iterations, the best iterate; solver gn: the fixed step of DIPP, lm: with '
            'Levenberg-Marquardt step control). {trained_note}\n\n')
   text += table(cols, lines)
   text += ('\nClasses of drove-into collisions (first matching): unavoidable (braking at a_max '
