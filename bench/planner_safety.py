@@ -206,6 +206,9 @@ def main():
   ap.add_argument('--scenes', type=int, default=120, help='held-out scenes (3 windows each)')
   ap.add_argument('--batch_size', type=int, default=40)
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'planner_safety.md'))
+  ap.add_argument('--safety', default='frenet,circles', help='gap models of the rows')
+  ap.add_argument('--circle_margin', type=float, default=None,
+                  help="the circles term's clearance beyond contact (m; default the config's)")
   ap.add_argument('--adaptive', action='store_true',
                   help="also the circles rows with Levenberg-Marquardt step control (SOLVERS)")
   args = ap.parse_args()
@@ -218,14 +221,18 @@ def main():
     subprocess.run([sys.executable, 'train.py', '--config', 'configs/synthetic.py',
                     '--workdir', args.trained], cwd=ROOT, check=True)
   model, params, step = load_trained(cfg, args.trained, src)
-  rows = [(s, i, w, sw, 'gn') for s in ('frenet', 'circles') for w in ('default', 'trained')
+  if args.circle_margin is not None:
+    model = dataclasses.replace(model, planner=dataclasses.replace(
+        model.planner, circle_margin=args.circle_margin))
+  rows = [(s, i, w, sw, 'gn') for s in args.safety.split(',') for w in ('default', 'trained')
           for i in ('zero', 'learned') for sw in (10.0, 50.0)]
   if args.adaptive:
     rows += [('circles', i, w, sw, solver) for solver in ('lm', 'lm α=1')
              for w in ('default', 'trained') for i in ('zero', 'learned') for sw in (10.0, 50.0)]
   results = run_rows(model, params, src, rows, args.batch_size, jax.random.key(0))
   note = (f'Learned initial controls and trained weights: {args.trained} at step {step}; '
-          'default weights: configs/default.py planner.default_weights.')
+          'default weights: configs/default.py planner.default_weights; circles margin '
+          f'{model.planner.circle_margin:g} m.')
   text = report(results, len(src), note)
   write(args.out, text)
   print(text)
