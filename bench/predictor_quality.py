@@ -89,6 +89,10 @@ LEVERS = {
                      {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
+    'joint_margin2': ('the circles term at 2 m of clearance beyond contact instead of 1 '
+                      '(planner.circle_margin), then the config\'s joint stage: a run for '
+                      'planner_safety.py --circle_margin 2.0', {'joint': True,
+                                                                'planner.circle_margin': 2.0}),
     'joint_half': ('pre-training 3/4 as long, the joint stage filling the same total steps '
                    '(configs/synthetic.py: 1500 + 1500 instead of 2000 + 1000)',
                    {'joint': True, 'train.pretrain_steps': lambda v: v * 3 // 4}),
