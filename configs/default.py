@@ -35,7 +35,9 @@ def get_planner_config() -> ml_collections.ConfigDict:
   p.safety_margin = 5.0
   p.lateral_margin = 0.5      # m, corridor / in-path half width = (W_ev + W_sa) / 2 + margin
   p.safety_stride = 2         # circles: a row every 2nd step
-  p.circle_margin = 1.0       # m, circles: clearance wanted beyond (W_ev + W_sa) / sqrt(3.8)
+  # m, circles: clearance wanted beyond (W_ev + W_sa) / sqrt(3.8); 2 m, not 1: at 1 m the plan
+  # meets agents whose gap (0 until then) had no gradient (bench/results/planner_safety.md)
+  p.circle_margin = 2.0
   p.stop_margin = 3.0         # m, red-light residual starts this far before the stop line
   p.damping = 1e-4            # Levenberg damping added to J^T J (relative to its mean diagonal)
   # Weights never learned (collision and red light); the learned ones start at default_weights
