@@ -86,9 +86,11 @@ def test_track_best_returns_the_lowest_cost_iterate_of_a_cycling_solve():
   last, best = run(p, False), run(p, True)
   history = np.asarray(last.cost_history[0])
   assert float(last.cost[0]) > 2.0 * history.min()               # it really cycles
-  np.testing.assert_allclose(float(best.cost[0]), history.min(), rtol=1e-6)
+  # against its own iterates (the same program: no cross-program rounding in a cycling solve)
+  own = np.asarray(best.cost_history[0])
+  np.testing.assert_allclose(float(best.cost[0]), own.min(), rtol=1e-6)
   again = run(dict(p, u0=np.asarray(best.controls)), False).cost_history[0, 0]
-  np.testing.assert_allclose(float(again), history.min(), rtol=1e-4)
+  np.testing.assert_allclose(float(again), own.min(), rtol=1e-4)   # a float32 sum re-evaluated
 
 
 def test_gradients_match_central_finite_differences():
