@@ -93,6 +93,9 @@ LEVERS = {
                       '(planner.circle_margin), then the config\'s joint stage: a run for '
                       'planner_safety.py --circle_margin 2.0', {'joint': True,
                                                                 'planner.circle_margin': 2.0}),
+    'joint_min_snr': ('min-SNR-5 weighting of the diffusion steps in the DDPM loss '
+                      '(predictor.loss_weighting), then the config\'s joint stage',
+                      {'joint': True, 'predictor.loss_weighting': 'min_snr'}),
     'joint_half': ('pre-training 3/4 as long, the joint stage filling the same total steps '
                    '(configs/synthetic.py: 1500 + 1500 instead of 2000 + 1000)',
                    {'joint': True, 'train.pretrain_steps': lambda v: v * 3 // 4}),
@@ -161,17 +164,26 @@ def validation_at(workdir: str, step: int) -> dict:
   return out
 
 
+# predictor keys added after runs of this bench were saved, with the value those runs trained
+# with: left out of the hash at that value, so the saved runs stay found
+ADDED_PREDICTOR_KEYS = {'loss_weighting': 'uniform', 'snr_gamma': 5.0}
+
+
 def run_hash(cfg) -> str:
   """config_hash without eval.true_draw_routes and planner.test.track_best: which true draws
   validation scores against and which iterate the test-setting planner returns change neither
   the training nor this bench's prediction metrics; a run made before the redrawn kind existed
-  gets its true_redrawn_* metrics from its final checkpoint (`redrawn_metrics`)."""
+  gets its true_redrawn_* metrics from its final checkpoint (`redrawn_metrics`). Keys of
+  ADDED_PREDICTOR_KEYS at their old value are left out too."""
   c = cfg.copy_and_resolve_references()
   with c.unlocked():
     if 'true_draw_routes' in c.eval:
       del c.eval['true_draw_routes']
     if 'track_best' in c.planner.test:
       del c.planner.test['track_best']
+    for key, old in ADDED_PREDICTOR_KEYS.items():
+      if key in c.predictor and c.predictor[key] == old:
+        del c.predictor[key]
   return config_hash(c)
 
 

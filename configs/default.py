@@ -110,6 +110,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.dt = get_data_config().dt  # s, the CTRV anchor's step
   # the DDPM loss on the per-step 'actions' (the paper) or on the 'states' they integrate to
   p.loss_space = 'states'
+  # each diffusion step's weight in that loss: 'uniform' (the paper) or 'min_snr' (min(SNR,
+  # snr_gamma), Hang et al. 2023; not in the paper)
+  p.loss_weighting = 'uniform'
+  p.snr_gamma = 5.0
   # EDM-style preconditioning of the denoiser for x0 of std sigma_data (normalised units; not in
   # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
   p.precondition = False

@@ -62,8 +62,24 @@ def preconditioning(schedule: Schedule, k, sigma_data: float, ndim: int):
   return 1.0 / jnp.sqrt(var), a * sigma_data ** 2 / var, b * sigma_data / jnp.sqrt(var)
 
 
-def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulative_axis=None):
-  """x0-parameterised denoising loss: mean over valid entries of (denoise(x_k, k) - x0)^2.
+def min_snr_weights(schedule: Schedule, gamma: float = 5.0):
+  """Min-SNR-gamma loss weights of the x0 parameterisation (Hang et al., ICCV 2023):
+  w_k = min(SNR_k, gamma), SNR_k = ab_k / (1 - ab_k), divided by their mean over the K steps so
+  that the weighted loss stays on the scale of the uniform one. [K]
+
+  With uniform weights the x0 loss is dominated by the high-noise steps, whose error is mostly
+  irreducible (x0 can only be predicted as its conditional mean there); min-SNR lowers them in
+  proportion to their SNR and caps the nearly noise-free steps at gamma."""
+  if not gamma > 0:
+    raise ValueError(f'min_snr_weights: gamma must be > 0, got {gamma}')
+  ab = np.asarray(schedule.alpha_bar, np.float64)
+  w = np.minimum(ab / np.maximum(1.0 - ab, 1e-12), gamma)
+  return jnp.asarray(w / w.mean(), jnp.float32)
+
+
+def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulative_axis=None,
+              step_weights=None):
+  """x0-parameterised denoising loss: mean over valid entries of w_k (denoise(x_k, k) - x0)^2.
 
   denoise_fn(x_k [B, ...], k [B]) -> x0_hat [B, ...]; mask broadcastable to x0 (1 = counts).
   cumulative_axis: None scores the error of each entry. An axis (x0 holds per-step increments
@@ -73,6 +89,7 @@ def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulativ
   length). A constant per-step bias then costs (2n + 1) / 3 times more than in the per-entry
   loss, as it does in the integrated trajectory. The minimiser (the conditional mean of x0) is
   the same; what changes is which errors a finite network and training budget reduce first.
+  step_weights: None (w_k = 1) or [K] weights per diffusion step (e.g. `min_snr_weights`).
   Returns (loss, x0_hat).
   """
   k_key, n_key = jax.random.split(key)
@@ -84,7 +101,10 @@ def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulativ
   if cumulative_axis is not None:
     n = x0.shape[cumulative_axis]
     err = jnp.cumsum(err, cumulative_axis) * mask / np.sqrt((n + 1) / 2)
-  return jnp.sum(err ** 2) / jnp.maximum(jnp.sum(mask), 1.0), x0_hat
+  sq = err ** 2
+  if step_weights is not None:
+    sq = sq * step_weights[k].reshape((-1,) + (1,) * (x0.ndim - 1))
+  return jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0), x0_hat
 
 
 def ddim_timesteps(num_train: int, num_inference: int):

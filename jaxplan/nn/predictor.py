@@ -26,6 +26,7 @@ from jaxplan.nn.encoders import ENCODERS, MLP
 PREDICTOR_KINDS = ('diffusion', 'gameformer')
 ANCHORS = ('none', 'ctrv')
 LOSS_SPACES = ('actions', 'states')
+LOSS_WEIGHTINGS = ('uniform', 'min_snr')
 LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
 
 
@@ -56,6 +57,10 @@ class PredictorConfig:
   # DDPM loss on the per-step actions ('actions', the paper) or on the states they integrate to
   # ('states': the cumulative error, diffusion.ddpm_loss(cumulative_axis); not in the paper)
   loss_space: str = 'actions'
+  # Weight of each diffusion step in the DDPM loss: 'uniform' (the paper) or 'min_snr'
+  # (min(SNR_k, snr_gamma), normalised to mean 1: diffusion.min_snr_weights; not in the paper)
+  loss_weighting: str = 'uniform'
+  snr_gamma: float = 5.0
   # Preconditioning of the denoiser (Karras et al. 2022, EDM, in the variance-preserving form):
   # x0_hat = c_skip(k) x_k + c_out(k) F(c_in(k) x_k, k), so the network F sees unit-variance
   # inputs and predicts a unit-variance correction to the linear MMSE estimate c_skip x_k, for
@@ -94,6 +99,11 @@ class PredictorConfig:
     if out.loss_space not in LOSS_SPACES:
       raise ValueError(f'predictor config: loss_space must be one of {LOSS_SPACES}, '
                        f'got {out.loss_space!r}')
+    if out.loss_weighting not in LOSS_WEIGHTINGS:
+      raise ValueError(f'predictor config: loss_weighting must be one of {LOSS_WEIGHTINGS}, '
+                       f'got {out.loss_weighting!r}')
+    if not out.snr_gamma > 0:
+      raise ValueError(f'predictor config: snr_gamma must be > 0, got {out.snr_gamma}')
     if not out.temperature >= 0:
       raise ValueError(f'predictor config: temperature must be >= 0, got {out.temperature}')
     if not out.sigma_data > 0:
@@ -226,8 +236,11 @@ class Predictor(PlanningHeads):
     over valid agent steps. (loss, metrics)"""
     x0, mask = self.targets(batch, enc.anchor)
     axis = 2 if self.cfg.loss_space == 'states' else None            # time, in [B, A, T, 5]
+    weights = (diffusion.min_snr_weights(self.schedule, self.cfg.snr_gamma)
+               if self.cfg.loss_weighting == 'min_snr' else None)
     loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
-                                  x0, mask[..., None], key, cumulative_axis=axis)
+                                  x0, mask[..., None], key, cumulative_axis=axis,
+                                  step_weights=weights)
     return loss, {'denoise_loss': loss}
 
   def loss(self, params, batch, key):

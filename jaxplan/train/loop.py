@@ -75,7 +75,8 @@ SAMPLING_KEYS = ('predictor.temperature', 'predictor.eta', 'predictor.ddim_steps
 # keys added after runs were saved without them: the value that reproduces such a run
 LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
                    'predictor.precondition': False, 'predictor.sigma_data': 0.5,
-                   'predictor.dt': 0.1}
+                   'predictor.dt': 0.1, 'predictor.loss_weighting': 'uniform',
+                   'predictor.snr_gamma': 5.0}
 
 
 def _flat(d, prefix=''):

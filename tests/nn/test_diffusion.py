@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxplan import diffusion
 
@@ -128,3 +129,36 @@ def test_temperature_scales_the_initial_noise():
   assert full.std() > 0.1
   np.testing.assert_allclose(half, 0.5 * full, rtol=1e-4, atol=1e-6)
   np.testing.assert_array_equal(cold, 0.0)
+
+
+def test_min_snr_weights_cap_the_snr_and_weigh_the_loss_per_step():
+  """w_k = min(SNR_k, gamma) / mean (hand-computed from alpha_bar); a denoiser off by eps
+  everywhere scores eps^2 times the weight of each sample's drawn step."""
+  sched = diffusion.cosine_schedule(20)
+  gamma = 5.0
+  w = np.asarray(diffusion.min_snr_weights(sched, gamma))
+  ab = np.asarray(sched.alpha_bar, np.float64)
+  snr = ab / (1 - ab)
+  raw = np.minimum(snr, gamma)
+  np.testing.assert_allclose(w, raw / raw.mean(), rtol=1e-5)
+  assert abs(w.mean() - 1) < 1e-5
+  assert w[0] == w.max() and w[-1] < 1e-2 * w[0]          # low noise capped, high noise ~0
+  assert (np.diff(w) <= 1e-6).all()                        # non-increasing in the noise level
+  b, t, eps = 64, 4, 0.3
+  x0 = jax.random.normal(jax.random.PRNGKey(0), (b, t, 2))
+  seen = []
+
+  def off(x, k):
+    seen.append(np.asarray(k))
+    return x0 + eps
+  loss, _ = diffusion.ddpm_loss(off, sched, x0, jnp.ones((b, t, 1)), jax.random.PRNGKey(3),
+                                step_weights=jnp.asarray(w))
+  np.testing.assert_allclose(float(loss), eps ** 2 * w[seen[0]].mean(), rtol=1e-5)
+  with pytest.raises(ValueError, match='gamma'):
+    diffusion.min_snr_weights(sched, 0.0)
+  from configs import default
+  from jaxplan.nn.predictor import PredictorConfig
+  p = default.get_predictor_config()
+  p.loss_weighting = 'snr'
+  with pytest.raises(ValueError, match="loss_weighting must be one of .* got 'snr'"):
+    PredictorConfig.from_config(p)

@@ -195,7 +195,8 @@ def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
   from jaxplan.train.loop import check_workdir_config
   cfg = default.get_config()
   saved = json.loads(cfg.to_json())
-  for k in ('anchor', 'loss_space', 'dt', 'precondition', 'sigma_data', 'temperature'):
+  for k in ('anchor', 'loss_space', 'dt', 'precondition', 'sigma_data', 'temperature',
+            'loss_weighting', 'snr_gamma'):
     del saved['predictor'][k]                                    # a run from before these keys
   (tmp_path / 'config.json').write_text(json.dumps(saved))
   old = copy.deepcopy(cfg)
