@@ -72,9 +72,9 @@ def min_snr_weights(schedule: Schedule, gamma: float = 5.0):
   proportion to their SNR and caps the nearly noise-free steps at gamma."""
   if not gamma > 0:
     raise ValueError(f'min_snr_weights: gamma must be > 0, got {gamma}')
-  ab = np.asarray(schedule.alpha_bar, np.float64)
-  w = np.minimum(ab / np.maximum(1.0 - ab, 1e-12), gamma)
-  return jnp.asarray(w / w.mean(), jnp.float32)
+  ab = schedule.alpha_bar                       # may be traced (a schedule inside a jitted loss)
+  w = jnp.minimum(ab / jnp.maximum(1.0 - ab, 1e-12), gamma)
+  return w / jnp.mean(w)
 
 
 def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulative_axis=None,

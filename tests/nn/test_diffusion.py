@@ -144,6 +144,9 @@ def test_min_snr_weights_cap_the_snr_and_weigh_the_loss_per_step():
   assert abs(w.mean() - 1) < 1e-5
   assert w[0] == w.max() and w[-1] < 1e-2 * w[0]          # low noise capped, high noise ~0
   assert (np.diff(w) <= 1e-6).all()                        # non-increasing in the noise level
+  # inside a jitted loss the schedule is traced
+  traced = jax.jit(lambda ab: diffusion.min_snr_weights(sched._replace(alpha_bar=ab), gamma))
+  np.testing.assert_allclose(np.asarray(traced(sched.alpha_bar)), w, rtol=1e-6)
   b, t, eps = 64, 4, 0.3
   x0 = jax.random.normal(jax.random.PRNGKey(0), (b, t, 2))
   seen = []
