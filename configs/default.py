@@ -218,10 +218,13 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.true_draw_scenes = 12
   # which draws (jaxplan.data.redraws.ROUTES): 'kept' (metrics true_*: the vehicles keep the
   # junction choices drawn before now, which the past barely shows) and 'redrawn'
-  # (true_redrawn_*: those choices drawn again, the future given the observable past)
-  e.true_draw_routes = ('kept', 'redrawn')
-  # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS); each is its own
-  # compiled program, so the main job runs five (configs/synthetic.py, the results, all seven)
+  # (true_redrawn_*: those choices drawn again, the future given the observable past). The
+  # main job draws only the second (each kind costs ~30 s of simulation on 2 cores);
+  # configs/synthetic.py both
+  e.true_draw_routes = ('redrawn',)
+  # evaluate.py: the methods / ablations to run (jaxplan.eval.run.ABLATIONS); they share the
+  # compiled sampler and planner (jaxplan.eval.baselines.jitted_method), but each still costs
+  # a few seconds per batch, so the main job runs five (configs/synthetic.py all seven)
   e.ablations = ('ours', 'dipp', 'il', 'ctrv', 'oracle')
   # closed loop on held-out synthetic scenes, generated longer than the training windows.
   # Every simulated 0.1 s re-plans with fresh samples (2.3 s on 2 cores for 6 scenes with the

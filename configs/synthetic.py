@@ -14,6 +14,7 @@ def get_config(size: str = 'full'):
   c.eval.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
   c.eval.closed_loop.ablations = ('ours', 'dipp', 'ctrv', 'il')
   c.eval.closed_loop.reactive = ('ours', 'dipp')
+  c.eval.true_draw_routes = ('kept', 'redrawn')   # both kinds of true draw (configs/default.py)
   if size == 'smoke':
     c.batch_size = 2
     c.predictor.dim = 16

@@ -69,16 +69,18 @@ class PlanningModel:
   fixed_weights: Optional[tuple] = None
 
   @classmethod
-  def create(cls, config, batch, key):
-    """Builds the predictor for batches shaped like `batch`; returns (model, params)."""
+  def create(cls, config, batch, key, abstract: bool = False):
+    """Builds the predictor for batches shaped like `batch`; returns (model, params).
+    abstract: params as ShapeDtypeStructs (the target of a checkpoint restore: the ~10 s
+    compile of the initialisers is skipped)."""
     pcfg = predictor_config(config.predictor)
     # the fixed (never learned) weights have one home: config.planner.fixed_weights
     pcfg = dataclasses.replace(
         pcfg, fixed_weights=tuple(sorted(dict(config.planner.fixed_weights).items())))
     if isinstance(pcfg, gameformer.GameFormerConfig):
-      net, params = gameformer.init(key, batch, pcfg, dt=float(config.data.dt))
+      net, params = gameformer.init(key, batch, pcfg, dt=float(config.data.dt), abstract=abstract)
     else:
-      net, params = predictor_lib.init(key, batch, pcfg)
+      net, params = predictor_lib.init(key, batch, pcfg, abstract=abstract)
     return cls(net, PlannerConfig.from_config(config.planner),
                SolverSettings.from_config(config.planner.train),
                SolverSettings.from_config(config.planner.test),

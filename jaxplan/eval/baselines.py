@@ -54,11 +54,51 @@ class Outcome(NamedTuple):
 
 
 def sample_futures(model, params, batch, key, num_samples, ddim_steps):
-  """The predictor's M DDIM samples: (actions [B, M, A, T, 5], states [B, M, A, T, 5])."""
-  net = model.net
-  enc = net.encode(params, batch)
-  actions = net.sample(params, enc, key, num_samples=num_samples, num_steps=ddim_steps)
-  return actions, diffusion.actions_to_states(enc.current[:, None], actions)
+  """The predictor's M DDIM samples: (actions [B, M, A, T, 5], states [B, M, A, T, 5]).
+  Called with arrays, it runs the one compiled sampling program of (model, M, steps) that every
+  method shares (`_sample_program`); under an outer jit it is traced inline."""
+  return _sample_program(model, num_samples, ddim_steps)(params, batch, key)
+
+
+@functools.lru_cache(maxsize=64)
+def _sample_program(model, num_samples, ddim_steps):
+  def sample(params, batch, key):
+    net = model.net
+    enc = net.encode(params, batch)
+    actions = net.sample(params, enc, key, num_samples=num_samples, num_steps=ddim_steps)
+    return actions, diffusion.actions_to_states(enc.current[:, None], actions)
+  return jax.jit(sample)
+
+
+def plan_test_setting(model, params, batch, actions, u0):
+  """`model.plan` in the test setting from u0 (PlanResult). Like `sample_futures`, one compiled
+  program per model (and shape: M = 1 and M samples compile once each) shared by every
+  method. actions and u0 are first laid out on the mesh of the batch (or of the params): glue
+  computed op by op from an unsharded batch (CTRV, the logged future) would otherwise reach the
+  program without the mesh the samples carry, and compile it again."""
+  return _plan_program(model)(params, batch, *_on_mesh((actions, u0), batch, params))
+
+
+def _on_mesh(tree, batch, params):
+  """tree's arrays sharded like batch.agents over their leading axis when that is a
+  NamedSharding, else replicated on the mesh of the first params leaf that has one; unchanged
+  under a trace or without a mesh."""
+  if isinstance(batch.agents, jax.core.Tracer):
+    return tree
+  s = getattr(batch.agents, 'sharding', None)
+  if isinstance(s, jax.sharding.NamedSharding):
+    spec = jax.sharding.PartitionSpec(*s.spec[:1])
+  else:
+    s = next((x.sharding for x in jax.tree.leaves(params)
+              if isinstance(getattr(x, 'sharding', None), jax.sharding.NamedSharding)), None)
+    spec = jax.sharding.PartitionSpec()
+  return tree if s is None else jax.device_put(tree, jax.sharding.NamedSharding(s.mesh, spec))
+
+
+@functools.lru_cache(maxsize=64)
+def _plan_program(model):
+  return jax.jit(lambda params, batch, actions, u0: model.plan(params, batch, actions,
+                                                               model.test, u0=u0)[0])
 
 
 def medoid(states, valid):
@@ -72,8 +112,7 @@ def medoid(states, valid):
 
 def _plan_states(model, params, batch, states, u0):
   actions = diffusion.states_to_actions(batch.agents[:, None, :, -1], states)
-  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
-  return res
+  return plan_test_setting(model, params, batch, actions, u0)
 
 
 def _medoid_actions(actions, states, batch):
@@ -92,7 +131,7 @@ def _ours_u0(model, params, actions, states, batch):
 def ours(model, params, batch, key, num_samples, ddim_steps):
   actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   u0 = _ours_u0(model, params, actions, states, batch)
-  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
+  res = plan_test_setting(model, params, batch, actions, u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
@@ -100,7 +139,7 @@ def no_init(model, params, batch, key, num_samples, ddim_steps):
   actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   b, _, _, t, _ = actions.shape
   u0 = jnp.zeros((b, t, 2))
-  res, _ = model.plan(params, batch, actions, model.test, u0=u0)
+  res = plan_test_setting(model, params, batch, actions, u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
@@ -108,7 +147,7 @@ def dipp(model, params, batch, key, num_samples, ddim_steps):
   actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   one = _medoid_actions(actions, states, batch)                        # [B, 1, A, T, 5]
   u0 = _ours_u0(model, params, actions, states, batch)
-  res, _ = model.plan(params, batch, one, model.test, u0=u0)
+  res = plan_test_setting(model, params, batch, one, u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
@@ -163,7 +202,7 @@ def _plan_modes(model, params, batch, key, num_samples, ddim_steps, top_only):
   `GameFormerPredictor.sample` returns modes by descending joint score)."""
   actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   u0 = model.net.initial_controls(params, actions[:, 0, 0])
-  res, _ = model.plan(params, batch, actions[:, :1] if top_only else actions, model.test, u0=u0)
+  res = plan_test_setting(model, params, batch, actions[:, :1] if top_only else actions, u0)
   return Outcome(res.states, states, res.converged.astype(jnp.float32), u0, res.ok)
 
 
@@ -192,12 +231,18 @@ def primary_method(model) -> str:
 
 @functools.lru_cache(maxsize=64)
 def jitted_method(model, method_fn, num_samples, ddim_steps):
-  """jax.jit of a method: (params, batch, key) -> its Outcome, cached per (model, method, M,
-  steps). Every part of an evaluation that runs a method on batches of one shape and sharding
-  (open loop, the true-distribution metrics, the figures, a closed loop planning as many scenes
-  as an open-loop batch, training's validation) runs this one compiled program; the metrics
-  are separate, small programs (`open_loop.outcome_metrics`)."""
+  """A method as (params, batch, key) -> its Outcome, cached per (model, method, M, steps).
+
+  The methods of `METHODS` are run with arrays, so their two expensive stages are the shared
+  compiled programs of `sample_futures` (one per model, M and steps) and `plan_test_setting`
+  (one per model and prediction shape), and the glue between them (medoid, CTRV, the logged
+  future, the control MLP) runs op by op. A whole evaluation then compiles the sampler once and
+  the planner once per number of predictions, not both again for every row (each took 10-15 s
+  on 2 CPU cores); every part that runs a method on batches of one shape and sharding (open
+  loop, the true-distribution metrics, the figures, a closed loop planning as many scenes as
+  an open-loop batch, training's validation) reuses them. Any other method_fn (one written in
+  a REPL) is jitted as a whole."""
   def method(params, batch, key):
     return method_fn(model, params, batch, key, num_samples, ddim_steps)
   method.__name__ = method_fn.__name__                   # jit(ours) in compile logs, profiles
-  return jax.jit(method)
+  return method if method_fn in METHODS.values() else jax.jit(method)

@@ -130,15 +130,15 @@ def sample_metrics(states, batch, draws, draws_valid, threshold: float = THRESHO
 @functools.lru_cache(maxsize=16)
 def make_evaluate_fn(model, num_samples: int, ddim_steps: int):
   """(params, batch, key, draws, draws_valid) -> `evaluate_batch`'s metrics, cached per (model,
-  M, steps): the samples come from `ours`' compiled program (`baselines.jitted_method`, shared
-  with open loop and validation: the same samples for the same key), the metrics are jitted
-  apart."""
-  from jaxplan.eval.baselines import jitted_method, ours
-  run = jitted_method(model, ours, num_samples, ddim_steps)
+  M, steps): the samples are `ours`' (the sampler program every method shares,
+  `baselines.sample_futures`: the same samples for the same key as open loop and validation),
+  without planning them; the metrics are jitted apart."""
+  from jaxplan.eval.baselines import sample_futures
   metrics = jax.jit(sample_metrics)
 
   def evaluate(params, batch, key, draws, draws_valid):
-    return metrics(run(params, batch, key).predictions, batch, draws, draws_valid)
+    states = sample_futures(model, params, batch, key, num_samples, ddim_steps)[1]
+    return metrics(states, batch, draws, draws_valid)
   return evaluate
 
 

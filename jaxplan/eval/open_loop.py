@@ -2,8 +2,9 @@
 the paper's metrics per sample, means with 95% confidence intervals, a CSV (one row per sample)
 and a markdown table shaped like the paper's Table III.
 
-`make_evaluate_fn` runs the method's compiled program (`baselines.jitted_method`, shared with
-the rest of the evaluation) and then the metrics (`outcome_metrics`) on every batch of a split.
+`make_evaluate_fn` runs the method (`baselines.jitted_method`: the sampler and planner programs
+every method and the rest of the evaluation share) and then the metrics (`outcome_metrics`) on
+every batch of a split.
 """
 import csv
 import functools

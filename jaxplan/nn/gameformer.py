@@ -359,10 +359,11 @@ def interaction_loss(mu, prev_mu, agent_mask, radius: float):
   return jnp.sum(per_agent * w) / jnp.maximum(w.sum(), 1.0)
 
 
-def init(key, batch, cfg: GameFormerConfig, dt: float = 0.1):
-  """Builds the networks for batches shaped like `batch`; returns (GameFormerPredictor, params)."""
+def init(key, batch, cfg: GameFormerConfig, dt: float = 0.1, abstract: bool = False):
+  """Builds the networks for batches shaped like `batch`; returns (GameFormerPredictor, params)
+  (abstract: ShapeDtypeStructs, as `predictor.init`)."""
   _, a, h, _ = batch.agents.shape
   t = batch.future.shape[2]
   build = lambda k: nnx.split(GameFormerNet(cfg, a, h, t, rngs=nnx.Rngs(params=k)))
-  graphdef, params = jax.jit(build)(key)
+  graphdef, params = jax.eval_shape(build, key) if abstract else jax.jit(build)(key)
   return GameFormerPredictor(graphdef, cfg, t, dt), params

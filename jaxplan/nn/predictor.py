@@ -280,14 +280,15 @@ def learned_cost_weights(raw, weight_scale, fixed_weights) -> dict:
   return w
 
 
-def init(key, batch, cfg: PredictorConfig):
-  """Builds the networks for batches shaped like `batch`; returns (Predictor, params)."""
+def init(key, batch, cfg: PredictorConfig, abstract: bool = False):
+  """Builds the networks for batches shaped like `batch`; returns (Predictor, params).
+  abstract: params as ShapeDtypeStructs, nothing compiled or computed (a restore target)."""
   _, a, h, _ = batch.agents.shape
   t = batch.future.shape[2]
   build = lambda k: nnx.split(PredictorNet(cfg, a, h, t, rngs=nnx.Rngs(params=k)))
   # One compiled program: built eagerly, every initialiser op compiles on its own (~100
   # tiny XLA programs, ~10 s per process on 2 CPU cores); the values are the same.
-  graphdef, params = jax.jit(build)(key)
+  graphdef, params = jax.eval_shape(build, key) if abstract else jax.jit(build)(key)
   return Predictor(graphdef, cfg, t), params
 
 

@@ -109,7 +109,7 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
   # a run trained with another model config would load into the same shapes and mean something
   # else (e.g. predictor.anchor): refuse, naming the keys
   check_workdir_config(config, workdir)
-  model, state, _, _, _ = build(config, source)
+  model, state, _, _, _ = build(config, source, abstract=True)
   ckpt = Checkpoints(os.path.join(workdir, 'checkpoints'), config.train.keep_checkpoints, False)
   if ckpt.latest_step() is None:
     raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '

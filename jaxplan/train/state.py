@@ -68,12 +68,15 @@ def resolve_steps(config, train_size: int):
   return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
 
 
-def build(config, source):
+def build(config, source, abstract: bool = False):
   """(model, fresh TrainState, optimiser, num_steps, pretrain_steps) for `config` and the
-  training `source` (its first sample fixes the shapes)."""
+  training `source` (its first sample fixes the shapes). abstract: the state as
+  ShapeDtypeStructs (a checkpoint's restore target; nothing initialised)."""
   num_steps, pretrain_steps = resolve_steps(config, len(source))
   example = pipeline.to_batch(pipeline.stack([source[0]]))
-  model, params = PlanningModel.create(config, example, jax.random.key(config.seed))
+  model, params = PlanningModel.create(config, example, jax.random.key(config.seed),
+                                       abstract=abstract)
   tx = make_optimizer(config.train, num_steps)
-  state = create(params, tx, config.seed, ema=config.train.ema_decay > 0)
+  fresh = lambda p: create(p, tx, config.seed, ema=config.train.ema_decay > 0)
+  state = jax.eval_shape(fresh, params) if abstract else fresh(params)
   return model, state, tx, num_steps, pretrain_steps

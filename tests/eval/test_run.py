@@ -14,7 +14,7 @@ from jaxplan.eval.run import evaluate, rerun_closed_loop
 def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
   cfg = tiny['cfg'].copy_and_resolve_references()
   # as many closed-loop scenes as an open-loop batch: open loop, true-distribution metrics,
-  # figures and closed loop all run ours' one compiled program (baselines.jitted_method)
+  # figures and closed loop all run ours' compiled programs (baselines.jitted_method)
   cfg.eval.closed_loop.num_scenes = cfg.eval.batch_size
   cfg.eval.closed_loop.horizon = 0.5
   cfg.eval.closed_loop.duration = 9.1
@@ -228,3 +228,31 @@ def test_risk_families_as_the_closed_loop_source(tiny):
   c.risk.family, c.risk.p = 'cut_in', 1.5
   with pytest.raises(ConfigError, match='eval.closed_loop.risk.p'):
     check_config(cfg)
+
+
+def test_methods_share_one_compiled_sampler_and_planner(tiny):
+  """The rows together compile the sampler once and the planner once per number of predictions
+  (M samples: ours; one: dipp, ctrv, oracle), and a row whose glue runs op by op (CTRV, the
+  logged future) gives the Outcome of the method jitted whole (float32 rounding through the
+  tiny config's 3 GN iterations stays far below 1 cm)."""
+  import jax
+  from jaxplan.eval import baselines
+  from jaxplan.model import PlanningModel
+  cfg = tiny['cfg'].copy_and_resolve_references()
+  cfg.planner.test.step_size = 0.9            # another model: programs of its own, counted here
+  model, _ = PlanningModel.create(cfg, tiny['batch'], jax.random.key(0), abstract=True)
+  params, batch, key = tiny['params'], tiny['batch'], jax.random.key(2)
+  run = lambda name: baselines.jitted_method(model, baselines.METHODS[name], 3, 2)(params, batch,
+                                                                                   key)
+  staged = {name: run(name) for name in ('ours', 'dipp', 'ctrv', 'oracle', 'il')}
+  sampler = baselines._sample_program(model, 3, 2)
+  planner = baselines._plan_program(model)
+  if hasattr(sampler, '_cache_size'):          # jax's compile-cache count (not public API)
+    assert sampler._cache_size() == 1
+    assert planner._cache_size() == 2
+  whole = jax.jit(lambda p, b, k: baselines.METHODS['ctrv'](model, p, b, k, 3, 2))(params, batch,
+                                                                                  key)
+  np.testing.assert_allclose(np.asarray(staged['ctrv'].plan), np.asarray(whole.plan), rtol=1e-3,
+                             atol=1e-2)
+  np.testing.assert_allclose(np.asarray(staged['ctrv'].init), np.asarray(staged['ours'].init),
+                             rtol=1e-5, atol=1e-6)
