@@ -156,9 +156,10 @@ def get_input_config() -> ml_collections.ConfigDict:
 def get_train_config() -> ml_collections.ConfigDict:
   """Optimisation and the two stages (pre-training the predictor, then joint training)."""
   t = ml_collections.ConfigDict()
-  t.num_steps = 1500          # total optimiser steps (or -1: num_epochs over the training set)
-  t.pretrain_steps = 1200     # steps of stage 1 (diffusion pre-training alone; 600 was under-
-                              # trained: bench/results/predictor_quality.md)
+  t.num_steps = 1300          # total optimiser steps (or -1: num_epochs over the training set)
+  t.pretrain_steps = 1000     # steps of stage 1 (diffusion pre-training alone; 600 was under-
+                              # trained: bench/results/predictor_quality.md; 1200 made the main
+                              # job take 12 min on a slow day of 2 CPU cores)
   t.num_epochs = -1.0         # used when num_steps == -1 (paper: 100 epochs)
   t.pretrain_epochs = -1.0    # used when num_steps == -1 (paper: 80)
   t.learning_rate = 2e-3      # peak (paper: 5e-4 at batch 512)
@@ -228,11 +229,11 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.ablations = ('ours', 'dipp', 'il', 'ctrv', 'oracle')
   # closed loop on held-out synthetic scenes, generated longer than the training windows.
   # Every simulated 0.1 s re-plans with fresh samples (2.3 s on 2 cores for 6 scenes with the
-  # default model, most of it the 20 DDIM steps), so the main job simulates 4 s of 4 scenes for
+  # default model, most of it the 20 DDIM steps), so the main job simulates 3 s of 4 scenes for
   # two methods and one reactive run; configs/synthetic.py (the results) 10 s of 12 scenes for
   # four methods and two reactive runs.
   e.closed_loop = ml_collections.ConfigDict(dict(
-      num_scenes=4, duration=12.1, horizon=4.0, seed=2_000_000, off_route=5.0,
+      num_scenes=4, duration=12.1, horizon=3.0, seed=2_000_000, off_route=5.0,
       ablations=('ours', 'ctrv'),    # the subset also run in closed loop
       # the subset also run with reactive agents (log paths + IDM braking for the EV; beyond
       # the paper), and the IDM parameters (jaxplan.eval.reactive.IDMConfig)
