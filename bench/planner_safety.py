@@ -187,7 +187,7 @@ def report(results, n_windows, trained_note) -> str:
            'junctions and roads); the planner plans against the logged future of the '
            'surrounding agents (M = 1, invalid logged steps hold the last valid state), test '
            f'setting (50 GN iterations, the best iterate; solver gn: the fixed step of DIPP, lm: with '
-           'Levenberg-Marquardt step control). {trained_note}\n\n')
+           f'Levenberg-Marquardt step control). {trained_note}\n\n')
   text += table(cols, lines)
   text += ('\nClasses of drove-into collisions (first matching): unavoidable (braking at a_max '
            'from the first step hits an agent too), unseen (the safety term saw no gap to the '
@@ -209,11 +209,14 @@ def main():
   ap.add_argument('--safety', default='frenet,circles', help='gap models of the rows')
   ap.add_argument('--circle_margin', type=float, default=None,
                   help="the circles term's clearance beyond contact (m; default the config's)")
+  ap.add_argument('--seed', type=int, default=0,
+                  help="the trained run's config.seed (a predictor_quality.py run of seed 1: 1)")
   ap.add_argument('--adaptive', action='store_true',
                   help="also the circles rows with Levenberg-Marquardt step control (SOLVERS)")
   args = ap.parse_args()
   cfg = synthetic_config.get_config()
   cfg.input.val_scenes = args.scenes
+  cfg.seed = args.seed                   # the model's seed: the held-out windows do not depend on it
   CONFIG = cfg
   src = pipeline.make_source(cfg, 'val')
   if not os.path.isdir(os.path.join(args.trained, 'checkpoints')):
