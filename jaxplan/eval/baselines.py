@@ -110,11 +110,15 @@ def medoid(states, valid):
   return jnp.argmin(d.sum(-1), -1)
 
 
+# The glue between the two stages is jitted too (small programs, compiled in well under a second
+# each; op by op it cost 10-18 % of a batch's time, bench/results/eval.md); inside an outer jit
+# it is traced inline.
 def _plan_states(model, params, batch, states, u0):
   actions = diffusion.states_to_actions(batch.agents[:, None, :, -1], states)
   return plan_test_setting(model, params, batch, actions, u0)
 
 
+@jax.jit
 def _medoid_actions(actions, states, batch):
   """The medoid sample's actions [B, 1, A, T, 5]."""
   valid = batch.agents_valid[:, :, -1:] & jnp.ones_like(batch.future_valid)
@@ -122,6 +126,7 @@ def _medoid_actions(actions, states, batch):
   return jnp.take_along_axis(actions, pick[:, None, None, None, None], 1)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def _ours_u0(model, params, actions, states, batch):
   """Initial controls [B, T, 2] shared by the planning rows: the control MLP on the medoid
   sample's EV actions."""
@@ -170,11 +175,15 @@ def ctrv_planner(model, params, batch, key, num_samples, ddim_steps):
   actions, states = sample_futures(model, params, batch, key, num_samples, ddim_steps)
   u0 = _ours_u0(model, params, actions, states, batch)           # the learned initial controls
   t = batch.future.shape[2]
-  pred = ctrv(batch, t, model.planner.dt)[:, None]                     # [B, 1, A, T, 5]
+  pred = _ctrv(batch, t, model.planner.dt)[:, None]                    # [B, 1, A, T, 5]
   res = _plan_states(model, params, batch, pred, u0)
   return Outcome(res.states, pred, res.converged.astype(jnp.float32), u0, res.ok)
 
 
+_ctrv = jax.jit(ctrv, static_argnums=(1, 2))
+
+
+@jax.jit
 def logged_future(batch):
   """The logged future as one prediction [B, 1, A, T, 5]; invalid logged steps hold the
   agent's last valid state (its current state before the first valid one)."""
