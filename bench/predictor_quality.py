@@ -33,7 +33,7 @@ from bench.true_distribution import _rows, _scored  # noqa: E402
 from configs import default as default_config, synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import baselines, metrics as M  # noqa: E402
-from jaxplan.train.loop import train_and_evaluate  # noqa: E402
+from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 
 # name -> (what it changes, overrides; a callable value maps the base config's value)
 LEVERS = {
@@ -164,9 +164,9 @@ def validation_at(workdir: str, step: int) -> dict:
   return out
 
 
-# predictor keys added after runs of this bench were saved, with the value those runs trained
-# with: left out of the hash at that value, so the saved runs stay found
-ADDED_PREDICTOR_KEYS = {'loss_weighting': 'uniform', 'snr_gamma': 5.0}
+# predictor keys added after runs of this bench were saved: left out of the hash at the value
+# those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
+ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma')
 
 
 def run_hash(cfg) -> str:
@@ -181,8 +181,8 @@ def run_hash(cfg) -> str:
       del c.eval['true_draw_routes']
     if 'track_best' in c.planner.test:
       del c.planner.test['track_best']
-    for key, old in ADDED_PREDICTOR_KEYS.items():
-      if key in c.predictor and c.predictor[key] == old:
+    for key in ADDED_PREDICTOR_KEYS:
+      if key in c.predictor and c.predictor[key] == LEGACY_DEFAULTS[f'predictor.{key}']:
         del c.predictor[key]
   return config_hash(c)
 
