@@ -96,6 +96,16 @@ LEVERS = {
     'joint_min_snr': ('min-SNR-5 weighting of the diffusion steps in the DDPM loss '
                       '(predictor.loss_weighting), then the config\'s joint stage',
                       {'joint': True, 'predictor.loss_weighting': 'min_snr'}),
+    'factorized': ('the factorized denoiser: one token per agent and 2 steps, time and agent '
+                   'attention alternating (predictor.denoiser), pre-training only',
+                   {'predictor.denoiser': 'factorized', 'predictor.agent_head': False}),
+    'factorized_g5': ('the factorized denoiser with 5 steps per token (its cost at 2: 2.3x a '
+                      'pre-training step), pre-training only',
+                      {'predictor.denoiser': 'factorized', 'predictor.agent_head': False,
+                       'predictor.steps_per_token': 5}),
+    'joint_factorized': ('the factorized denoiser (predictor.denoiser), then the config\'s '
+                         'joint stage', {'joint': True, 'predictor.denoiser': 'factorized',
+                                         'predictor.agent_head': False}),
     'joint_half': ('pre-training 3/4 as long, the joint stage filling the same total steps '
                    '(configs/synthetic.py: 1500 + 1500 instead of 2000 + 1000)',
                    {'joint': True, 'train.pretrain_steps': lambda v: v * 3 // 4}),
@@ -166,7 +176,7 @@ def validation_at(workdir: str, step: int) -> dict:
 
 # predictor keys added after runs of this bench were saved: left out of the hash at the value
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
-ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma')
+ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser')
 
 
 def run_hash(cfg) -> str:

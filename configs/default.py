@@ -91,6 +91,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.heads = 4
   p.gat_layers = 2
   p.denoiser_layers = 2
+  # 'joint' (the paper: one token per future step holding all agents) or 'factorized' (one
+  # token per agent and step, time and agent attention alternating; needs agent_head False)
+  p.denoiser = 'joint'
   p.ff_mult = 2                # denoiser feed-forward width / dim (paper-style: 4)
   p.memory_stride = 4          # denoiser memory keeps every 4th history step (paper-style: 1)
   p.steps_per_token = 2        # future steps per denoiser token (paper-style: 1)

@@ -20,13 +20,14 @@ from flax import nnx
 
 from jaxplan import diffusion
 from jaxplan.ctrv import ctrv
-from jaxplan.nn.denoiser import Denoiser
+from jaxplan.nn.denoiser import Denoiser, FactorizedDenoiser
 from jaxplan.nn.encoders import ENCODERS, MLP
 
 PREDICTOR_KINDS = ('diffusion', 'gameformer')
 ANCHORS = ('none', 'ctrv')
 LOSS_SPACES = ('actions', 'states')
 LOSS_WEIGHTINGS = ('uniform', 'min_snr')
+DENOISERS = ('joint', 'factorized')
 LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
 
 
@@ -38,6 +39,9 @@ class PredictorConfig:
   heads: int = 4
   gat_layers: int = 2
   denoiser_layers: int = 2
+  # 'joint' (the paper: one token per step holding every agent) or 'factorized' (one token per
+  # agent and step, time and agent attention alternating: denoiser.FactorizedDenoiser)
+  denoiser: str = 'joint'
   ff_mult: int = 4                # denoiser feed-forward width / dim
   memory_stride: int = 1          # history steps kept in the denoiser's memory: every k-th
   steps_per_token: int = 1        # future steps per denoiser token
@@ -96,6 +100,13 @@ class PredictorConfig:
                        f'got {out.encoder!r}')
     if out.anchor not in ANCHORS:
       raise ValueError(f'predictor config: anchor must be one of {ANCHORS}, got {out.anchor!r}')
+    if out.denoiser not in DENOISERS:
+      raise ValueError(f'predictor config: denoiser must be one of {DENOISERS}, '
+                       f'got {out.denoiser!r}')
+    if out.denoiser == 'factorized' and out.agent_head:
+      raise ValueError('predictor config: agent_head adds a per-agent path to the joint '
+                       'denoiser; the factorized one has per-agent tokens already (set '
+                       'predictor.agent_head False with predictor.denoiser factorized)')
     if out.loss_space not in LOSS_SPACES:
       raise ValueError(f'predictor config: loss_space must be one of {LOSS_SPACES}, '
                        f'got {out.loss_space!r}')
@@ -133,9 +144,10 @@ class Encoding(NamedTuple):
 class PredictorNet(nnx.Module):
   def __init__(self, cfg: PredictorConfig, num_agents, history, horizon, *, rngs: nnx.Rngs):
     self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs)
-    self.denoiser = Denoiser(num_agents, horizon, history, cfg.dim, cfg.heads,
-                             cfg.denoiser_layers, cfg.ff_mult, cfg.memory_stride,
-                             cfg.steps_per_token, cfg.agent_head, rngs=rngs)
+    args = (num_agents, horizon, history, cfg.dim, cfg.heads, cfg.denoiser_layers, cfg.ff_mult,
+            cfg.memory_stride, cfg.steps_per_token)
+    self.denoiser = (FactorizedDenoiser(*args, rngs=rngs) if cfg.denoiser == 'factorized'
+                     else Denoiser(*args, cfg.agent_head, rngs=rngs))
     self.controls = MLP([horizon * 5, 2 * cfg.dim, horizon * 2], rngs=rngs)
     self.weights = MLP([1, 32, len(LEARNED_WEIGHTS)], rngs=rngs)
 
