@@ -6,6 +6,7 @@ minFDE over M DDIM samples, planning L2 of the test-setting planner) runs at ste
 `train.eval_every` steps and at the end; checkpoints every `train.checkpoint_every` steps and at
 the end. A workdir with a checkpoint resumes from it exactly (train state, RNG, data iterator).
 """
+import concurrent.futures
 import functools
 import json
 import os
@@ -129,6 +130,18 @@ def check_finite(step: int, metrics: dict, batch_files=None):
                        'checked when opened: look for a diverging configuration)')
 
 
+def compile_ahead(fn, *args):
+  """Starts compiling the jitted `fn` for arguments shaped and sharded like `args` (arrays) in a
+  thread; returns a future of its `Compiled`. XLA compiles without holding the GIL, so the
+  caller's work goes on meanwhile, and a later `fn(*args)` call finds the compiled program
+  in jit's cache (training compiles the joint step, ~45 s on 2 CPU cores, during pre-training)."""
+  spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), args)
+  pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='compile_ahead')
+  future = pool.submit(lambda: fn.lower(*spec).compile())
+  pool.shutdown(wait=False)
+  return future
+
+
 def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: int = None):
   """Trains per `config` in `workdir`; returns the final validation metrics (dict).
 
@@ -193,10 +206,16 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   t_last, n_last = time.perf_counter(), start
   step = start
   pending = None
+  joint_ahead = None           # the joint step compiling in a thread during pre-training
   while step < num_steps:
     stage = 'pretrain' if step < pretrain_steps else 'joint'
     batch = sharding.shard_batch(next(it), mesh)
+    if stage == 'joint' and joint_ahead is not None:
+      joint_ahead.result()      # compiled (or raises what compiling raised)
+      joint_ahead = None
     state, metrics = steps[stage](state, batch)
+    if stage == 'pretrain' and joint_ahead is None and pretrain_steps < num_steps:
+      joint_ahead = compile_ahead(steps['joint'], state, batch)
     if pending is not None:   # the previous step's loss, read while this step runs (no stall)
       check_finite(*pending, batch_files=files_of)
     step += 1
@@ -222,6 +241,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     if stop_after is not None and step >= stop_after:
       break
   bar.close()
+  if joint_ahead is not None:   # stopped before the joint stage: no compile left running
+    joint_ahead.result()
   ckpt.wait()
   ckpt.close()
   log.close()

@@ -30,10 +30,17 @@ def batch():
                    local_lanes_valid=b.local_lanes_valid.at[:, -1].set(False))
 
 
+FACTORIZED = dataclasses.replace(CFG, denoiser='factorized', steps_per_token=5)
+
+
 @pytest.fixture(scope='module')
 def nets(batch):
-  return {enc: init(jax.random.PRNGKey(0), batch, dataclasses.replace(CFG, encoder=enc))
-          for enc in ('graph', 'vector')}
+  """'graph' and 'vector': the two encoders with the joint denoiser; 'factorized': the graph
+  encoder with the factorized denoiser."""
+  out = {enc: init(jax.random.PRNGKey(0), batch, dataclasses.replace(CFG, encoder=enc))
+         for enc in ('graph', 'vector')}
+  out['factorized'] = init(jax.random.PRNGKey(0), batch, FACTORIZED)
+  return out
 
 
 @pytest.fixture(scope='module')
@@ -56,7 +63,7 @@ def _perturb_padding(b, key):
                    agents_size=b.agents_size.at[:, -1].set(7.0), lane_edges=edges)
 
 
-@pytest.mark.parametrize('enc', ['graph', 'vector'])
+@pytest.mark.parametrize('enc', ['graph', 'vector', 'factorized'])
 def test_padding_never_changes_real_outputs(batch, nets, jitted, enc):
   _, params = nets[enc]
   fn = jitted[enc]
@@ -80,6 +87,36 @@ def test_both_encoders_train_through_the_same_step(batch, nets):
     assert np.isfinite(float(loss))
     norms = [float(np.linalg.norm(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)]
     assert all(np.isfinite(norms)) and sum(n > 0 for n in norms) > 0.8 * len(norms), enc
+
+
+def test_factorized_denoiser_is_causal_in_time_and_couples_the_agents(batch, nets, jitted):
+  """Token j (steps 5j..5j+4) of every agent depends on no later step of any agent, and on the
+  earlier steps of the other agents (the agent attention), not only on its own."""
+  _, params = nets['factorized']
+  fn = jitted['factorized']
+  enc = fn['encode'](params, batch)
+  x = jax.random.normal(jax.random.PRNGKey(2), batch.future.shape)
+  k = jnp.array([3, 50, 99, 0])
+  base = np.asarray(fn['denoise'](params, enc, x, k))
+  later = np.asarray(fn['denoise'](params, enc, x.at[:, :, 20:].add(3.0), k))
+  np.testing.assert_allclose(later[:, :, :20], base[:, :, :20], atol=1e-5)
+  assert np.abs(later[:, :, 20:] - base[:, :, 20:]).max() > 1e-2       # later steps do change
+  other = np.asarray(fn['denoise'](params, enc, x.at[:, 1, :10].add(3.0), k))
+  assert np.abs(other[:, 0, :10] - base[:, 0, :10]).max() > 1e-3      # agent 1 -> agent 0
+
+
+def test_factorized_denoiser_refuses_the_joint_agent_head():
+  from configs import default
+  from jaxplan.nn.predictor import PredictorConfig
+  p = default.get_predictor_config()
+  p.denoiser = 'factorized'
+  with pytest.raises(ValueError, match='agent_head False'):
+    PredictorConfig.from_config(p)
+  p.agent_head = False
+  assert PredictorConfig.from_config(p).denoiser == 'factorized'
+  p.denoiser = 'per_agent'
+  with pytest.raises(ValueError, match="denoiser must be one of .* got 'per_agent'"):
+    PredictorConfig.from_config(p)
 
 
 def test_sampling_shapes_keys_and_heads(batch, nets, jitted):
@@ -147,11 +184,14 @@ def _train(net, params, batch, steps, lr=3e-3, key=0):
   return params, np.asarray(losses)
 
 
-def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets):
-  net, params = nets['graph']
+# the factorized denoiser starts lower and ends about as low (on one machine: 0.40 -> 0.050,
+# the joint one 0.48 -> 0.040), so its fall is the smaller ratio
+@pytest.mark.parametrize('name,factor', [('graph', 10), ('factorized', 5)])
+def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets, name, factor):
+  net, params = nets[name]
   _, losses = _train(net, params, batch, 300)
   first, last = losses[:10].mean(), losses[-20:].mean()
-  assert last < first / 10, (first, last)
+  assert last < first / factor, (first, last)
 
 
 @pytest.mark.slow
