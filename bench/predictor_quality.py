@@ -93,6 +93,9 @@ LEVERS = {
                       '(planner.circle_margin), then the config\'s joint stage: a run for '
                       'planner_safety.py --circle_margin 2.0', {'joint': True,
                                                                 'planner.circle_margin': 2.0}),
+    'min_snr': ('min-SNR-5 weighting of the diffusion steps in the DDPM loss '
+                '(predictor.loss_weighting), pre-training only',
+                {'predictor.loss_weighting': 'min_snr'}),
     'joint_min_snr': ('min-SNR-5 weighting of the diffusion steps in the DDPM loss '
                       '(predictor.loss_weighting), then the config\'s joint stage',
                       {'joint': True, 'predictor.loss_weighting': 'min_snr'}),
