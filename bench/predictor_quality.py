@@ -93,6 +93,9 @@ LEVERS = {
                       '(planner.circle_margin), then the config\'s joint stage: a run for '
                       'planner_safety.py --circle_margin 2.0', {'joint': True,
                                                                 'planner.circle_margin': 2.0}),
+    'skip': ('the skip connection x0_hat = c_skip(k) x_k + F (predictor.skip_connection, '
+             'sigma_data 0.25), pre-training only',
+             {'predictor.skip_connection': True, 'predictor.sigma_data': 0.25}),
     'min_snr': ('min-SNR-5 weighting of the diffusion steps in the DDPM loss '
                 '(predictor.loss_weighting), pre-training only',
                 {'predictor.loss_weighting': 'min_snr'}),
@@ -179,7 +182,7 @@ def validation_at(workdir: str, step: int) -> dict:
 
 # predictor keys added after runs of this bench were saved: left out of the hash at the value
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
-ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser')
+ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection')
 
 
 def run_hash(cfg) -> str:

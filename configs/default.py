@@ -121,6 +121,8 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
   p.precondition = False
   p.sigma_data = 0.5
+  # the skip connection alone: x0_hat = c_skip x_k + F(x_k) (not in the paper)
+  p.skip_connection = False
   # GameFormer baseline (kind 'gameformer'): K interaction levels after level 0 (the reference
   # trains 4 on WOMD), joint modes, loss constants of the reference (dipp-gameformer.md 2.3)
   p.gameformer = ml_collections.ConfigDict(dict(

@@ -71,6 +71,10 @@ class PredictorConfig:
   # x0 of standard deviation sigma_data (normalised units). False: x0_hat = F(x_k, k) (the paper)
   precondition: bool = False
   sigma_data: float = 0.5
+  # A skip connection alone: x0_hat = c_skip(k) x_k + F(x_k, k), EDM's c_skip for sigma_data
+  # (~1 at negligible noise, ~0 at pure noise) without its input / output scalings, so that the
+  # near-identity at low noise is structural (bench/results/denoiser_fit.md); not in the paper
+  skip_connection: bool = False
   temperature: float = 1.0        # DDIM's initial-noise scale at test (diffusion.ddim_sample)
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
@@ -117,6 +121,9 @@ class PredictorConfig:
       raise ValueError(f'predictor config: snr_gamma must be > 0, got {out.snr_gamma}')
     if not out.temperature >= 0:
       raise ValueError(f'predictor config: temperature must be >= 0, got {out.temperature}')
+    if out.precondition and out.skip_connection:
+      raise ValueError('predictor config: precondition already has the skip connection (c_skip); '
+                       'set at most one of precondition and skip_connection')
     if not out.sigma_data > 0:
       raise ValueError(f'predictor config: sigma_data must be > 0, got {out.sigma_data}')
     if out.schedule not in diffusion.SCHEDULES:
@@ -217,11 +224,12 @@ class Predictor(PlanningHeads):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
     net = self._net(params)
     f = lambda x: net.denoiser(x, k, enc.memory, enc.memory_mask, enc.agent_mask, enc.agent_feat)
-    if not self.cfg.precondition:
+    if not (self.cfg.precondition or self.cfg.skip_connection):
       return f(x_k)
     c_in, c_skip, c_out = diffusion.preconditioning(self.schedule, k, self.cfg.sigma_data,
                                                     x_k.ndim)
-    x0 = c_skip * x_k + c_out * f(c_in * x_k)
+    x0 = (c_skip * x_k + c_out * f(c_in * x_k) if self.cfg.precondition
+          else c_skip * x_k + f(x_k))
     return jnp.where(enc.agent_mask[:, :, None, None], x0, 0.0)
 
   def unnormalise(self, x):

@@ -77,7 +77,8 @@ SAMPLING_KEYS = ('predictor.temperature', 'predictor.eta', 'predictor.ddim_steps
 LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
                    'predictor.precondition': False, 'predictor.sigma_data': 0.5,
                    'predictor.dt': 0.1, 'predictor.loss_weighting': 'uniform',
-                   'predictor.snr_gamma': 5.0, 'predictor.denoiser': 'joint'}
+                   'predictor.snr_gamma': 5.0, 'predictor.denoiser': 'joint',
+                   'predictor.skip_connection': False}
 
 
 def _flat(d, prefix=''):

@@ -105,6 +105,26 @@ def test_factorized_denoiser_is_causal_in_time_and_couples_the_agents(batch, net
   assert np.abs(other[:, 0, :10] - base[:, 0, :10]).max() > 1e-3      # agent 1 -> agent 0
 
 
+def test_skip_connection_adds_c_skip_times_the_input(batch, nets, jitted):
+  """skip_connection: x0_hat = c_skip(k) x_k + F(x_k, k) with F the plain network (same
+  params), c_skip = a sigma^2 / (a^2 sigma^2 + 1 - a^2): ~1 at k = 0, ~0 at k = K - 1."""
+  from jaxplan import diffusion
+  net, params = nets['graph']
+  skip = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, skip_connection=True,
+                                                          sigma_data=0.25))
+  enc = jitted['graph']['encode'](params, batch)
+  x = jax.random.normal(jax.random.PRNGKey(2), batch.future.shape)
+  k = jnp.array([0, 50, 99, 10])
+  got = np.asarray(jax.jit(skip.denoise)(params, enc, x, k))
+  plain = np.asarray(jitted['graph']['denoise'](params, enc, x, k))
+  ab = np.asarray(net.schedule.alpha_bar)[np.asarray(k)]
+  c = np.sqrt(ab) * 0.0625 / (ab * 0.0625 + 1 - ab)
+  assert c[0] > 0.98 and c[2] < 1e-3
+  valid = np.asarray(enc.agent_mask)[:, :, None, None]
+  np.testing.assert_allclose(got, (plain + c[:, None, None, None] * np.asarray(x)) * valid,
+                             atol=1e-5)
+
+
 def test_factorized_denoiser_refuses_the_joint_agent_head():
   from configs import default
   from jaxplan.nn.predictor import PredictorConfig
@@ -116,6 +136,9 @@ def test_factorized_denoiser_refuses_the_joint_agent_head():
   assert PredictorConfig.from_config(p).denoiser == 'factorized'
   p.denoiser = 'per_agent'
   with pytest.raises(ValueError, match="denoiser must be one of .* got 'per_agent'"):
+    PredictorConfig.from_config(p)
+  p.denoiser, p.precondition, p.skip_connection = 'joint', True, True
+  with pytest.raises(ValueError, match='at most one of precondition and skip_connection'):
     PredictorConfig.from_config(p)
 
 
