@@ -215,7 +215,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
       joint_ahead.result()      # compiled (or raises what compiling raised)
       joint_ahead = None
     state, metrics = steps[stage](state, batch)
-    if stage == 'pretrain' and joint_ahead is None and pretrain_steps < num_steps:
+    if (stage == 'pretrain' and joint_ahead is None and pretrain_steps < num_steps
+        and (stop_after is None or stop_after > pretrain_steps)):   # this call reaches it
       joint_ahead = compile_ahead(steps['joint'], state, batch)
     if pending is not None:   # the previous step's loss, read while this step runs (no stall)
       check_finite(*pending, batch_files=files_of)

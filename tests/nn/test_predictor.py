@@ -207,14 +207,13 @@ def _train(net, params, batch, steps, lr=3e-3, key=0):
   return params, np.asarray(losses)
 
 
-# the factorized denoiser starts lower and ends about as low (on one machine: 0.40 -> 0.050,
-# the joint one 0.48 -> 0.040), so its fall is the smaller ratio
-@pytest.mark.parametrize('name,factor', [('graph', 10), ('factorized', 5)])
-def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets, name, factor):
-  net, params = nets[name]
+def test_denoising_loss_falls_tenfold_on_a_fixed_batch(batch, nets):
+  # (the factorized denoiser's training is covered by the gradient test above: 300 steps of it
+  # cost ~70 s of the suite on a 2-core Xeon)
+  net, params = nets['graph']
   _, losses = _train(net, params, batch, 300)
   first, last = losses[:10].mean(), losses[-20:].mean()
-  assert last < first / factor, (first, last)
+  assert last < first / 10, (first, last)
 
 
 @pytest.mark.slow
