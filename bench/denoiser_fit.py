@@ -12,8 +12,9 @@ Columns, per surrounding agent (the EV has its own row), ADE in metres over its 
 - CTRV: constant turn rate and velocity from the current state;
 - x0 at k: the denoiser called once on sqrt(a_k) x0 + sqrt(1 - a_k) noise, x0 the true
   (normalised, CTRV-relative) actions, integrated to positions. A denoiser that had learned the
-  identity at negligible noise would score ~0 at k = 0; at k = K - 1 it predicts from the scene
-  alone (the conditional mean).
+  identity at negligible noise would score only the random walk of that noise at k = 0 (~0.15 m
+  with the cosine schedule's 0.025 per step); at k = K - 1 it predicts from the scene alone
+  (the conditional mean).
 The second table is the cumulative (state-space) error per action channel in normalised units,
 root mean square over time, against the rms of the target itself: which channel the fit misses.
 """
