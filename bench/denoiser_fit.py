@@ -54,6 +54,9 @@ def collect(model, params, src, batch_size: int, max_batches: int, m: int, ddim_
   """Per (window, agent) arrays over the split's first batches."""
   net = model.net
   steps = [k for k in STEPS if k < net.cfg.diffusion_steps]
+  # the state-space error of x0: actions are integrated, states (sample_space) are it already
+  states_x0 = net.cfg.sample_space == 'states'
+  integrate = (lambda e: e) if states_x0 else (lambda e: jnp.cumsum(e, axis=2))
 
   @jax.jit
   def one_shot(params, batch, key):
@@ -65,10 +68,10 @@ def collect(model, params, src, batch_size: int, max_batches: int, m: int, ddim_
       noise = jax.random.normal(jax.random.fold_in(key, i), x0.shape)
       xh = net.denoise(params, enc, jnp.sqrt(ab) * x0 + jnp.sqrt(1 - ab) * noise,
                        jnp.full((x0.shape[0],), k, jnp.int32))
-      states = diffusion.actions_to_states(enc.current, net.unnormalise(xh) + enc.anchor)
-      cum = jnp.cumsum((xh - x0) * mask[..., None], axis=2)                # [B, A, T, 5]
+      states = diffusion.actions_to_states(enc.current, net.to_actions(enc, xh))
+      cum = integrate((xh - x0) * mask[..., None])                         # [B, A, T, 5]
       outs.append((states[..., :2], jnp.sqrt((cum ** 2).mean(2))))
-    target = jnp.sqrt((jnp.cumsum(x0, axis=2) ** 2).mean(2))
+    target = jnp.sqrt((integrate(x0) ** 2).mean(2))
     return outs, target, mask.any(-1)
 
   rows = {}
@@ -95,7 +98,7 @@ def collect(model, params, src, batch_size: int, max_batches: int, m: int, ddim_
   return {k: np.concatenate(v) for k, v in rows.items()}, steps
 
 
-def tables(r, steps):
+def tables(r, steps, channels=CHANNELS):
   ade_cols = ['samples best', 'samples mean', 'CTRV'] + [f'x0 at k={k}' for k in steps]
   surrounding = r['valid'].copy()
   surrounding[:, 0] = False
@@ -117,7 +120,7 @@ def tables(r, steps):
         cum.append([name, 'the target' if k == 'target' else f'x0 at k={k}']
                    + [f'{v:.2f}' for v in r[key][sel].mean(0)])
   return (table(['agents', 'n'] + [c + ' m' for c in ade_cols], out),
-          table(['agents', 'error of', *CHANNELS], cum))
+          table(['agents', 'error of', *channels], cum))
 
 
 def main():
@@ -140,9 +143,13 @@ def main():
     model, params, step = load_trained(cfg, args.run, src)
     r, steps = collect(model, params, src, cfg.eval.batch_size, args.batches,
                        cfg.eval.num_samples, cfg.eval.ddim_steps)
-    ade, cum = tables(r, steps)
+    states_x0 = cfg.predictor.get('sample_space', 'actions') == 'states'
+    ade, cum = tables(r, steps, ('x', 'y', 'theta', 'vx', 'vy') if states_x0 else CHANNELS)
+    what = ('Error per state channel (x0 holds states: normalised by state_scale (t + 1) / T, '
+            'rms over time)' if states_x0 else
+            'Cumulative error per channel (normalised units, rms over time)')
     text += (f'\n## {split} windows (checkpoint step {step})\n\nADE per agent, m:\n\n{ade}\n'
-             'Cumulative error per channel (normalised units, rms over time):\n\n' + cum)
+             f'{what}:\n\n' + cum)
   write(args.out, text)
 
 

@@ -102,6 +102,11 @@ LEVERS = {
     'joint_min_snr': ('min-SNR-5 weighting of the diffusion steps in the DDPM loss '
                       '(predictor.loss_weighting), then the config\'s joint stage',
                       {'joint': True, 'predictor.loss_weighting': 'min_snr'}),
+    'states': ('diffusion over the CTRV-relative future states, actions by differencing '
+               '(predictor.sample_space), pre-training only', {'predictor.sample_space': 'states'}),
+    'joint_states': ('diffusion over the CTRV-relative future states (predictor.sample_space), '
+                     'then the config\'s joint stage', {'joint': True,
+                                                       'predictor.sample_space': 'states'}),
     'factorized': ('the factorized denoiser: one token per agent and 2 steps, time and agent '
                    'attention alternating (predictor.denoiser), pre-training only',
                    {'predictor.denoiser': 'factorized', 'predictor.agent_head': False}),
@@ -182,7 +187,8 @@ def validation_at(workdir: str, step: int) -> dict:
 
 # predictor keys added after runs of this bench were saved: left out of the hash at the value
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
-ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection')
+ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
+                        'sample_space', 'state_scale')
 
 
 def run_hash(cfg) -> str:

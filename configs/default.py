@@ -113,6 +113,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.dt = get_data_config().dt  # s, the CTRV anchor's step
   # the DDPM loss on the per-step 'actions' (the paper) or on the 'states' they integrate to
   p.loss_space = 'states'
+  # what x0 holds: the per-step 'actions' (the paper) or the 'states' relative to the anchor's,
+  # normalised by state_scale * (t + 1) / T (not in the paper; needs loss_space 'states')
+  p.sample_space = 'actions'
+  p.state_scale = (6.0, 6.0, 0.5, 2.5, 2.5)   # m, m, rad, m/s, m/s at the horizon's end
   # each diffusion step's weight in that loss: 'uniform' (the paper) or 'min_snr' (min(SNR,
   # snr_gamma), Hang et al. 2023; not in the paper)
   p.loss_weighting = 'uniform'

@@ -26,6 +26,7 @@ from jaxplan.nn.encoders import ENCODERS, MLP
 PREDICTOR_KINDS = ('diffusion', 'gameformer')
 ANCHORS = ('none', 'ctrv')
 LOSS_SPACES = ('actions', 'states')
+SAMPLE_SPACES = ('actions', 'states')
 LOSS_WEIGHTINGS = ('uniform', 'min_snr')
 DENOISERS = ('joint', 'factorized')
 LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
@@ -61,6 +62,15 @@ class PredictorConfig:
   # DDPM loss on the per-step actions ('actions', the paper) or on the states they integrate to
   # ('states': the cumulative error, diffusion.ddpm_loss(cumulative_axis); not in the paper)
   loss_space: str = 'actions'
+  # What the diffusion sample x0 holds: the per-step actions ('actions', the paper) or the future
+  # states themselves ('states': (x, y, heading, vx, vy) relative to the anchor's states, the
+  # actions derived by differencing; not in the paper). With actions an output error of e per
+  # step integrates to ~T e in position; with states it stays e (bench/results/denoiser_fit.md).
+  # States are normalised by state_scale * (t + 1) / T at future step t (0-based): the anchor's
+  # error grows with the horizon, so every step's x0 is of order 1 (loss_space must be 'states':
+  # the loss is then on the states themselves)
+  sample_space: str = 'actions'
+  state_scale: tuple = (6.0, 6.0, 0.5, 2.5, 2.5)
   # Weight of each diffusion step in the DDPM loss: 'uniform' (the paper) or 'min_snr'
   # (min(SNR_k, snr_gamma), normalised to mean 1: diffusion.min_snr_weights; not in the paper)
   loss_weighting: str = 'uniform'
@@ -114,6 +124,14 @@ class PredictorConfig:
     if out.loss_space not in LOSS_SPACES:
       raise ValueError(f'predictor config: loss_space must be one of {LOSS_SPACES}, '
                        f'got {out.loss_space!r}')
+    if out.sample_space not in SAMPLE_SPACES:
+      raise ValueError(f'predictor config: sample_space must be one of {SAMPLE_SPACES}, '
+                       f'got {out.sample_space!r}')
+    if out.sample_space == 'states' and out.loss_space != 'states':
+      raise ValueError("predictor config: sample_space 'states' diffuses the states, so its "
+                       "loss is on the states; set predictor.loss_space 'states' with it")
+    if len(out.state_scale) != 5 or min(out.state_scale) <= 0:
+      raise ValueError('predictor config: state_scale needs 5 positive values')
     if out.loss_weighting not in LOSS_WEIGHTINGS:
       raise ValueError(f'predictor config: loss_weighting must be one of {LOSS_WEIGHTINGS}, '
                        f'got {out.loss_weighting!r}')
@@ -145,7 +163,9 @@ class Encoding(NamedTuple):
   agent_mask: jax.Array     # [B, A] valid at the current step
   current: jax.Array        # [B, A, 5] current states (EV frame)
   agent_feat: jax.Array     # [B, A, D] encoder output at the current step (per-agent head)
-  anchor: jax.Array         # [B, A, T, 5] physical actions the samples are residuals to
+  # [B, A, T, 5] what the samples are residuals to, physical: actions (sample_space 'actions')
+  # or states (sample_space 'states'), see Predictor.anchor_actions / anchor_states
+  anchor: jax.Array
 
 
 class PredictorNet(nnx.Module):
@@ -194,7 +214,7 @@ class Predictor(PlanningHeads):
   horizon: int
   # Optional replacement of the multi-step sampler (default: DDIM with cfg.ddim_steps, cfg.eta):
   # sampler(denoise_fn, schedule, shape, key) -> x0 [shape] (normalised, relative to the anchor:
-  # `sample` adds `anchor_actions`), denoise_fn(x_k, k [B]) -> x0_hat. Swap it with
+  # `sample` turns it into actions with `to_actions`), denoise_fn(x_k, k [B]) -> x0_hat. Swap it with
   # dataclasses.replace(net, sampler=fn) and every evaluation that calls `sample` uses it
   # (examples/swap_sampler.py). Training's single-step sample is unaffected.
   sampler: Optional[Callable] = None
@@ -207,8 +227,9 @@ class Predictor(PlanningHeads):
     net = self._net(params)
     obs, agent_mask = net.encoder(batch)
     memory, mem_mask = net.denoiser.memory(obs, batch.agents_valid)
-    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], obs[:, :, -1],
-                    self.anchor_actions(batch))
+    anchor = (self.anchor_states(batch) if self.cfg.sample_space == 'states'
+              else self.anchor_actions(batch))
+    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], obs[:, :, -1], anchor)
 
   def anchor_actions(self, batch):
     """[B, A, T, 5] physical actions x0 = 0 stands for: zeros ('none') or each agent's CTRV
@@ -219,6 +240,33 @@ class Predictor(PlanningHeads):
     cur = batch.agents[:, :, -1]
     act = diffusion.states_to_actions(cur, ctrv(batch, self.horizon, self.cfg.dt))
     return jnp.where(batch.agents_valid[:, :, -1, None, None], act, 0.0)
+
+  def anchor_states(self, batch):
+    """[B, A, T, 5] physical states x0 = 0 stands for with sample_space 'states': each agent's
+    current state held ('none': zero actions) or its CTRV future ('ctrv'); agents not valid now
+    hold their (padded) current state, so their actions are 0 as with `anchor_actions`."""
+    cur = batch.agents[:, :, -1]
+    held = jnp.broadcast_to(cur[:, :, None], cur.shape[:2] + (self.horizon, 5))
+    if self.cfg.anchor == 'none':
+      return held
+    return jnp.where(batch.agents_valid[:, :, -1, None, None],
+                     ctrv(batch, self.horizon, self.cfg.dt), held)
+
+  def _state_scale(self):
+    """[T, 5] the states' normalisation: state_scale * (t + 1) / T."""
+    t = (jnp.arange(self.horizon) + 1.0) / self.horizon
+    return t[:, None] * jnp.asarray(self.cfg.state_scale)
+
+  def to_actions(self, enc: Encoding, x):
+    """Normalised diffusion samples x [B, ..., A, T, 5] (relative to enc.anchor) -> physical
+    actions [B, ..., A, T, 5]: unnormalised and added to the anchor, and with sample_space
+    'states' differenced from the current states."""
+    lead = (slice(None),) + (None,) * (x.ndim - 4)
+    anchor = enc.anchor[lead]
+    if self.cfg.sample_space == 'actions':
+      return self.unnormalise(x) + anchor
+    states = x * self._state_scale() + anchor
+    return diffusion.states_to_actions(enc.current[lead], states)
 
   def denoise(self, params, enc: Encoding, x_k, k):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
@@ -237,7 +285,9 @@ class Predictor(PlanningHeads):
 
   def targets(self, batch, anchor=None):
     """Normalised ground-truth actions x0 [B, A, T, 5] (relative to `anchor_actions`, or to
-    `anchor` [B, A, T, 5] where given: the encoding's) and their mask [B, A, T].
+    `anchor` [B, A, T, 5] where given: the encoding's) and their mask [B, A, T]. With
+    sample_space 'states', the states relative to `anchor_states` (heading difference wrapped),
+    valid where the step is logged and the agent is valid now, 0 elsewhere.
 
     A step is valid when it and the step before it are logged (and the agent is valid now).
     x0 is 0 at every other step: differences of zero-padded states there are jumps of tens
@@ -245,6 +295,11 @@ class Predictor(PlanningHeads):
     only the loss would still feed them to the network. At masked steps x_k is then pure noise,
     as at sampling time, and nothing of the padded future reaches the network.
     """
+    if self.cfg.sample_space == 'states':
+      res = batch.future - (self.anchor_states(batch) if anchor is None else anchor)
+      res = res.at[..., 2].set((res[..., 2] + jnp.pi) % (2 * jnp.pi) - jnp.pi)
+      mask = batch.future_valid & batch.agents_valid[:, :, -1:]
+      return jnp.where(mask[..., None], res / self._state_scale(), 0.0), mask
     actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)
     actions = actions - (self.anchor_actions(batch) if anchor is None else anchor)
     prev_valid = jnp.concatenate([batch.agents_valid[:, :, -1:], batch.future_valid[:, :, :-1]], -1)
@@ -255,7 +310,8 @@ class Predictor(PlanningHeads):
     """The predictor's own training loss given the encoding: DDPM in the x0 parameterisation
     over valid agent steps. (loss, metrics)"""
     x0, mask = self.targets(batch, enc.anchor)
-    axis = 2 if self.cfg.loss_space == 'states' else None            # time, in [B, A, T, 5]
+    # time, in [B, A, T, 5]: the cumulative error of actions (states are scored as they are)
+    axis = 2 if (self.cfg.loss_space == 'states' and self.cfg.sample_space == 'actions') else None
     weights = (diffusion.min_snr_weights(self.schedule, self.cfg.snr_gamma)
                if self.cfg.loss_weighting == 'min_snr' else None)
     loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
@@ -285,7 +341,7 @@ class Predictor(PlanningHeads):
                                    eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip,
                                    temperature=self.cfg.temperature)
     x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
-    return self.unnormalise(jnp.moveaxis(x, 0, 1)) + enc.anchor[:, None]
+    return self.to_actions(enc, jnp.moveaxis(x, 0, 1))
 
 
 

@@ -189,6 +189,52 @@ def test_ctrv_anchor_makes_a_zero_sample_the_ctrv_future(batch, nets):
                                                         jax.random.PRNGKey(0))), 0.0)
 
 
+@pytest.mark.parametrize('anchor', ['ctrv', 'none'])
+def test_state_sample_space_round_trips_the_log(batch, nets, anchor):
+  """sample_space 'states': a sampler that returns the targets reproduces the logged future
+  (x0 -> states -> actions -> integrated states), and a zero sample is the anchor's future
+  (CTRV, or standing still at the current state for 'none'). Jitted encode reused."""
+  net, params = nets['graph']
+  cfg = dataclasses.replace(net.cfg, sample_space='states', loss_space='states', anchor=anchor)
+  st = dataclasses.replace(net, cfg=cfg)
+  enc = jax.jit(st.encode)(params, batch)
+  x0, mask = st.targets(batch, enc.anchor)
+  # every step logged while the agent is valid now counts, whatever its neighbours
+  np.testing.assert_array_equal(mask, batch.future_valid & batch.agents_valid[:, :, -1:])
+  # the residuals are of order 1 in normalised units (the scale grows with the horizon)
+  assert 0.02 < float(jnp.sqrt(jnp.sum(x0 ** 2) / jnp.sum(mask) / 5)) < 3.0
+  back = st.to_actions(enc, x0[:, None])                             # [B, 1, A, T, 5]
+  states = np.asarray(st.states(enc, back))[:, 0]
+  fut = np.asarray(batch.future)
+  err = np.abs(states - fut)
+  err[..., 2] = np.abs(np.asarray(wrap_angle(jnp.asarray(states[..., 2] - fut[..., 2]))))
+  m = np.asarray(mask)
+  assert m.sum() > 100
+  # float32: metre-scale positions normalised, differenced and summed again over 50 steps
+  assert err[m].max() < 1e-3, err[m].max()
+  zero = st.to_actions(enc, jnp.zeros_like(x0)[:, None])
+  expect = (ctrv(batch, x0.shape[2], cfg.dt) if anchor == 'ctrv'
+            else jnp.broadcast_to(batch.agents[:, :, -1:], fut.shape))
+  valid = np.asarray(batch.agents_valid[:, :, -1])
+  got = np.asarray(st.states(enc, zero))[:, 0]
+  np.testing.assert_allclose(got[valid], np.asarray(expect)[valid], atol=1e-3)
+  np.testing.assert_array_equal(np.asarray(zero)[:, 0][~valid], 0.0)   # padded: at rest
+
+
+def test_state_sample_space_config_errors():
+  from configs import default
+  p = default.get_predictor_config()
+  p.sample_space = 'positions'
+  with pytest.raises(ValueError, match="sample_space must be one of .* got 'positions'"):
+    PredictorConfig.from_config(p)
+  p.sample_space, p.loss_space = 'states', 'actions'
+  with pytest.raises(ValueError, match="set predictor.loss_space 'states'"):
+    PredictorConfig.from_config(p)
+  p.loss_space, p.state_scale = 'states', (1.0, 1.0, 0.0, 1.0, 1.0)
+  with pytest.raises(ValueError, match='state_scale needs 5 positive'):
+    PredictorConfig.from_config(p)
+
+
 def _train(net, params, batch, steps, lr=3e-3, key=0):
   """Adam on the DDPM loss of a fixed batch: `steps` steps in one `lax.scan` (one program, one
   dispatch; a Python loop of jitted steps spent ~40 % of this test's time between steps)."""
