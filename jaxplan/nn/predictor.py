@@ -266,7 +266,8 @@ class Predictor(PlanningHeads):
     if self.cfg.sample_space == 'actions':
       return self.unnormalise(x) + anchor
     states = x * self._state_scale() + anchor
-    return diffusion.states_to_actions(enc.current[lead], states)
+    current = jnp.broadcast_to(enc.current[lead], states.shape[:-2] + (5,))
+    return diffusion.states_to_actions(current, states)
 
   def denoise(self, params, enc: Encoding, x_k, k):
     """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""

@@ -212,13 +212,14 @@ def test_state_sample_space_round_trips_the_log(batch, nets, anchor):
   assert m.sum() > 100
   # float32: metre-scale positions normalised, differenced and summed again over 50 steps
   assert err[m].max() < 1e-3, err[m].max()
-  zero = st.to_actions(enc, jnp.zeros_like(x0)[:, None])
+  zero = st.to_actions(enc, jnp.zeros((x0.shape[0], 3) + x0.shape[1:]))    # M = 3 samples
   expect = (ctrv(batch, x0.shape[2], cfg.dt) if anchor == 'ctrv'
             else jnp.broadcast_to(batch.agents[:, :, -1:], fut.shape))
   valid = np.asarray(batch.agents_valid[:, :, -1])
-  got = np.asarray(st.states(enc, zero))[:, 0]
+  got = np.asarray(st.states(enc, zero))[:, 2]
   np.testing.assert_allclose(got[valid], np.asarray(expect)[valid], atol=1e-3)
-  np.testing.assert_array_equal(np.asarray(zero)[:, 0][~valid], 0.0)   # padded: at rest
+  padded = np.broadcast_to(~valid[:, None], zero.shape[:3])          # [B, M, A]
+  np.testing.assert_array_equal(np.asarray(zero)[padded], 0.0)        # padded: at rest
 
 
 def test_state_sample_space_config_errors():
