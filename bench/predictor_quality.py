@@ -104,6 +104,9 @@ LEVERS = {
                       {'joint': True, 'predictor.loss_weighting': 'min_snr'}),
     'states': ('diffusion over the CTRV-relative future states, actions by differencing '
                '(predictor.sample_space), pre-training only', {'predictor.sample_space': 'states'}),
+    'states_flat': ('diffusion over the CTRV-relative states with a flat scale (6 m, 0.5 rad, '
+                    '2.5 m/s at every step: predictor.state_scale_power 0), pre-training only',
+                    {'predictor.sample_space': 'states', 'predictor.state_scale_power': 0.0}),
     'joint_states': ('diffusion over the CTRV-relative future states (predictor.sample_space), '
                      'then the config\'s joint stage', {'joint': True,
                                                        'predictor.sample_space': 'states'}),
@@ -188,7 +191,7 @@ def validation_at(workdir: str, step: int) -> dict:
 # predictor keys added after runs of this bench were saved: left out of the hash at the value
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
 ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
-                        'sample_space', 'state_scale')
+                        'sample_space', 'state_scale', 'state_scale_power')
 
 
 def run_hash(cfg) -> str:

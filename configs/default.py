@@ -117,6 +117,7 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # normalised by state_scale * (t + 1) / T (not in the paper; needs loss_space 'states')
   p.sample_space = 'actions'
   p.state_scale = (6.0, 6.0, 0.5, 2.5, 2.5)   # m, m, rad, m/s, m/s at the horizon's end
+  p.state_scale_power = 1.0   # ... times ((t + 1) / T) ** power at step t (0: flat)
   # each diffusion step's weight in that loss: 'uniform' (the paper) or 'min_snr' (min(SNR,
   # snr_gamma), Hang et al. 2023; not in the paper)
   p.loss_weighting = 'uniform'

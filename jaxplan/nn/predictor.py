@@ -66,11 +66,13 @@ class PredictorConfig:
   # states themselves ('states': (x, y, heading, vx, vy) relative to the anchor's states, the
   # actions derived by differencing; not in the paper). With actions an output error of e per
   # step integrates to ~T e in position; with states it stays e (bench/results/denoiser_fit.md).
-  # States are normalised by state_scale * (t + 1) / T at future step t (0-based): the anchor's
-  # error grows with the horizon, so every step's x0 is of order 1 (loss_space must be 'states':
-  # the loss is then on the states themselves)
+  # States are normalised by state_scale * ((t + 1) / T) ** state_scale_power at future step t
+  # (0-based): with power 1 the scale grows as the anchor's error does, so every step's x0 is of
+  # order 1; with 0 the scale is flat and the loss weighs every step's error in physical units
+  # alike, as ADE does (loss_space must be 'states': the loss is on the states themselves)
   sample_space: str = 'actions'
   state_scale: tuple = (6.0, 6.0, 0.5, 2.5, 2.5)
+  state_scale_power: float = 1.0
   # Weight of each diffusion step in the DDPM loss: 'uniform' (the paper) or 'min_snr'
   # (min(SNR_k, snr_gamma), normalised to mean 1: diffusion.min_snr_weights; not in the paper)
   loss_weighting: str = 'uniform'
@@ -132,6 +134,9 @@ class PredictorConfig:
                        "loss is on the states; set predictor.loss_space 'states' with it")
     if len(out.state_scale) != 5 or min(out.state_scale) <= 0:
       raise ValueError('predictor config: state_scale needs 5 positive values')
+    if not 0 <= out.state_scale_power <= 3:
+      raise ValueError(f'predictor config: state_scale_power must be in [0, 3], got '
+                       f'{out.state_scale_power}')
     if out.loss_weighting not in LOSS_WEIGHTINGS:
       raise ValueError(f'predictor config: loss_weighting must be one of {LOSS_WEIGHTINGS}, '
                        f'got {out.loss_weighting!r}')
@@ -253,8 +258,8 @@ class Predictor(PlanningHeads):
                      ctrv(batch, self.horizon, self.cfg.dt), held)
 
   def _state_scale(self):
-    """[T, 5] the states' normalisation: state_scale * (t + 1) / T."""
-    t = (jnp.arange(self.horizon) + 1.0) / self.horizon
+    """[T, 5] the states' normalisation: state_scale * ((t + 1) / T) ** state_scale_power."""
+    t = ((jnp.arange(self.horizon) + 1.0) / self.horizon) ** self.cfg.state_scale_power
     return t[:, None] * jnp.asarray(self.cfg.state_scale)
 
   def to_actions(self, enc: Encoding, x):

@@ -189,13 +189,14 @@ def test_ctrv_anchor_makes_a_zero_sample_the_ctrv_future(batch, nets):
                                                         jax.random.PRNGKey(0))), 0.0)
 
 
-@pytest.mark.parametrize('anchor', ['ctrv', 'none'])
-def test_state_sample_space_round_trips_the_log(batch, nets, anchor):
+@pytest.mark.parametrize('anchor,power', [('ctrv', 1.0), ('none', 0.0)])
+def test_state_sample_space_round_trips_the_log(batch, nets, anchor, power):
   """sample_space 'states': a sampler that returns the targets reproduces the logged future
   (x0 -> states -> actions -> integrated states), and a zero sample is the anchor's future
   (CTRV, or standing still at the current state for 'none'). Jitted encode reused."""
   net, params = nets['graph']
-  cfg = dataclasses.replace(net.cfg, sample_space='states', loss_space='states', anchor=anchor)
+  cfg = dataclasses.replace(net.cfg, sample_space='states', loss_space='states', anchor=anchor,
+                            state_scale_power=power)
   st = dataclasses.replace(net, cfg=cfg)
   enc = jax.jit(st.encode)(params, batch)
   x0, mask = st.targets(batch, enc.anchor)
@@ -233,6 +234,9 @@ def test_state_sample_space_config_errors():
     PredictorConfig.from_config(p)
   p.loss_space, p.state_scale = 'states', (1.0, 1.0, 0.0, 1.0, 1.0)
   with pytest.raises(ValueError, match='state_scale needs 5 positive'):
+    PredictorConfig.from_config(p)
+  p.state_scale, p.state_scale_power = (6.0, 6.0, 0.5, 2.5, 2.5), -1.0
+  with pytest.raises(ValueError, match=r'state_scale_power must be in \[0, 3\], got -1.0'):
     PredictorConfig.from_config(p)
 
 
