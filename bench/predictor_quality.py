@@ -107,6 +107,10 @@ LEVERS = {
     'states_flat': ('diffusion over the CTRV-relative states with a flat scale (6 m, 0.5 rad, '
                     '2.5 m/s at every step: predictor.state_scale_power 0), pre-training only',
                     {'predictor.sample_space': 'states', 'predictor.state_scale_power': 0.0}),
+    'joint_states_flat': ('diffusion over the CTRV-relative states with a flat scale '
+                          '(predictor.sample_space, state_scale_power 0), then the config\'s '
+                          'joint stage', {'joint': True, 'predictor.sample_space': 'states',
+                                          'predictor.state_scale_power': 0.0}),
     'joint_states': ('diffusion over the CTRV-relative future states (predictor.sample_space), '
                      'then the config\'s joint stage', {'joint': True,
                                                        'predictor.sample_space': 'states'}),
