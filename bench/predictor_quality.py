@@ -111,6 +111,18 @@ LEVERS = {
                           '(predictor.sample_space, state_scale_power 0), then the config\'s '
                           'joint stage', {'joint': True, 'predictor.sample_space': 'states',
                                           'predictor.state_scale_power': 0.0}),
+    'joint_states_flat_dn10': ('the states (flat scale) with the joint stage\'s DDPM term at '
+                               'weight 10 instead of 1 (train.loss_weights.denoise: the state '
+                               'loss is ~4x smaller than the action one)',
+                               {'joint': True, 'predictor.sample_space': 'states',
+                                'predictor.state_scale_power': 0.0,
+                                'train.loss_weights.denoise': 10.0}),
+    'joint_states_flat_noev': ('the states (flat scale), the joint stage without planner '
+                               'gradients into the predictor through the EV\'s actions '
+                               '(train.planner_grad_to_ev False)',
+                               {'joint': True, 'predictor.sample_space': 'states',
+                                'predictor.state_scale_power': 0.0,
+                                'train.planner_grad_to_ev': False}),
     'joint_states': ('diffusion over the CTRV-relative future states (predictor.sample_space), '
                      'then the config\'s joint stage', {'joint': True,
                                                        'predictor.sample_space': 'states'}),
