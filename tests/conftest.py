@@ -1,3 +1,4 @@
+import importlib.metadata
 import os
 import sys
 
@@ -15,8 +16,16 @@ os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.5')
 # LLVM's optimisation level 0 halves XLA:CPU's compile time (the tiny joint step: 46 -> 26 s)
 # and runs ~2-4x slower. It changes code generation only, not the HLO, so results agree with
 # the default level to rounding, which every tolerance here already allows (CI and users run on
-# other CPUs). Subprocesses inherit it (tests.helpers.subprocess_env).
+# other CPUs). XLA:CPU's older loop emitters instead of its MLIR fusion emitters
+# (xla_cpu_use_fusion_emitters=false) halve the compile time again (the tiny joint step's
+# gradient: 29 -> 16 s on a 2-core Xeon) and run ~1.4x slower; same HLO, so again only
+# rounding can differ. Subprocesses inherit both (tests.helpers.subprocess_env); the few
+# runtime-bound tests compile with neither (tests.helpers.jit_for_runtime).
+from jaxplan import xla_env  # noqa: E402  (imports no jax)
 SUITE_XLA_FLAGS = '--xla_backend_optimization_level=0'
+# XLA aborts the process on a flag it does not know: only for the jaxlib known to have it
+if importlib.metadata.version('jaxlib').startswith(xla_env.KNOWN_JAXLIB):
+  SUITE_XLA_FLAGS += ' --xla_cpu_use_fusion_emitters=false'
 os.environ['XLA_FLAGS'] = SUITE_XLA_FLAGS
 
 import jax  # noqa: E402

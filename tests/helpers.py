@@ -23,7 +23,8 @@ def subprocess_env(xla_flags: str = '', **kw) -> dict:
 def jit_for_runtime(fn, static_argnames=()):
   """jax.jit for the few tests whose time is running, not compiling (large batches, many
   iterations): compiled at XLA's full backend optimisation (level 3), not the suite's level 0
-  (tests/conftest.py), ~2.5x faster to run and ~1.3x slower to compile. One executable per
+  (tests/conftest.py) and with XLA's fusion emitters (which the suite turns off), ~2.5x faster
+  to run and ~1.3x slower to compile. One executable per
   (static arguments, shapes, dtypes); static arguments are passed by keyword."""
   import jax
   import numpy as np
@@ -37,6 +38,7 @@ def jit_for_runtime(fn, static_argnames=()):
                                for x in leaves))
     if key not in compiled:
       compiled[key] = jitted.lower(*args, **kwargs, **dict(static)).compile(
-          compiler_options={'xla_backend_optimization_level': 3})
+          compiler_options={'xla_backend_optimization_level': 3,
+                            'xla_cpu_use_fusion_emitters': True})
     return compiled[key](*args, **kwargs)
   return call

@@ -60,6 +60,8 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   by the test-time sampler (DDIM) in K steps, differentiated through the chain, so L_pred scores
   the distribution the planner sees at test time.
   """
+  if prediction_score not in ('l1', 'energy'):      # before any work: fail fast, by name
+    raise ValueError(f"prediction_score must be 'l1' or 'energy', got {prediction_score!r}")
   k_sample, k_denoise = jax.random.split(key)
   net = model.net
   enc = net.encode(params, batch)
@@ -78,12 +80,10 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   if prediction_score == 'energy':
     pred = losses.energy_prediction_loss(states, batch.future, batch.future_valid,
                                          batch.agents_valid, include_ev, include_agents)
-  elif prediction_score == 'l1':
+  else:
     pred = jnp.mean(jax.vmap(
         lambda s: losses.prediction_loss(s, batch.future, batch.future_valid, batch.agents_valid,
                                          include_ev, include_agents), 1)(states))
-  else:
-    raise ValueError(f"prediction_score must be 'l1' or 'energy', got {prediction_score!r}")
   terms = {
       'prediction': pred,
       'cost': cost_scale * jnp.mean(res.cost),

@@ -38,10 +38,13 @@ def test_rows_plan_against_the_most_likely_mode(tiny, gf):
       params, batch, key)
   top = run('gameformer', 2)
   # by hand: the modes by joint score, the planner against the first from its EV's controls
-  enc = model.net.encode(params, batch)
-  actions = model.net.sample(params, enc, None, num_samples=2)
-  u0 = model.net.initial_controls(params, actions[:, 0, 0])
-  ref, _ = jax.jit(lambda p: model.plan(p, batch, actions[:, :1], model.test, u0=u0))(params)
+  # (one program: run eagerly, every primitive of the encoder compiled on its own)
+  @jax.jit
+  def by_hand(p):
+    actions = model.net.sample(p, model.net.encode(p, batch), None, num_samples=2)
+    u0 = model.net.initial_controls(p, actions[:, 0, 0])
+    return model.plan(p, batch, actions[:, :1], model.test, u0=u0)[0], u0
+  ref, u0 = by_hand(params)
   # two programs computing the same plan: float32 rounding, amplified by the tiny config's 3
   # GN iterations (planner.test.iterations), stays far below the 1 cm allowed
   np.testing.assert_allclose(top.init, u0, rtol=1e-4, atol=1e-4)

@@ -163,11 +163,12 @@ def test_training_steps_reduce_the_loss(setup):
     return optax.apply_updates(p, u), o, l
 
   p, o = s['params'], tx.init(s['params'])
-  first = None
-  for _ in range(8):
+  losses = []
+  for _ in range(9):              # the 9th step's loss is that of the params after 8 updates
     p, o, l = step(p, o)
-    first = float(l) if first is None else first
-  assert np.isfinite(float(l)) and float(loss_fn(p)) < 0.8 * first
+    losses.append(float(l))
+  # (an eager loss_fn(p) here compiled every primitive on its own: most of the test's time)
+  assert np.all(np.isfinite(losses)) and losses[-1] < 0.8 * losses[0], losses
 
 
 def test_config_errors_name_the_key():
