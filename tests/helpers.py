@@ -12,12 +12,13 @@ WEIGHTS = dict(speed=1.0, acc=1.0, jerk=1.0, steer=1.0, steer_rate=1.0, lane_xy=
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def subprocess_env(xla_flags: str = '', **kw) -> dict:
+def subprocess_env(xla_flags: str = '', precise: bool = False, **kw) -> dict:
   """The environment for a train.py / evaluate.py / bench subprocess: the repo on PYTHONPATH,
-  the suite's XLA flags (tests/conftest.py) plus `xla_flags`, any other variables from kw."""
-  from tests.conftest import SUITE_XLA_FLAGS
-  return dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=f'{SUITE_XLA_FLAGS} {xla_flags}'.strip(),
-              **kw)
+  the suite's XLA flags (tests/conftest.py; precise: without the loop-emitter flag, for checks
+  at float64 rounding) plus `xla_flags`, any other variables from kw."""
+  from tests.conftest import PRECISE_XLA_FLAGS, SUITE_XLA_FLAGS
+  base = PRECISE_XLA_FLAGS if precise else SUITE_XLA_FLAGS
+  return dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=f'{base} {xla_flags}'.strip(), **kw)
 
 
 def jit_for_runtime(fn, static_argnames=()):

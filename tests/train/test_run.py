@@ -22,8 +22,8 @@ def _train_cmd(workdir, cache, *extra):
           '--workdir', str(workdir), f'--config.input.cache_dir={cache}', *extra]
 
 
-def _env(xla_flags=''):
-  return subprocess_env(xla_flags)
+def _env(xla_flags='', precise=False):
+  return subprocess_env(xla_flags, precise)
 
 
 def _params(workdir, step):
@@ -98,7 +98,7 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
 @pytest.mark.slow
 def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
   r = subprocess.run([sys.executable, 'tests/train/multidevice_check.py', tiny_cache], cwd=ROOT,
-                     env=_env('--xla_force_host_platform_device_count=4'),
+                     env=_env('--xla_force_host_platform_device_count=4', precise=True),
                      capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   out = json.loads(r.stdout.strip().splitlines()[-1])
