@@ -12,6 +12,7 @@ from jaxplan.data.features import FeatureConfig, make_samples
 from jaxplan.data.synthetic import generate_scene
 from jaxplan.nn.predictor import PredictorConfig, init
 from jaxplan.planner import wrap_angle
+from tests.helpers import jit_for_runtime
 
 CFG = PredictorConfig(dim=32, heads=2, gat_layers=2, denoiser_layers=1, num_samples=4,
                       ddim_steps=5, memory_stride=4)
@@ -254,7 +255,9 @@ def _train(net, params, batch, steps, lr=3e-3, key=0):
     (params, _), losses = jax.lax.scan(step, (params, tx.init(params)), keys)
     return params, losses
 
-  params, losses = jax.jit(run)(params, batch, jax.random.split(jax.random.PRNGKey(key), steps))
+  # runtime-bound (300 steps): compiled at full optimisation (tests.helpers.jit_for_runtime)
+  params, losses = jit_for_runtime(run)(params, batch,
+                                        jax.random.split(jax.random.PRNGKey(key), steps))
   return params, np.asarray(losses)
 
 
