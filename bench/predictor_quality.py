@@ -123,6 +123,12 @@ LEVERS = {
                                {'joint': True, 'predictor.sample_space': 'states',
                                 'predictor.state_scale_power': 0.0,
                                 'train.planner_grad_to_ev': False}),
+    'joint_states_flat_energy': ('the states (flat scale), the joint stage scoring 4 '
+                                 'single-step samples by the energy score (train.'
+                                 'prediction_score), the planner against all 4',
+                                 {'joint': True, 'predictor.sample_space': 'states',
+                                  'predictor.state_scale_power': 0.0, 'train.joint_samples': 4,
+                                  'train.prediction_score': 'energy'}),
     'joint_states': ('diffusion over the CTRV-relative future states (predictor.sample_space), '
                      'then the config\'s joint stage', {'joint': True,
                                                        'predictor.sample_space': 'states'}),
