@@ -219,8 +219,8 @@ class Predictor(PlanningHeads):
   horizon: int
   # Optional replacement of the multi-step sampler (default: DDIM with cfg.ddim_steps, cfg.eta):
   # sampler(denoise_fn, schedule, shape, key) -> x0 [shape] (normalised, relative to the anchor:
-  # `sample` turns it into actions with `to_actions`), denoise_fn(x_k, k [B]) -> x0_hat. Swap it with
-  # dataclasses.replace(net, sampler=fn) and every evaluation that calls `sample` uses it
+  # `sample` turns it into actions with `to_actions`), denoise_fn(x_k, k [B]) -> x0_hat. Swap it
+  # with dataclasses.replace(net, sampler=fn) and every evaluation that calls `sample` uses it
   # (examples/swap_sampler.py). Training's single-step sample is unaffected.
   sampler: Optional[Callable] = None
 
@@ -275,7 +275,8 @@ class Predictor(PlanningHeads):
     return diffusion.states_to_actions(current, states)
 
   def denoise(self, params, enc: Encoding, x_k, k):
-    """x_k [B, A, T, 5] normalised noisy actions, k [B] -> x0_hat [B, A, T, 5] (normalised)."""
+    """x_k [B, A, T, 5] normalised noisy x (actions, or states: sample_space), k [B] ->
+    x0_hat [B, A, T, 5] (normalised)."""
     net = self._net(params)
     f = lambda x: net.denoiser(x, k, enc.memory, enc.memory_mask, enc.agent_mask, enc.agent_feat)
     if not (self.cfg.precondition or self.cfg.skip_connection):
