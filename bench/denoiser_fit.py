@@ -145,8 +145,8 @@ def main():
                        cfg.eval.num_samples, cfg.eval.ddim_steps)
     states_x0 = cfg.predictor.get('sample_space', 'actions') == 'states'
     ade, cum = tables(r, steps, ('x', 'y', 'theta', 'vx', 'vy') if states_x0 else CHANNELS)
-    what = ('Error per state channel (x0 holds states: normalised by state_scale (t + 1) / T, '
-            'rms over time)' if states_x0 else
+    what = ('Error per state channel (x0 holds states: normalised by state_scale ((t + 1) / T) '
+            '** state_scale_power, rms over time)' if states_x0 else
             'Cumulative error per channel (normalised units, rms over time)')
     text += (f'\n## {split} windows (checkpoint step {step})\n\nADE per agent, m:\n\n{ade}\n'
              f'{what}:\n\n' + cum)

@@ -114,7 +114,7 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # the DDPM loss on the per-step 'actions' (the paper) or on the 'states' they integrate to
   p.loss_space = 'states'
   # what x0 holds: the per-step 'actions' (the paper) or the 'states' relative to the anchor's,
-  # normalised by state_scale * (t + 1) / T (not in the paper; needs loss_space 'states')
+  # normalised as below (not in the paper; needs loss_space 'states')
   p.sample_space = 'actions'
   p.state_scale = (6.0, 6.0, 0.5, 2.5, 2.5)   # m, m, rad, m/s, m/s at the horizon's end
   p.state_scale_power = 1.0   # ... times ((t + 1) / T) ** power at step t (0: flat)

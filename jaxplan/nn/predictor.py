@@ -22,6 +22,7 @@ from jaxplan import diffusion
 from jaxplan.ctrv import ctrv
 from jaxplan.nn.denoiser import Denoiser, FactorizedDenoiser
 from jaxplan.nn.encoders import ENCODERS, MLP
+from jaxplan.planner.dynamics import wrap_angle
 
 PREDICTOR_KINDS = ('diffusion', 'gameformer')
 ANCHORS = ('none', 'ctrv')
@@ -304,7 +305,7 @@ class Predictor(PlanningHeads):
     """
     if self.cfg.sample_space == 'states':
       res = batch.future - (self.anchor_states(batch) if anchor is None else anchor)
-      res = res.at[..., 2].set((res[..., 2] + jnp.pi) % (2 * jnp.pi) - jnp.pi)
+      res = res.at[..., 2].set(wrap_angle(res[..., 2]))
       mask = batch.future_valid & batch.agents_valid[:, :, -1:]
       return jnp.where(mask[..., None], res / self._state_scale(), 0.0), mask
     actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)

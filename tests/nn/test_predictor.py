@@ -203,7 +203,7 @@ def test_state_sample_space_round_trips_the_log(batch, nets, anchor, power):
   x0, mask = st.targets(batch, enc.anchor)
   # every step logged while the agent is valid now counts, whatever its neighbours
   np.testing.assert_array_equal(mask, batch.future_valid & batch.agents_valid[:, :, -1:])
-  # the residuals are of order 1 in normalised units (the scale grows with the horizon)
+  # the residuals are of order 1 in normalised units
   assert 0.02 < float(jnp.sqrt(jnp.sum(x0 ** 2) / jnp.sum(mask) / 5)) < 3.0
   back = st.to_actions(enc, x0[:, None])                             # [B, 1, A, T, 5]
   states = np.asarray(st.states(enc, back))[:, 0]
