@@ -43,3 +43,25 @@ def jit_for_runtime(fn, static_argnames=()):
                             'xla_cpu_use_fusion_emitters': True})
     return compiled[key](*args, **kwargs)
   return call
+
+
+def rounding_spread(fn, args, rel: float = 1e-6, trials: int = 6):
+  """How far `fn` amplifies rounding: the largest change of fn(*args) (an array) when each
+  floating array of args is multiplied by (1 + rel * N(0, 1)) noise (rel 1e-6: ~8 float32 ulps).
+
+  For comparisons of two programs that compute the same thing (a row staged vs jitted whole):
+  they differ by rounding, which a few Gauss-Newton steps on an ill-conditioned or kinked cost
+  amplify by a factor no fixed tolerance knows (the tiny untrained models' plans: 1e-7 relative
+  in the inputs moves them by up to 6 cm, by 6 um on a well-conditioned one). fn is jitted once.
+  """
+  import jax
+  import jax.numpy as jnp
+  f = jax.jit(fn)
+  ref = f(*args)
+  worst = 0.0
+  for i in range(trials):
+    keys = iter(jax.random.split(jax.random.key(i), len(args)))
+    noisy = [a * (1 + rel * jax.random.normal(next(keys), jnp.shape(a), jnp.asarray(a).dtype))
+             if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a for a in args]
+    worst = max(worst, float(jnp.max(jnp.abs(f(*noisy) - ref))))
+  return worst

@@ -10,6 +10,7 @@ from jaxplan.eval.run import resolve
 from jaxplan.model import PlanningModel
 from jaxplan.train import step as step_lib
 from jaxplan.train.config_check import ConfigError, check_config
+from tests.helpers import rounding_spread
 
 
 def _gf_config(tiny):
@@ -43,16 +44,22 @@ def test_rows_plan_against_the_most_likely_mode(tiny, gf):
   def by_hand(p):
     actions = model.net.sample(p, model.net.encode(p, batch), None, num_samples=2)
     u0 = model.net.initial_controls(p, actions[:, 0, 0])
-    return model.plan(p, batch, actions[:, :1], model.test, u0=u0)[0], u0
-  ref, u0 = by_hand(params)
-  # two programs computing the same plan: float32 rounding, amplified by the tiny config's 3
-  # GN iterations (planner.test.iterations), stays far below the 1 cm allowed
+    res, states = model.plan(p, batch, actions[:, :1], model.test, u0=u0)
+    return res, u0, actions, states
+  ref, u0, actions, states = by_hand(params)
+  # two programs computing the same plan: the inputs agree to float32 rounding; the plan to 1 cm
+  # plus 10x how far the planner moves it when its inputs change by rounding (the untrained
+  # GameFormer's modes give costs ~1e7, whose Gauss-Newton steps amplify rounding to ~1 cm)
   np.testing.assert_allclose(top.init, u0, rtol=1e-4, atol=1e-4)
-  np.testing.assert_allclose(top.plan, ref.states, rtol=1e-3, atol=1e-2)
+  np.testing.assert_allclose(top.predictions[:, :1], states, rtol=1e-4, atol=1e-4)
+  spread = rounding_spread(lambda a, u: model.plan(params, batch, a, model.test, u0=u)[0].states,
+                           (actions[:, :1], u0))
+  tol = 1e-2 + 10 * spread
+  np.testing.assert_allclose(top.plan, ref.states, rtol=0, atol=tol)
   assert top.predictions.shape[1] == 2 and np.all(np.isfinite(top.plan))
   # all modes under CVaR: with one mode asked for, the same problem as the top-mode row
   one = run('gameformer_modes', 1)
-  np.testing.assert_allclose(one.plan, ref.states, rtol=1e-3, atol=1e-2)
+  np.testing.assert_allclose(one.plan, ref.states, rtol=0, atol=tol)
 
 
 def test_joint_stage_keeps_gameformers_own_loss(tiny, gf):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxplan.eval.run import evaluate, rerun_closed_loop
+from tests.helpers import rounding_spread
 
 
 def test_evaluate_writes_tables_csvs_and_figures(tiny, tmp_path):
@@ -233,13 +234,15 @@ def test_risk_families_as_the_closed_loop_source(tiny):
 def test_methods_share_one_compiled_sampler_and_planner(tiny):
   """The rows together compile the sampler once and the planner once per number of predictions
   (M samples: ours; one: dipp, ctrv, oracle), and a row whose glue runs op by op (CTRV, the
-  logged future) gives the Outcome of the method jitted whole (float32 rounding through the
-  tiny config's 3 GN iterations stays far below 1 cm)."""
+  logged future) gives the Outcome of the method jitted whole: the planner's inputs to float32
+  rounding, its plan to 1 cm plus 10x how far the planner moves the plan when its inputs change
+  by rounding (`rounding_spread`: the untrained tiny model's problems amplify it, more on
+  some CPUs' programs than on others')."""
   import jax
   from jaxplan.eval import baselines
   from jaxplan.model import PlanningModel
   cfg = tiny['cfg'].copy_and_resolve_references()
-  cfg.planner.test.step_size = 0.9            # another model: programs of its own, counted here
+  cfg.planner.test.step_size = 0.25           # another model: programs of its own, counted here
   model, _ = PlanningModel.create(cfg, tiny['batch'], jax.random.key(0), abstract=True)
   params, batch, key = tiny['params'], tiny['batch'], jax.random.key(2)
   run = lambda name: baselines.jitted_method(model, baselines.METHODS[name], 3, 2)(params, batch,
@@ -252,7 +255,11 @@ def test_methods_share_one_compiled_sampler_and_planner(tiny):
     assert planner._cache_size() == 2
   whole = jax.jit(lambda p, b, k: baselines.METHODS['ctrv'](model, p, b, k, 3, 2))(params, batch,
                                                                                   key)
-  np.testing.assert_allclose(np.asarray(staged['ctrv'].plan), np.asarray(whole.plan), rtol=1e-3,
-                             atol=1e-2)
+  np.testing.assert_allclose(staged['ctrv'].init, whole.init, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(staged['ctrv'].predictions, whole.predictions, rtol=1e-5, atol=1e-5)
+  from jaxplan.diffusion import states_to_actions
+  actions = states_to_actions(batch.agents[:, None, :, -1], whole.predictions)
+  spread = rounding_spread(lambda a, u: planner(params, batch, a, u).states, (actions, whole.init))
+  np.testing.assert_allclose(staged['ctrv'].plan, whole.plan, rtol=0, atol=1e-2 + 10 * spread)
   np.testing.assert_allclose(np.asarray(staged['ctrv'].init), np.asarray(staged['ours'].init),
                              rtol=1e-5, atol=1e-6)
