@@ -152,6 +152,12 @@ def get_input_config() -> ml_collections.ConfigDict:
   i.scene_seed = 0            # synthetic: training scenes use seeds scene_seed + [0, train_scenes)
   i.val_seed = 1_000_000      # synthetic: validation seeds start here
   i.cache_dir = 'runs/cache'  # synthetic pools are written here once and reused
+  # synthetic: share of the training pool's scenes drawn from the risk families instead of the
+  # default traffic (jaxplan.data.risk: a minority future, of probability p, is dangerous; the
+  # family and p uniform over these; `synthetic.pool_scene`). Validation stays default traffic.
+  i.risk_share = 0.0
+  i.risk_ps = (0.1, 0.3, 0.5)
+  i.risk_families = ('crossing', 'lead_brake', 'pedestrian', 'cut_in')
   i.workers = 2               # processes generating synthetic scenes
   i.shuffle_seed = 0
   # Training batches read ahead by background threads (grain.ReadOptions). grain's own default

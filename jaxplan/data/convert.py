@@ -34,7 +34,7 @@ class ConvertError(RuntimeError):
   """A conversion that cannot start or go on (e.g. an unwritable output folder)."""
 
 
-def _scenes(source, item, skip_corrupt, summary):
+def _scenes(source, item, skip_corrupt, summary, synthetic=None):
   if source != 'synthetic' and os.path.isfile(item) and os.path.getsize(item) == 0:
     summary['skipped'].append(f'{item}: empty file (0 bytes)')
     return
@@ -54,9 +54,9 @@ def _scenes(source, item, skip_corrupt, summary):
     from jaxplan.data.av2 import load_av2
     yield load_av2(item)
   else:
-    from jaxplan.data.synthetic import generate_scene
+    from jaxplan.data.synthetic import pool_scene
     for seed in item:
-      yield generate_scene(seed)
+      yield pool_scene(seed, **(synthetic or {}))
 
 
 def _shard_name(source, item):
@@ -94,8 +94,9 @@ def _write_json(path, obj):
 
 def convert_one(args):
   """Converts one input item into one shard (none if it gave no samples) and writes its record;
-  returns the record (dict: item, scenes, samples, skipped, resumed)."""
-  source, item, out, fcfg, skip_corrupt = args
+  returns the record (dict: item, scenes, samples, skipped, resumed). args: (source, item, out,
+  fcfg, skip_corrupt, synthetic), synthetic the `synthetic.pool_scene` options or None."""
+  source, item, out, fcfg, skip_corrupt, synthetic = args
   path = os.path.join(out, _shard_name(source, item))
   rec_path = _record_path(out, source, item)
   stamp = _stamp(source, item)
@@ -107,7 +108,7 @@ def convert_one(args):
              'resumed': False}
   samples = []
   try:
-    for scene in _scenes(source, item, skip_corrupt, summary):
+    for scene in _scenes(source, item, skip_corrupt, summary, synthetic):
       try:
         s = make_samples(scene, fcfg)
       except ValueError as e:              # e.g. an EV log that matches no lane
@@ -163,12 +164,15 @@ def _raise_exit(signum, frame):
   raise SystemExit(128 + signum)        # unwinds through the pool's with: workers terminated
 
 
-def run(source, items, out, workers=1, skip_corrupt=True, fcfg=None, progress=True):
+def run(source, items, out, workers=1, skip_corrupt=True, fcfg=None, progress=True,
+        synthetic=None):
   """Converts all items; returns the folder's summary (see `folder_summary`) with this run's
-  counts under 'run' (inputs, converted, resumed, scenes and samples converted now)."""
+  counts under 'run' (inputs, converted, resumed, scenes and samples converted now).
+  synthetic: options of `synthetic.pool_scene` (the risk-family mixture) for the synthetic
+  source; None: the default scenes."""
   _check_writable(out)
   fcfg = fcfg or FeatureConfig()        # its defaults are configs/default.py's data section
-  jobs = [(source, it, out, fcfg, skip_corrupt) for it in items]
+  jobs = [(source, it, out, fcfg, skip_corrupt, synthetic) for it in items]
   results = []
   bar = tqdm(total=len(jobs), desc=f'convert {source}', unit='file', disable=not progress)
   if workers <= 1:

@@ -73,8 +73,14 @@ def synthetic_pool(cfg, split: str, progress: bool = True) -> str:
   if n <= 0:
     raise ValueError(f'input.{split}_scenes must be > 0 for the synthetic source, got {n}')
   fcfg = FeatureConfig.from_config(cfg.data)
-  key = json.dumps({'features': repr(fcfg), 'first': first, 'n': n,
-                    'synthetic': dict(cfg.data.synthetic)}, sort_keys=True)
+  mix = None
+  if split == 'train' and inp.get('risk_share', 0.0) > 0:
+    mix = dict(risk_share=float(inp.risk_share), risk_ps=tuple(float(p) for p in inp.risk_ps),
+               risk_families=tuple(inp.risk_families))
+  spec = {'features': repr(fcfg), 'first': first, 'n': n, 'synthetic': dict(cfg.data.synthetic)}
+  if mix:                             # (no key without it: the default pools keep their folder)
+    spec['risk'] = mix
+  key = json.dumps(spec, sort_keys=True)
   out = os.path.join(inp.cache_dir, 'synthetic-' + hashlib.sha1(key.encode()).hexdigest()[:10],
                      split)
   if os.path.exists(os.path.join(out, 'summary.json')):
@@ -83,7 +89,7 @@ def synthetic_pool(cfg, split: str, progress: bool = True) -> str:
   chunk = max(1, -(-n // (4 * max(1, inp.workers))))
   items = [seeds[i:i + chunk] for i in range(0, n, chunk)]
   convert.run('synthetic', items, out, workers=inp.workers, skip_corrupt=False, fcfg=fcfg,
-              progress=progress)
+              progress=progress, synthetic=mix)
   return out
 
 

@@ -139,6 +139,39 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
                      scenario_id=f'synthetic-{lay.name}-{seed}')
 
 
+def pool_choice(seed: int, risk_share: float = 0.0, risk_ps=(0.1, 0.3, 0.5),
+                risk_families=risk.FAMILIES):
+  """What scene `seed` of a training pool is (`pool_scene`): None for the default traffic, or
+  (family, p) of a risk scene. Drawn from the seed's own stream ([seed, 6], which no generator
+  uses): with probability `risk_share` a risk scene, its family and p uniform over
+  `risk_families` and `risk_ps`."""
+  if not 0.0 <= risk_share <= 1.0:
+    raise ValueError(f'synthetic: risk_share must be in [0, 1], got {risk_share}')
+  if risk_share == 0.0:
+    return None
+  if not risk_ps or not risk_families:
+    raise ValueError('synthetic: risk_share > 0 needs risk_ps and risk_families (non-empty), '
+                     f'got {risk_ps!r} and {risk_families!r}')
+  rng = np.random.default_rng([seed, 6])
+  if rng.random() >= risk_share:
+    return None
+  return (str(risk_families[rng.integers(len(risk_families))]),
+          float(risk_ps[rng.integers(len(risk_ps))]))
+
+
+def pool_scene(seed: int, risk_share: float = 0.0, risk_ps=(0.1, 0.3, 0.5),
+               risk_families=risk.FAMILIES) -> Scene:
+  """Scene `seed` of a training pool that mixes the risk families (`jaxplan.data.risk`) in:
+  `generate_scene(seed)`, or the risk scene `pool_choice` draws (risk_share 0: always the
+  former). The risk scenes' windows at "now" teach the predictor futures the default traffic
+  never has (hard braking, a pedestrian stepping out, a cut-in, a crossing vehicle that goes),
+  each with its minority probability p: what planning against M samples with CVaR needs."""
+  choice = pool_choice(seed, risk_share, risk_ps, risk_families)
+  if choice is None:
+    return generate_scene(seed)
+  return risk.generate_risk_scene(choice[0], seed, choice[1])
+
+
 def _write(args):
   seed, out, duration, family, p = args
   if family is None:

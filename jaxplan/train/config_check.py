@@ -1,6 +1,7 @@
 """Checks a training config before anything compiles; errors name the key."""
 import jax
 
+from jaxplan.data.risk import FAMILIES as RISK_FAMILIES
 from jaxplan.model import SolverSettings, predictor_config
 from jaxplan.planner import PlannerConfig
 
@@ -72,6 +73,13 @@ def check_config(config, num_devices: int = None):
     _need(i.val_scenes > 0, 'input.val_scenes', 'must be > 0', i.val_scenes)
     _need(i.val_seed >= i.scene_seed + i.train_scenes or i.val_seed + i.val_scenes <= i.scene_seed,
           'input.val_seed', 'validation seeds overlap the training seeds', i.val_seed)
+    share = i.risk_share
+    _need(0.0 <= share <= 1.0, 'input.risk_share', 'must be in [0, 1]', share)
+    ps, fams = tuple(i.risk_ps), tuple(i.risk_families)
+    _need(len(ps) > 0 and all(0.0 <= p <= 1.0 for p in ps), 'input.risk_ps',
+          'must be a non-empty list of probabilities in [0, 1]', ps)
+    _need(len(fams) > 0 and all(f in RISK_FAMILIES for f in fams), 'input.risk_families',
+          f'must be a non-empty list of risk families (known: {RISK_FAMILIES})', fams)
   else:
     _need(bool(i.train_dir), 'input.train_dir', 'is required when input.source is "shards"',
           i.train_dir)

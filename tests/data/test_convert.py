@@ -119,3 +119,27 @@ def test_sigterm_to_the_parent_stops_its_workers(tmp_path):
   for w in survivors:                                     # never leave them running
     os.kill(w, signal.SIGKILL)
   assert not survivors, 'pool workers outlived their parent'
+
+
+def test_a_risk_mixed_training_pool_holds_the_risk_windows(tmp_path):
+  """input.risk_share 1: every training scene of the pool is its risk scene (`pool_scene`), in a
+  folder of its own; validation stays default traffic."""
+  from jaxplan.data import pipeline, risk
+  from tests.train import tiny_config
+  cfg = tiny_config.get_config()
+  cfg.input.cache_dir = str(tmp_path)
+  cfg.input.train_scenes, cfg.input.workers = 2, 1
+  cfg.input.val_scenes = 1
+  plain = pipeline.synthetic_pool(cfg, 'train', progress=False)
+  plain_val = pipeline.synthetic_pool(cfg, 'val', progress=False)
+  cfg.input.risk_share, cfg.input.risk_ps, cfg.input.risk_families = 1.0, (0.5,), ('lead_brake',)
+  mixed = pipeline.synthetic_pool(cfg, 'train', progress=False)
+  assert mixed != plain
+  assert pipeline.synthetic_pool(cfg, 'val', progress=False) == plain_val
+  fcfg = FeatureConfig.from_config(cfg.data)
+  want = [s for seed in (cfg.input.scene_seed, cfg.input.scene_seed + 1)
+          for s in make_samples(risk.generate_risk_scene('lead_brake', seed, 0.5), fcfg)]
+  src = pipeline.ShardSource(mixed)
+  assert len(src) == len(want)
+  got = sorted(np.asarray(src[i]['agents']).tobytes() for i in range(len(src)))
+  assert got == sorted(np.asarray(w.agents, np.float32).tobytes() for w in want)

@@ -93,3 +93,36 @@ def test_cli_writes_a_family_and_rejects_bad_arguments(tmp_path, capsys):
     risk.generate_risk_scene('nope', 0, 0.3)
   with pytest.raises(ValueError, match=r'p must be in \[0, 1\]'):
     risk.generate_risk_scene('crossing', 0, -0.1)
+
+
+def test_pool_choice_mixes_in_risk_scenes_at_the_share_asked():
+  """Over 2000 seeds, the share of risk scenes and of each family / p is inside its 99.9 %
+  binomial interval; share 0 and 1 are exact, and the choice is a function of the seed."""
+  from jaxplan.data.synthetic import pool_choice
+  n, share, fams, ps = 2000, 0.3, ('lead_brake', 'cut_in'), (0.1, 0.5)
+  picks = [pool_choice(s, share, ps, fams) for s in range(n)]
+  risky = [c for c in picks if c is not None]
+  lo, hi = stats.binom.interval(0.999, n, share)
+  assert lo <= len(risky) <= hi
+  for i, options in ((0, fams), (1, ps)):
+    for o in options:
+      k = sum(c[i] == o for c in risky)
+      lo, hi = stats.binom.interval(0.999, len(risky), 1 / len(options))
+      assert lo <= k <= hi, (o, k)
+  assert picks == [pool_choice(s, share, ps, fams) for s in range(n)]
+  assert all(pool_choice(s, 0.0) is None for s in range(50))
+  assert all(pool_choice(s, 1.0) is not None for s in range(50))
+  for bad in (-0.1, 1.5):
+    with pytest.raises(ValueError, match='risk_share'):
+      pool_choice(0, bad)
+  with pytest.raises(ValueError, match='risk_ps'):
+    pool_choice(0, 0.5, (), fams)
+
+
+def test_pool_scene_is_the_default_scene_or_the_risk_scene_drawn():
+  from jaxplan.data.synthetic import generate_scene, pool_choice, pool_scene
+  np.testing.assert_array_equal(pool_scene(3).tracks, generate_scene(3).tracks)
+  seed = next(s for s in range(100) if pool_choice(s, 0.5, (0.3,), ('cut_in',)) is not None)
+  scene = pool_scene(seed, 0.5, (0.3,), ('cut_in',))
+  assert scene.scenario_id == f'risk-cut_in-p0.3-{seed}'
+  np.testing.assert_array_equal(scene.tracks, risk.generate_risk_scene('cut_in', seed, 0.3).tracks)

@@ -169,7 +169,9 @@ def test_config_errors_name_the_key(tiny):
                           ('planner.test.step_size', 0.0, 'planner.test'),
                           ('predictor.encoder', 'cnn', 'encoder'),
                           ('eval.true_draw_routes', ('kept', 'hidden'), 'true_draw_routes'),
-                          ('train.ev_only', True, 'train.ev_only.*pretrain_steps')):
+                          ('train.ev_only', True, 'train.ev_only.*pretrain_steps'),
+                          ('input.risk_share', 1.5, 'input.risk_share'),
+                          ('input.risk_families', ('crossing', 'u_turn'), 'input.risk_families')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
@@ -177,6 +179,10 @@ def test_config_errors_name_the_key(tiny):
     node[leaf[-1]] = value
     with pytest.raises(ConfigError, match=msg):
       check_config(c, num_devices=1)
+  c = default.get_config()
+  c.input.risk_ps = (0.3, 1.2)
+  with pytest.raises(ConfigError, match='input.risk_ps'):
+    check_config(c, num_devices=1)
   c = default.get_config()
   c.batch_size = 6
   with pytest.raises(ConfigError, match='divisible by the 4 devices'):
