@@ -17,7 +17,12 @@ and every plan is scored against the logged future (future_seed None, an indepen
 the same distribution): collision (oriented boxes), drove into an agent, progress (planned path
 length over the log's), max |acceleration| and max |jerk|. Paired differences against
 `one draw` over the same windows with 95 % t-intervals. No training: the upper bound of what
-CVaR can buy with a perfect predictor (issue #16, item 1; the learned side is still to add).
+CVaR can buy with a perfect predictor (issue #16, item 1). With `--trained RUN[,RUN...]` also
+each trained predictor's rows (`learned cvar`, `learned medoid`: its M samples with CVaR, their
+medoid), planned the same way, and their paired differences (item 4):
+
+  python bench/cvar.py --rows "one draw,cvar 0.1" --trained runs/synthetic,runs/risk \
+      --config configs/synthetic.py,configs/risk.py --labels default,risk
 """
 import argparse
 import dataclasses
@@ -68,10 +73,11 @@ def window(family, seed, p, num_draws, fcfg):
 
 def make_rows(planner_cfg, settings, weights, names=None, learned=None):
   """row name -> jitted fn(batch, draws [B, J, A, T, 5], key) -> metrics dict of [B] arrays
-  (the rows in `names`, default all). learned = (model, params, M): also the trained
-  predictor's rows, its M DDIM samples with CVaR (`learned cvar`, ours) and their medoid
-  (`learned medoid`, DIPP-style), planned exactly like the true-distribution rows (same
-  weights, same zero initial controls: only the futures differ)."""
+  (the rows in `names`, default all). learned = (model, params, M), or {label: (model, params,
+  M)} for several trained runs: also each trained predictor's rows, its M DDIM samples with
+  CVaR (`learned cvar`, ours) and their medoid (`learned medoid`, DIPP-style), named
+  `learned cvar (label)` where a label is given, planned exactly like the true-distribution
+  rows (same weights, same zero initial controls: only the futures differ)."""
   def plan_against(batch, futures, cfg):
     """futures [B, M, A, T, 5] (EV at 0, ignored): the plan [B, T, 4] from zero controls."""
     u0 = jnp.zeros(batch.future.shape[:1] + (batch.future.shape[2], 2))
@@ -109,21 +115,23 @@ def make_rows(planner_cfg, settings, weights, names=None, learned=None):
   rows['one draw'] = row(lambda b, dr, k: dr[:, :1], planner_cfg)
   rows['medoid'] = row(lambda b, dr, k: medoid(b, dr), planner_cfg)
   rows['oracle'] = row(lambda b, dr, k: b.future[:, None], planner_cfg)
-  if learned is not None:
-    model, params, m = learned
-
-    def samples(prm, b, k):
+  if learned is not None and not isinstance(learned, dict):
+    learned = {'': learned}
+  for label, (model, params, m) in (learned or {}).items():
+    def samples(prm, b, k, model=model, m=m):
       """The trained predictor's M joint futures as states [B, M, A, T, 5] (EV frame)."""
       enc = model.net.encode(prm, b)
       return model.net.states(enc, model.net.sample(prm, enc, k, num_samples=m))
 
-    def learned_row(pick):
+    def learned_row(pick, params=params):
       # the parameters enter as an argument (Flax modules cannot close over concrete arrays
       # from outside the trace)
       fn = jax.jit(lambda prm, b, d, k: score(b, plan_against(b, pick(prm, b, k), planner_cfg)))
       return functools.partial(fn, params)
-    rows['learned cvar'] = learned_row(samples)
-    rows['learned medoid'] = learned_row(lambda prm, b, k: medoid(b, samples(prm, b, k)))
+    suffix = f' ({label})' if label else ''
+    rows['learned cvar' + suffix] = learned_row(samples)
+    rows['learned medoid' + suffix] = learned_row(
+        lambda prm, b, k, samples=samples: medoid(b, samples(prm, b, k)))
   unknown = set(names or ()) - set(rows)
   if unknown:
     raise ValueError(f'bench/cvar.py: unknown rows {sorted(unknown)}; known: {list(rows)}')
@@ -238,17 +246,22 @@ def report(out, args, seconds) -> str:
                               (_ci(o[r]['collision'].astype(float) - base) for r in rows
                                if r != 'one draw')])
   lines.append(table(['family', 'p'] + [r for r in rows if r != 'one draw'], t))
-  if 'learned cvar' in rows and 'learned medoid' in rows:
-    lines.append('\n### The learned predictor: `learned cvar` − `learned medoid` (pp, collision; '
-                 'mean ± 95 % interval)\n')
+  suffixes = [r[len('learned cvar'):] for r in rows
+              if r.startswith('learned cvar') and 'learned medoid' + r[len('learned cvar'):] in rows]
+
+  def paired(a, b, what):
+    lines.append(f'\n### {what}: `{a}` − `{b}` (pp, collision; mean ± 95 % interval)\n')
     t = []
     for (f, p), o in out.items():
-      d = {k: o['learned cvar'][k].astype(float) - o['learned medoid'][k].astype(float)
-           for k in ('collision', 'progress')}
+      d = {k: o[a][k].astype(float) - o[b][k].astype(float) for k in ('collision', 'progress')}
       m, h = _ci(d['collision'])
       pm, ph = _ci(d['progress'])
       t.append([f, f'{p:g}', f'{100 * m:+.1f} ± {100 * h:.1f}', f'{pm:+.2f} ± {ph:.2f}'])
     lines.append(table(['family', 'p', 'collision pp', 'progress'], t))
+  for sfx in suffixes:
+    paired('learned cvar' + sfx, 'learned medoid' + sfx, 'The learned predictor' + sfx)
+  if len(suffixes) >= 2:
+    paired('learned cvar' + suffixes[1], 'learned cvar' + suffixes[0], 'Two trained predictors')
   n = len(args.seeds)
   lines.append(f'\nPower: with n = {n} paired windows, a 95 % interval of a paired difference of '
                f'rates has half-width about 1.96 * sqrt(discordant share / n); telling 2 pp from 0 '
@@ -271,9 +284,12 @@ def main(argv=None):
                   help='processes generating the scenes')
   ap.add_argument('--rows', default=None, help='comma-separated subset of the rows')
   ap.add_argument('--trained', default=None,
-                  help='a train.py workdir: add its predictor\'s rows (learned cvar / medoid)')
+                  help='train.py workdirs, comma-separated: add their predictors\' rows (learned '
+                  'cvar / medoid; named by --labels where more than one)')
   ap.add_argument('--config', default='configs/synthetic.py',
-                  help='the config the --trained run was trained with')
+                  help='the config the --trained runs were trained with (one, or one per run)')
+  ap.add_argument('--labels', default=None,
+                  help='names of the --trained runs in the rows (default: their folder names)')
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'cvar.md'))
   args = ap.parse_args(argv)
   families = [f for f in args.families.split(',') if f]
@@ -289,9 +305,20 @@ def main(argv=None):
     from jaxplan.cli import load_config
     from jaxplan.data import pipeline
     from jaxplan.train.checkpoint import load_trained
-    tcfg = load_config(args.config)
-    model, params, _ = load_trained(tcfg, args.trained, pipeline.make_source(tcfg, 'train'))
-    learned = (model, params, tcfg.eval.num_samples)
+    runs = args.trained.split(',')
+    configs = args.config.split(',')
+    if len(configs) not in (1, len(runs)):
+      ap.error(f'--config: one config, or one per --trained run ({len(runs)}), got {len(configs)}')
+    labels = (args.labels.split(',') if args.labels else
+              [os.path.basename(os.path.normpath(r)) for r in runs] if len(runs) > 1 else [''])
+    if len(labels) != len(runs):
+      ap.error(f'--labels: one per --trained run ({len(runs)}), got {len(labels)}')
+    learned = {}
+    for run_dir, spec, label in zip(runs, configs * len(runs) if len(configs) == 1 else configs,
+                                    labels):
+      tcfg = load_config(spec)
+      model, params, _ = load_trained(tcfg, run_dir, pipeline.make_source(tcfg, 'train'))
+      learned[label] = (model, params, tcfg.eval.num_samples)
   t0 = time.time()
   out = run(families, ps, args.seeds, args.draws, args.batch_size, config,
             args.rows.split(',') if args.rows else None, args.workers, learned=learned)

@@ -2,6 +2,8 @@
 future brakes (p = 1) and two where none does (p = 0), planned against one true draw and
 against the log. (One dangerous draw is not enough: its lead brakes at another moment and
 strength than the log's, and a plan for it drove into the log's in one of the two windows.)"""
+import pytest
+
 from bench import cvar
 
 
@@ -61,3 +63,24 @@ def test_learned_rows_plan_against_the_predictors_samples():
     for k in ('collision', 'into'):
       np.testing.assert_array_equal(o[row][k], o['oracle'][k], err_msg=(row, k))
     np.testing.assert_allclose(o[row]['progress'], o['oracle']['progress'], rtol=1e-3)
+  # several trained runs: rows named by label, each planned against its own predictor
+  two = cvar.run(['lead_brake'], [1.0], [100000, 100001], 2, 2, default.get_config(),
+                 progress=False, rows=('one draw', 'learned cvar (a)', 'learned medoid (a)',
+                                       'learned cvar (b)', 'learned medoid (b)'),
+                 learned={'a': (model, None, 3), 'b': (model, None, 1)})
+  o2 = two[('lead_brake', 1.0)]
+  np.testing.assert_array_equal(o2['learned cvar (a)']['collision'], o['learned cvar']['collision'])
+  text = cvar.report(two, types.SimpleNamespace(seeds=[100000, 100001], draws=2,
+                                                safety='circles'), 1.0)
+  assert '`learned cvar (a)` − `learned medoid (a)`' in text
+  assert '`learned cvar (b)` − `learned cvar (a)`' in text
+
+
+def test_several_trained_runs_need_matching_configs_and_labels(tmp_path, capsys):
+  for extra, msg in ((['--config', 'a.py,b.py,c.py'], '--config'),
+                     (['--labels', 'one'], '--labels')):
+    with pytest.raises(SystemExit) as e:
+      cvar.main(['--trained', f'{tmp_path}/r1,{tmp_path}/r2', *extra, '--out',
+                 str(tmp_path / 'x.md')])
+    assert e.value.code == 2 and msg in capsys.readouterr().err
+  assert not (tmp_path / 'x.md').exists()
