@@ -29,6 +29,7 @@ import dataclasses
 import functools
 import multiprocessing as mp
 import os
+import re
 import sys
 import time
 
@@ -40,7 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from bench.common import header, table, write  # noqa: E402
+from bench.common import across_seeds, header, table, write  # noqa: E402
 from configs import default as default_config  # noqa: E402
 from jaxplan.batch import collate  # noqa: E402
 from jaxplan.data import risk  # noqa: E402
@@ -215,6 +216,49 @@ def figure(out, path):
   plt.close(fig)
 
 
+def seed_summary(out, rows) -> list:
+  """Markdown lines over the seeds of trained runs labelled NAME_sK (`--labels`): per family and
+  p, each NAME's learned cvar / medoid collision rate as mean ± t-interval over its seeds, and,
+  where two NAMEs share their seeds, the second's learned cvar minus the first's (each seed's
+  difference of rates over the same windows, then across seeds). [] with fewer than 2 seeds."""
+  groups = {}
+  for r in rows:
+    m = re.fullmatch(r'learned cvar \((.+)_s(\d+)\)', r)
+    if m and f'learned medoid ({m.group(1)}_s{m.group(2)})' in rows:
+      groups.setdefault(m.group(1), []).append(m.group(2))
+  groups = {k: v for k, v in groups.items() if len(v) >= 2}
+  if not groups:
+    return []
+  rate = lambda o, row: 100 * float(np.mean(o[row]['collision']))
+  head, t = ['family', 'p'], []
+  for name, seeds in groups.items():
+    head += [f'learned cvar ({name}, {len(seeds)} seeds)', f'learned medoid ({name})']
+  for (f, p), o in out.items():
+    cells = [f, f'{p:g}']
+    for name, seeds in groups.items():
+      for kind in ('cvar', 'medoid'):
+        m, h, _ = across_seeds([rate(o, f'learned {kind} ({name}_s{k})') for k in seeds])
+        cells.append(f'{m:.1f} ± {h:.1f}')
+    t.append(cells)
+  lines = ['\n### Trained runs over their seeds: collision % (mean ± 95 % t-interval over the '
+           'seeds\' rates)\n', table(head, t)]
+  names = list(groups)
+  if len(names) >= 2 and groups[names[0]] == groups[names[1]]:
+    a, b = names[1], names[0]
+    t = []
+    for (f, p), o in out.items():
+      cells = [f, f'{p:g}']
+      for kind in ('cvar', 'medoid'):
+        m, h, _ = across_seeds([rate(o, f'learned {kind} ({a}_s{k})')
+                                - rate(o, f'learned {kind} ({b}_s{k})') for k in groups[a]])
+        cells.append(f'{m:+.1f} ± {h:.1f}')
+      t.append(cells)
+    lines += [f'\n### `{a}` − `{b}` over {len(groups[a])} seeds (pp, collision; mean ± 95 % '
+              't-interval over the seeds\' differences)\n',
+              table(['family', 'p', 'learned cvar', 'learned medoid'], t)]
+  return lines
+
+
 def report(out, args, seconds) -> str:
   rows = [r for r in next(iter(out.values())) if not r.startswith('_')]
   lines = [header('CVaR on the risk suite against the true distribution'),
@@ -262,6 +306,7 @@ def report(out, args, seconds) -> str:
     paired('learned cvar' + sfx, 'learned medoid' + sfx, 'The learned predictor' + sfx)
   if len(suffixes) >= 2:
     paired('learned cvar' + suffixes[1], 'learned cvar' + suffixes[0], 'Two trained predictors')
+  lines.extend(seed_summary(out, rows))
   n = len(args.seeds)
   lines.append(f'\nPower: with n = {n} paired windows, a 95 % interval of a paired difference of '
                f'rates has half-width about 1.96 * sqrt(discordant share / n); telling 2 pp from 0 '

@@ -84,3 +84,20 @@ def test_several_trained_runs_need_matching_configs_and_labels(tmp_path, capsys)
                  str(tmp_path / 'x.md')])
     assert e.value.code == 2 and msg in capsys.readouterr().err
   assert not (tmp_path / 'x.md').exists()
+
+
+def test_seed_summary_averages_the_seeds_rates_and_their_paired_differences():
+  """Hand case: two recipes x two seeds, 4 windows; rates 25 / 75 % (a) and 0 / 50 % (b)."""
+  import numpy as np
+  hit = lambda *x: {'collision': np.array(x, bool)}
+  o = {'learned cvar (a_s0)': hit(1, 0, 0, 0), 'learned medoid (a_s0)': hit(1, 1, 0, 0),
+       'learned cvar (a_s1)': hit(1, 1, 1, 0), 'learned medoid (a_s1)': hit(1, 1, 1, 1),
+       'learned cvar (b_s0)': hit(0, 0, 0, 0), 'learned medoid (b_s0)': hit(1, 0, 0, 0),
+       'learned cvar (b_s1)': hit(1, 1, 0, 0), 'learned medoid (b_s1)': hit(1, 1, 1, 0)}
+  text = '\n'.join(cvar.seed_summary({('cut_in', 0.3): o}, list(o)))
+  # a: cvar 25 / 75 % -> 50 ± t(0.975, 1) * std / sqrt(2) = 12.706 * 25 = 317.65; medoid 50 /
+  # 100; b: 0 / 50 and 25 / 75; b - a: -25 in both seeds -> -25 ± 0
+  assert '| cut_in | 0.3 | 50.0 ± 317.6 | 75.0 ± 317.6 | 25.0 ± 317.6 | 50.0 ± 317.6 |' in text
+  assert '`b` − `a` over 2 seeds' in text
+  assert '| cut_in | 0.3 | -25.0 ± 0.0 | -25.0 ± 0.0 |' in text
+  assert cvar.seed_summary({('cut_in', 0.3): o}, ['learned cvar (a_s0)']) == []
