@@ -218,8 +218,8 @@ def figure(out, path):
 
 def seed_summary(out, rows) -> list:
   """Markdown lines over the seeds of trained runs labelled NAME_sK (`--labels`): per family and
-  p, each NAME's learned cvar / medoid collision rate as mean ± t-interval over its seeds, and,
-  where two NAMEs share their seeds, the second's learned cvar minus the first's (each seed's
+  p, each NAME's learned cvar / medoid collision rate as mean ± t-interval over its seeds, and
+  every later NAME's rates minus the first NAME's over the seeds both have (each seed's
   difference of rates over the same windows, then across seeds). [] with fewer than 2 seeds."""
   groups = {}
   for r in rows:
@@ -243,17 +243,19 @@ def seed_summary(out, rows) -> list:
   lines = ['\n### Trained runs over their seeds: collision % (mean ± 95 % t-interval over the '
            'seeds\' rates)\n', table(head, t)]
   names = list(groups)
-  if len(names) >= 2 and groups[names[0]] == groups[names[1]]:
-    a, b = names[1], names[0]
+  for a, b in ((a, names[0]) for a in names[1:]):
+    common = [k for k in groups[a] if k in groups[b]]
+    if len(common) < 2:
+      continue
     t = []
     for (f, p), o in out.items():
       cells = [f, f'{p:g}']
       for kind in ('cvar', 'medoid'):
         m, h, _ = across_seeds([rate(o, f'learned {kind} ({a}_s{k})')
-                                - rate(o, f'learned {kind} ({b}_s{k})') for k in groups[a]])
+                                - rate(o, f'learned {kind} ({b}_s{k})') for k in common])
         cells.append(f'{m:+.1f} ± {h:.1f}')
       t.append(cells)
-    lines += [f'\n### `{a}` − `{b}` over {len(groups[a])} seeds (pp, collision; mean ± 95 % '
+    lines += [f'\n### `{a}` − `{b}` over {len(common)} seeds (pp, collision; mean ± 95 % '
               't-interval over the seeds\' differences)\n',
               table(['family', 'p', 'learned cvar', 'learned medoid'], t)]
   return lines
@@ -316,6 +318,17 @@ def report(out, args, seconds) -> str:
   return '\n'.join(lines)
 
 
+def run_seed(run_dir: str, default: int) -> int:
+  """The seed a train.py run was trained with (its config.json; `default` without one): the
+  runs of one config with --config.seed K load with that config."""
+  import json
+  path = os.path.join(run_dir, 'config.json')
+  if not os.path.exists(path):
+    return default
+  with open(path) as f:
+    return int(json.load(f).get('seed', default))
+
+
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   ap.add_argument('--families', default=','.join(risk.FAMILIES))
@@ -362,6 +375,7 @@ def main(argv=None):
     for run_dir, spec, label in zip(runs, configs * len(runs) if len(configs) == 1 else configs,
                                     labels):
       tcfg = load_config(spec)
+      tcfg.seed = run_seed(run_dir, tcfg.seed)
       model, params, _ = load_trained(tcfg, run_dir, pipeline.make_source(tcfg, 'train'))
       learned[label] = (model, params, tcfg.eval.num_samples)
   t0 = time.time()

@@ -101,3 +101,10 @@ def test_seed_summary_averages_the_seeds_rates_and_their_paired_differences():
   assert '`b` − `a` over 2 seeds' in text
   assert '| cut_in | 0.3 | -25.0 ± 0.0 | -25.0 ± 0.0 |' in text
   assert cvar.seed_summary({('cut_in', 0.3): o}, ['learned cvar (a_s0)']) == []
+
+
+def test_a_trained_run_loads_with_its_own_seed(tmp_path):
+  import json
+  (tmp_path / 'config.json').write_text(json.dumps({'seed': 2, 'batch_size': 4}))
+  assert cvar.run_seed(str(tmp_path), 0) == 2
+  assert cvar.run_seed(str(tmp_path / 'elsewhere'), 5) == 5
