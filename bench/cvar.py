@@ -190,29 +190,43 @@ def _ci(x):
                                    / np.sqrt(len(x)))
 
 
+def _seeded(row):
+  """(recipe row, seed) of a learned row labelled NAME_sK ('learned cvar (risk)', '1'), else
+  (row, None)."""
+  m = re.fullmatch(r'(learned \w+) \((.+)_s(\d+)\)', row)
+  return (f'{m.group(1)} ({m.group(2)})', m.group(3)) if m else (row, None)
+
+
 def figure(out, path):
-  """Collision rate and progress against p, one panel per family, one line per row."""
+  """Collision rate and progress against p, one panel per family, one line per row (the rows of
+  trained runs labelled NAME_sK: one line per NAME, the mean over its seeds, dashed)."""
   import matplotlib
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt
   families = list(dict.fromkeys(f for f, _ in out))
-  rows = [r for r in next(iter(out.values())) if not r.startswith('_')]
+  lines = {}
+  for r in (r for r in next(iter(out.values())) if not r.startswith('_')):
+    lines.setdefault(_seeded(r)[0], []).append(r)
   fig, axes = plt.subplots(2, len(families), figsize=(3.2 * len(families), 5.6), squeeze=False,
                            sharex=True)
   for j, fam in enumerate(families):
     ps = sorted(p for f, p in out if f == fam)
-    for r in rows:
+    colors = plt.get_cmap('tab10' if len(lines) <= 10 else 'tab20')
+    for k, (name, members) in enumerate(lines.items()):
+      style = '--' if name.startswith('learned') else '-'
       for i, (metric, scale) in enumerate((('collision', 100), ('progress', 1))):
-        axes[i, j].plot(ps, [scale * np.mean(out[(fam, p)][r][metric]) for p in ps], 'o-',
-                        label=r, lw=1.5, ms=4)
+        axes[i, j].plot(ps, [scale * np.mean([np.mean(out[(fam, p)][r][metric]) for r in members])
+                             for p in ps], 'o' + style, label=name, lw=1.5, ms=4,
+                        color=colors(k % colors.N))
     axes[0, j].set_title(fam)
     axes[1, j].set_xlabel('p (dangerous mode)')
   axes[0, 0].set_ylabel('collision % (vs the log)')
   axes[1, 0].set_ylabel('progress (of the log)')
-  axes[0, -1].legend(fontsize=7)
+  handles, labels = axes[0, 0].get_legend_handles_labels()
+  fig.legend(handles, labels, loc='center left', bbox_to_anchor=(1.0, 0.5), fontsize=8)
   fig.tight_layout()
   os.makedirs(os.path.dirname(path), exist_ok=True)
-  fig.savefig(path, dpi=110)
+  fig.savefig(path, dpi=110, bbox_inches='tight')
   plt.close(fig)
 
 
@@ -349,7 +363,18 @@ def main(argv=None):
   ap.add_argument('--labels', default=None,
                   help='names of the --trained runs in the rows (default: their folder names)')
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'cvar.md'))
+  ap.add_argument('--save', default=None,
+                  help='also pickle the per-window results (and the run\'s settings) here')
+  ap.add_argument('--report_from', default=None,
+                  help='a --save file: write the report and figure from it, run nothing')
   args = ap.parse_args(argv)
+  if args.report_from:
+    import pickle
+    with open(args.report_from, 'rb') as f:
+      saved = pickle.load(f)
+    args.seeds, args.draws, args.safety = saved['seeds'], saved['draws'], saved['safety']
+    _write_report(saved['out'], args, saved['seconds'])
+    return saved['out']
   families = [f for f in args.families.split(',') if f]
   for f in families:
     if f not in risk.FAMILIES:
@@ -381,13 +406,23 @@ def main(argv=None):
   t0 = time.time()
   out = run(families, ps, args.seeds, args.draws, args.batch_size, config,
             args.rows.split(',') if args.rows else None, args.workers, learned=learned)
-  text = report(out, args, time.time() - t0)
+  seconds = time.time() - t0
+  if args.save:
+    import pickle
+    with open(args.save, 'wb') as f:
+      pickle.dump(dict(out=out, seeds=args.seeds, draws=args.draws, safety=args.safety,
+                       seconds=seconds), f)
+  _write_report(out, args, seconds)
+  return out
+
+
+def _write_report(out, args, seconds):
+  text = report(out, args, seconds)
   fig = os.path.join(os.path.dirname(args.out), 'cvar', 'cvar_vs_p.png')
   figure(out, fig)
   rel = os.path.relpath(fig, os.path.dirname(args.out))
   text += f'\n![collision and progress against p]({rel})\n'
   write(args.out, text)
-  return out
 
 
 if __name__ == '__main__':

@@ -10,7 +10,7 @@ from bench import cvar
 def test_cvar_bench_plans_against_true_draws_and_avoids_a_braking_lead_it_sees(tmp_path):
   out = cvar.main(['--seeds', '2', '--draws', '2', '--families', 'lead_brake', '--ps', '0,1',
                    '--batch_size', '2', '--workers', '1', '--rows', 'one draw,oracle', '--out',
-                   str(tmp_path / 'cvar.md')])
+                   str(tmp_path / 'cvar.md'), '--save', str(tmp_path / 'out.pkl')])
   assert not out[('lead_brake', 0.0)]['_dangerous'].any()
   assert out[('lead_brake', 1.0)]['_dangerous'].all()
   assert out[('lead_brake', 1.0)]['_draw_dangerous'].all()
@@ -28,6 +28,12 @@ def test_cvar_bench_plans_against_true_draws_and_avoids_a_braking_lead_it_sees(t
                  '| lead_brake | 1 |', 'Paired difference from `one draw`', 'Power:'):
     assert needle in text, needle
   assert (tmp_path / 'cvar' / 'cvar_vs_p.png').stat().st_size > 5000
+  # the saved results give the same report, without running anything
+  again = cvar.main(['--report_from', str(tmp_path / 'out.pkl'), '--out',
+                     str(tmp_path / 'again.md')])
+  assert again.keys() == out.keys()
+  body = lambda t: t.split('\n', 5)[5]                  # after the header (command, date, commit)
+  assert body((tmp_path / 'again.md').read_text()) == body(text)
 
 
 class _LogPredictor:
@@ -108,3 +114,9 @@ def test_a_trained_run_loads_with_its_own_seed(tmp_path):
   (tmp_path / 'config.json').write_text(json.dumps({'seed': 2, 'batch_size': 4}))
   assert cvar.run_seed(str(tmp_path), 0) == 2
   assert cvar.run_seed(str(tmp_path / 'elsewhere'), 5) == 5
+
+
+def test_seeded_rows_are_one_line_of_the_figure():
+  assert cvar._seeded('learned cvar (risk_pre_s2)') == ('learned cvar (risk_pre)', '2')
+  assert cvar._seeded('learned medoid (a)') == ('learned medoid (a)', None)
+  assert cvar._seeded('cvar 0.1') == ('cvar 0.1', None)
