@@ -27,8 +27,10 @@ medoid), planned the same way, and their paired differences (item 4):
 import argparse
 import dataclasses
 import functools
+import json
 import multiprocessing as mp
 import os
+import pickle
 import re
 import sys
 import time
@@ -237,9 +239,10 @@ def seed_summary(out, rows) -> list:
   difference of rates over the same windows, then across seeds). [] with fewer than 2 seeds."""
   groups = {}
   for r in rows:
-    m = re.fullmatch(r'learned cvar \((.+)_s(\d+)\)', r)
-    if m and f'learned medoid ({m.group(1)}_s{m.group(2)})' in rows:
-      groups.setdefault(m.group(1), []).append(m.group(2))
+    recipe, seed = _seeded(r)
+    if seed is not None and recipe.startswith('learned cvar (') \
+        and r.replace('learned cvar', 'learned medoid', 1) in rows:
+      groups.setdefault(recipe[len('learned cvar ('):-1], []).append(seed)
   groups = {k: v for k, v in groups.items() if len(v) >= 2}
   if not groups:
     return []
@@ -335,7 +338,6 @@ def report(out, args, seconds) -> str:
 def run_seed(run_dir: str, default: int) -> int:
   """The seed a train.py run was trained with (its config.json; `default` without one): the
   runs of one config with --config.seed K load with that config."""
-  import json
   path = os.path.join(run_dir, 'config.json')
   if not os.path.exists(path):
     return default
@@ -369,7 +371,6 @@ def main(argv=None):
                   help='a --save file: write the report and figure from it, run nothing')
   args = ap.parse_args(argv)
   if args.report_from:
-    import pickle
     with open(args.report_from, 'rb') as f:
       saved = pickle.load(f)
     args.seeds, args.draws, args.safety = saved['seeds'], saved['draws'], saved['safety']
@@ -408,7 +409,6 @@ def main(argv=None):
             args.rows.split(',') if args.rows else None, args.workers, learned=learned)
   seconds = time.time() - t0
   if args.save:
-    import pickle
     with open(args.save, 'wb') as f:
       pickle.dump(dict(out=out, seeds=args.seeds, draws=args.draws, safety=args.safety,
                        seconds=seconds), f)
