@@ -20,10 +20,11 @@ os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.5')
 # (xla_cpu_use_fusion_emitters=false) halve the compile time again (the tiny joint step's
 # gradient: 29 -> 16 s on a 2-core Xeon; the suite 25 -> 17 min) and run ~1.4x slower; same
 # HLO, and the float32 tests agree within their tolerances. Not in float64 to rounding: the
-# 4-device float64 train step of tests/train/multidevice_check.py then differs from the
-# single-device one by 5e-5 in the planner cost (3e-8 with the fusion emitters), as it does with
-# the YNN fusions off (jaxplan/xla_env.py); not understood yet, so that check runs with
-# PRECISE_XLA_FLAGS. Subprocesses inherit the flags (tests.helpers.subprocess_env); the few
+# 4-device float64 train step of tests/train/multidevice_check.py (the Frenet gap model) then
+# differs from the single-device one by 5e-5 to 3e-4 in the planner cost (3e-8 with the fusion
+# emitters), as it does with the YNN fusions off (jaxplan/xla_env.py): a discrete choice of the
+# Frenet term flips (the circles model agrees to 1e-7 under either flag set), so that check runs
+# with PRECISE_XLA_FLAGS. Subprocesses inherit the flags (tests.helpers.subprocess_env); the few
 # runtime-bound tests compile with neither (tests.helpers.jit_for_runtime).
 from jaxplan import xla_env  # noqa: E402  (imports no jax)
 PRECISE_XLA_FLAGS = '--xla_backend_optimization_level=0'
