@@ -72,11 +72,12 @@ def header(title: str) -> str:
           f'- date: {datetime.date.today().isoformat()}, commit {rev}\n\n')
 
 
-CODE_PATHS = ('jaxplan', 'configs', 'bench', 'train.py', 'evaluate.py', 'main.py')
+CODE_PATHS = ('jaxplan', 'configs', 'bench', 'train.py', 'evaluate.py', 'main.py',
+              ':(exclude)bench/results')   # git pathspecs; the results are outputs, not code
 
 
-def _git(*args) -> str:
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+def _git(*args, root=None) -> str:
+  root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   try:
     return subprocess.run(['git', *args], capture_output=True, text=True, check=False,
                           cwd=root).stdout.strip()
@@ -84,16 +85,18 @@ def _git(*args) -> str:
     return ''
 
 
-def code_version() -> str:
+def code_version(root=None) -> str:
   """The commit of the code behind a result: the last commit touching CODE_PATHS, with
   '+dirty-<hash of the uncommitted changes>' when they have any (then nothing made by another
-  working tree matches it). 'unknown' outside a git checkout."""
-  commit = _git('log', '-1', '--format=%H', '--', *CODE_PATHS)
+  working tree matches it). 'unknown' outside a git checkout. root: the checkout (default:
+  this one). Results written under bench/results are not code: writing them neither makes the
+  tree dirty nor, once committed, changes the version."""
+  commit = _git('log', '-1', '--format=%H', '--', *CODE_PATHS, root=root)
   if not commit:
     return 'unknown'
-  changes = _git('status', '--porcelain', '--', *CODE_PATHS)
+  changes = _git('status', '--porcelain', '--', *CODE_PATHS, root=root)
   if changes:
-    diff = _git('diff', 'HEAD', '--', *CODE_PATHS) + changes
+    diff = _git('diff', 'HEAD', '--', *CODE_PATHS, root=root) + changes
     return f'{commit[:12]}+dirty-{hashlib.sha1(diff.encode()).hexdigest()[:8]}'
   return commit[:12]
 
