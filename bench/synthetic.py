@@ -60,8 +60,10 @@ RECIPES = {'default': {},
 # What the numbers of this command are still known to get wrong (the planner, predictor and CVaR
 # issues of this wave); each fix removes its line.
 KNOWN_DEFECTS = (
-    'the joint stage collapses the M samples (diversity 2 m -> 0.2 m), and the predictor is not '
-    'clearly better than constant velocity (predictor issue).',
+    'the M samples are over-spread against the true future (diversity ratio 1.8, precision 0.45, '
+    'coverage 0.65 against re-drawn routes: bench/results/predictor_quality.md), the predictor is '
+    'at 0.65x of CTRV\'s minADE, not the predictor issue\'s 0.4x, and the closed loop has 12 '
+    'scenes per seed (intervals of 10-25 pp).',
 )
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',
                     'shared', 'data', 'real')
