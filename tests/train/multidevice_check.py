@@ -35,15 +35,15 @@ def main(cache_dir):
   cfg = tiny_config.get_config()
   cfg.input.cache_dir = cache_dir
   cfg.batch_size = 4
-  # The paper's gap model. Measured at 7324a9f on a 2-core Xeon (AVX-512), cost / parameter
-  # difference as a fraction of the update: 'frenet' 1.6e-8 / 6.7e-7 under PRECISE_XLA_FLAGS but
-  # 2.7e-4 / 3.2e-4 under the suite's loop emitters (tests/conftest.py), so a discrete choice of
-  # the Frenet term (the corridor band or the route projection) flips between two float64
-  # evaluations that only order operations differently; 'circles' (the configs' default, since
-  # its search became a single max over integer keys) 1.2e-7 / 8.5e-7 under both flag sets
-  # (before that, at 77311e2 on an AMD EPYC: 9e-6 / 1.1e-4). It stays 'frenet' under
-  # PRECISE_XLA_FLAGS, the combination measured on both CPUs; the sharding itself is the same for
-  # either model: the planner runs per scene under the batch's sharding.
+  # The paper's gap model. Measured at 7324a9f on a 2-core Xeon (AVX-512), absolute cost
+  # difference / parameter difference as a fraction of the update: 'frenet' 1.6e-8 / 6.7e-7
+  # under PRECISE_XLA_FLAGS but 2.7e-4 / 3.2e-4 under the suite's loop emitters
+  # (tests/conftest.py), so a discrete choice of the Frenet term (the corridor band or the route
+  # projection) flips between two float64 evaluations that only order operations differently;
+  # 'circles' (the configs' default) 1.2e-7 / 8.5e-7 under both flag sets (at 77311e2 on an AMD
+  # EPYC: 9e-6 / 1.1e-4). It stays 'frenet' under PRECISE_XLA_FLAGS, the combination measured on
+  # both CPUs; the sharding itself is the same for either model: the planner runs per scene
+  # under the batch's sharding.
   cfg.planner.safety = 'frenet'
   src = pipeline.make_source(cfg, 'train', progress=False)
   arrays = _f64(pipeline.stack([src[i % len(src)] for i in range(4)]))
