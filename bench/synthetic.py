@@ -25,6 +25,7 @@ from bench.common import across_seeds, code_version, config_hash, fmt, header  #
 from configs import gameformer, synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
+from jaxplan.scene import VALID  # noqa: E402
 from jaxplan.train.loop import train_and_evaluate  # noqa: E402
 
 ALL = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'swap_weights', 'oracle', 'm5',
@@ -361,7 +362,11 @@ def main():
   ap.add_argument('--no_gameformer', action='store_true',
                   help='skip the GameFormer baseline runs (one per seed)')
   ap.add_argument('--progress', action='store_true')
+  ap.add_argument('--real_only', action='store_true',
+                  help='only the real-data anecdotes, with the trained runs in --workdir')
   args = ap.parse_args()
+  if args.real_only:
+    return real_only(args)
   seeds = [int(s) for s in args.seeds.split(',')]
   recipes = args.recipes.split(',')
   t_start = time.perf_counter()
@@ -523,42 +528,120 @@ def _eps(wd, kind, name):
     return json.load(f)
 
 
+REAL_METHODS = ('ours', 'dipp')   # the seed run's methods on the real samples (+ GameFormer's)
+
+
+def _real_items():
+  """(source, the raw inputs of the shared real samples: WOMD TFRecord files / AV2 scenario
+  directories)."""
+  av2 = os.path.join(REAL, 'av2')
+  return (('womd', [os.path.join(REAL, 'waymo', 'motion_data_one_scenario.tfrecord')]),
+          ('av2', [os.path.join(av2, d) for d in sorted(os.listdir(av2))
+                   if os.path.isdir(os.path.join(av2, d))]))
+
+
+def _real_runs(args, cfg0, seed):
+  """(label, config, workdir, {table row: method}) of the trained runs shown on real data: the
+  seed run (ours, DIPP-style) and, where it was trained, the same seed's GameFormer run."""
+  runs = [('ours', cfg0, os.path.join(args.workdir, f'seed{seed}'),
+           {m: m for m in REAL_METHODS})]
+  gwd = os.path.join(args.workdir, 'gameformer', f'seed{seed}')
+  if not args.no_gameformer and os.path.isdir(os.path.join(gwd, 'checkpoints')):
+    runs.append(('gameformer', gameformer_config(args.size, seed), gwd,
+                 {r: m for r, m in GAMEFORMER_ROWS.items() if m != 'il'}))
+  return runs
+
+
 def _real(args, cfg0, seed):
-  """Converts the real samples and runs the seed model open loop on them (anecdotes)."""
+  """Runs the seed's trained models on the shared real samples (anecdotes): open loop on the
+  converted windows, and closed loop (log replay and reactive agents) on the raw scenarios
+  through evaluate.py's real-scene path (`eval.closed_loop.source` womd / av2)."""
   from jaxplan.data import convert
   from jaxplan.data.features import FeatureConfig
-  text = '## Real data (anecdotes: one WOMD and one AV2 scenario, model trained on synthetic)\n\n'
+  text = ('## Real data (anecdotes: one WOMD and one AV2 scenario, models trained on '
+          'synthetic)\n\n')
   if not os.path.isdir(REAL):
     return text + f'Skipped: {REAL} is absent.\n'
   fcfg = FeatureConfig.from_config(cfg0.data)
-  wd = os.path.join(args.workdir, f'seed{seed}')
-  text += '| source | windows | method | collision % | off-route % | L2@5s m | minADE m |\n'
-  text += '|---|---|---|---|---|---|---|\n'
-  for source, items in (('womd', [os.path.join(REAL, 'waymo', 'motion_data_one_scenario.tfrecord')]),
-                        ('av2', [os.path.join(REAL, 'av2', d) for d in sorted(os.listdir(
-                            os.path.join(REAL, 'av2'))) if os.path.isdir(os.path.join(REAL, 'av2', d))])):
+  runs = _real_runs(args, cfg0, seed)
+  text += (f'Seed {seed}\'s runs: ' + ', '.join(f'`{os.path.relpath(wd, args.workdir)}` '
+                                                f'({", ".join(rows)})'
+                                                for _, _, wd, rows in runs) + '.\n\n')
+  opened = '| source | windows | method | collision % | off-route % | L2@5s m | minADE m |\n'
+  opened += '|---|---|---|---|---|---|---|\n'
+  closed = ('| source | agents | method | steps | status | drove into | progress m | '
+            'log progress m | min speed m/s | L2@5s m | agents checked |\n'
+            '|---|---|---|---|---|---|---|---|---|---|---|\n')
+  for source, items in _real_items():
     out = os.path.join(args.workdir, 'real', source)
     shutil.rmtree(out, ignore_errors=True)       # convert resumes: a fresh run counts them all
     summary = convert.run(source, items, out, fcfg=fcfg, progress=False)
-    if not summary['samples']:
-      text += f'| {source} | 0 | – | – | – | – | – |\n'
-      continue
-    c = cfg0.copy_and_resolve_references()
-    c.input.source = 'shards'
-    c.input.val_dir = out
-    c.input.train_dir = out
-    c.eval.figures = min(3, summary['samples'])
-    res = evaluate(c, wd, ('ours', 'dipp'), closed_loop=False,
-                   out=os.path.join(args.workdir, 'real', source + '_eval'), progress=False)
-    for name, ci in res['open_loop'].items():
-      text += (f"| {source} | {summary['samples']} | {name} | {ci['collision'][0] * 100:.0f} | "
-               f"{ci['off_route'][0] * 100:.0f} | {ci['plan_l2_5s'][0]:.2f} | "
-               f"{ci['min_ade'][0]:.2f} |\n")
-    fig = res['figures'][0]
-    dst = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic',
-                       f'real_{source}_scenarios.png')
-    shutil.copy(fig, dst)
-  return text
+    for label, cfg, wd, rows in runs:
+      c = cfg.copy_and_resolve_references()
+      c.input.source = 'shards'
+      c.input.val_dir = out
+      c.input.train_dir = out
+      c.eval.figures = min(3, summary['samples']) if label == 'ours' else 0
+      cl_cfg = c.eval.closed_loop
+      cl_cfg.source, cl_cfg.input, cl_cfg.gifs = source, items[0], 0
+      cl_cfg.ablations = cl_cfg.reactive = tuple(rows.values())
+      ev_out = os.path.join(args.workdir, 'real', f'{source}_{label}_eval')
+      res = evaluate(c, wd, tuple(rows.values()), closed_loop=True, out=ev_out,
+                     progress=False, open_loop=summary['samples'] > 0)
+      for row, method in rows.items():
+        ci = res['open_loop'].get(method)
+        if ci is not None:
+          opened += (f"| {source} | {summary['samples']} | {row} | "
+                     f"{ci['collision'][0] * 100:.0f} | {ci['off_route'][0] * 100:.0f} | "
+                     f"{ci['plan_l2_5s'][0]:.2f} | {ci['min_ade'][0]:.2f} |\n")
+        for kind, agents in (('closed_loop', 'log'), ('closed_loop_idm', 'reactive')):
+          path = os.path.join(ev_out, f'{kind}_{method}.json')
+          if not os.path.exists(path):
+            continue
+          for e in _load_json(path):
+            log_prog = _log_progress(res['scenes'], e)
+            closed += (f"| {source} {e['scenario'][:8]} | {agents} | {row} | {e['steps']} | "
+                       f"{e['status']} | {e['collision_ahead']:.0f} | {e['progress']:.1f} | "
+                       f"{log_prog:.1f} | {e['min_speed']:.2f} | {e['l2_5s']:.2f} | "
+                       f"{e['checked_agents']} |\n")
+      if label == 'ours' and res['figures']:
+        dst = os.path.join(os.path.dirname(os.path.abspath(args.out)), 'synthetic',
+                           f'real_{source}_scenarios.png')
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        shutil.copy(res['figures'][0], dst)
+  return (text + '### Open loop (the converted windows)\n\n' + opened
+          + '\n### Closed loop (the raw scenario, from its first step with a full history; '
+          f'{cfg0.eval.closed_loop.horizon:g} s or to the log\'s end)\n\n' + closed
+          + '\nOne episode per row: status horizon = reached the horizon or the log\'s end; '
+          '"agents checked": the agents valid at some simulated step, every one tested for '
+          'collision with the EV.\n')
+
+
+def _log_progress(scenes, ep):
+  """The logged EV's path length over the episode's steps (m), for the episode's scenario."""
+  sc = next(s for s in scenes if s.scenario_id == ep['scenario'])
+  t0 = sc.current_index
+  xy = sc.tracks[sc.sdc_index, t0:t0 + ep['steps'] + 1, :2]
+  ok = sc.tracks[sc.sdc_index, t0:t0 + ep['steps'] + 1, VALID] > 0.5
+  xy = xy[ok]
+  return float(np.linalg.norm(np.diff(xy, axis=0), axis=-1).sum()) if len(xy) > 1 else 0.0
+
+
+def real_only(args):
+  """`--real_only`: only the real-data section, with the runs already in args.workdir
+  (whatever code version trained them: the report says which), written to args.out."""
+  seeds = [int(s) for s in args.seeds.split(',')]
+  cfg0 = seed_config(args.size, seeds[0])
+  prov = _load_json(os.path.join(args.workdir, f'seed{seeds[0]}', 'provenance.json')) or {}
+  text = header('Real data anecdotes (models trained on synthetic data)')
+  text += (f'The runs of `python bench/synthetic.py` in `{args.workdir}`, trained by code '
+           f'version `{prov.get("train", {}).get("code", "unknown")}`; evaluated by this '
+           f'command\'s code version `{code_version()}`.\n\n')
+  text += _real(args, cfg0, seeds[0])
+  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  with open(args.out, 'w') as f:
+    f.write(text)
+  print(text)
 
 
 if __name__ == '__main__':

@@ -1,6 +1,6 @@
 """The results pipeline (bench/synthetic.py) at tiny size, so it cannot silently rot: one seed,
 two methods, one joint-stage recipe (the other is the same code with other values), closed loop
-with logged and reactive agents, the central-question tables and the real-data anecdotes. The
+with logged and reactive agents, the central-question tables and the real-data anecdotes (open and closed loop). The
 vanilla-IL and constant-weights runs (the same driver with a config change each, the training
 paths covered by tests/train/test_train_step.py) are left out to save two training runs."""
 import os
@@ -38,6 +38,13 @@ def test_results_pipeline_smoke(tmp_path):
   if os.path.isdir(os.path.join(ROOT, '..', 'shared', 'data', 'real')):
     assert '| womd |' in text and '| av2 |' in text
     assert '| womd | 0 |' not in text and '| av2 | 0 |' not in text     # windows were converted
+    # the raw scenarios in closed loop, log replay and reactive, every valid agent checked
+    closed = text.split('### Closed loop (the raw scenario')[1].split('\n\n')[1]
+    rows = [r.split(' | ') for r in closed.splitlines()[2:]]
+    assert {(r[0].split()[0].strip('| '), r[1], r[2]) for r in rows} == {
+        (s, a, m) for s in ('womd', 'av2') for a in ('log', 'reactive') for m in ('ours', 'dipp')}
+    assert all(int(r[3]) >= 1 and r[4] in ('horizon', 'collision', 'off_route') for r in rows)
+    assert all(int(r[-1].strip(' |')) >= 1 for r in rows)
   assert (tmp_path / 'synthetic' / 'fig5_scenarios.png').exists()
   minutes = text.split('Training minutes on this machine: ')[1].split('.\n')[0]
   assert '–' not in minutes and 'default/0' in minutes, minutes
