@@ -48,9 +48,9 @@ from configs import default as default_config  # noqa: E402
 from jaxplan.batch import collate  # noqa: E402
 from jaxplan.data import risk  # noqa: E402
 from jaxplan.data.features import FeatureConfig, make_sample, prepare  # noqa: E402
-from jaxplan.eval import baselines, metrics as M  # noqa: E402
+from jaxplan.eval import baselines, metrics as M, true_closed_loop  # noqa: E402
 from jaxplan.model import SolverSettings, constant_weights, ev_state  # noqa: E402
-from jaxplan.planner import PlannerConfig, plan  # noqa: E402
+from jaxplan.planner import PlannerConfig  # noqa: E402
 
 DELTAS = (0.1, 0.3, 0.5)
 
@@ -83,12 +83,7 @@ def make_rows(planner_cfg, settings, weights, names=None, learned=None):
   rows (same weights, same zero initial controls: only the futures differ)."""
   def plan_against(batch, futures, cfg):
     """futures [B, M, A, T, 5] (EV at 0, ignored): the plan [B, T, 4] from zero controls."""
-    u0 = jnp.zeros(batch.future.shape[:1] + (batch.future.shape[2], 2))
-    return plan(ev_state(batch), u0, futures[:, :, 1:, :, :3], batch.agents_size[:, 1:],
-                batch.agents_valid[:, 1:, -1], batch.route, batch.speed_limit, weights, cfg=cfg,
-                ev_size=batch.agents_size[:, 0], iterations=settings.iterations,
-                step_size=settings.step_size, tol=settings.tol, adaptive=settings.adaptive,
-                track_best=settings.track_best)
+    return true_closed_loop.plan_against(batch, futures, weights, cfg, settings)
 
   def score(batch, res):
     st = res.states

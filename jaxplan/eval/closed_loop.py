@@ -16,7 +16,10 @@ which is where the time goes.
     (0, 1, ...); `model_plan_fn` makes one that draws fresh samples at every step. A plan_fn may
     also return (plan, predictions [B, M, A, T, >=2]); with `record=n` the first n episodes then
     keep every step's plan, samples and agents in the world frame (`frames`, for
-    `figures.episode_gif`).
+    `figures.episode_gif`). A plan_fn with the attribute `observes_world = True` is called as
+    plan_fn(batch, step, world) instead, world[i] = (the simulated scene, its current step)
+    for a running episode i, None for a finished one (e.g. `true_closed_loop.plan_fn`, which
+    reads the true draws of the future of the agents in the batch).
 """
 import dataclasses
 
@@ -118,7 +121,12 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         last[i] = make_sample(sim, t0s[i] + k, fcfg, preps[i], local_map=cfg.local_map,
                               partial_future=True)
       samples.append(last[i])
-    out = jax.device_get(plan_fn(collate(samples), k))
+    if getattr(plan_fn, 'observes_world', False):
+      world = [(sims[i], t0s[i] + k) if status[i] == 'running' else None
+               for i in range(len(sims))]
+      out = jax.device_get(plan_fn(collate(samples), k, world))
+    else:
+      out = jax.device_get(plan_fn(collate(samples), k))
     plan, preds = (out if isinstance(out, tuple) else (out, None))
     plan = np.asarray(plan)
     for i in active:
