@@ -51,14 +51,26 @@ def _draws(family, seeds, p, num_draws, kw):
           for s in tqdm(seeds, desc=f'{family}: {num_draws} draws per scene')]
 
 
+def episodes_for(d, half_width=0.02) -> str:
+  """The episodes a paired difference d [n] (of 0/1 outcomes) needs for its 95 % interval to be
+  narrower than +-half_width, at its observed variance (1.96^2 var / half_width^2); '–' where
+  no pair differs."""
+  var = float(np.var(d, ddof=1)) if len(d) > 1 else 0.0
+  return str(int(np.ceil(1.96 ** 2 * var / half_width ** 2))) if var > 0 else '–'
+
+
 def _paired(eps_a, eps_b):
-  """Cells of a - b paired per episode: collision pp, drove into pp, progress m, jerk m/s^3."""
+  """Cells of a - b paired per episode: collision pp, the episodes a +-2 pp collision interval
+  needs, drove into pp, progress m, jerk m/s^3."""
   cells = []
   for k in ('collision', 'collision_ahead', 'progress', 'jerk'):
     d = np.array([a[k] - b[k] for a, b in zip(eps_a, eps_b)], float)
-    m, h = _ci(d[np.isfinite(d)])
+    d = d[np.isfinite(d)]
+    m, h = _ci(d)
     cells.append(f'{100 * m:+.1f} ± {100 * h:.1f}' if k.startswith('collision')
                  else f'{m:+.2f} ± {h:.2f}')
+    if k == 'collision':
+      cells.append(episodes_for(d))
   return cells
 
 
@@ -155,7 +167,7 @@ def main(argv=None):
         if {'ours', 'dipp'} <= set(methods):
           e = {m: json.load(open(os.path.join(out, f'{kind}_{m}.json'))) for m in methods}
           paired.append([fam, label] + _paired(e['ours'], e['dipp']))
-  cols = ['collision pp', 'drove into pp', 'progress m', 'jerk m/s³']
+  cols = ['collision pp', 'episodes for ±2 pp', 'drove into pp', 'progress m', 'jerk m/s³']
   if true_paired:
     text += ('\n### True distribution: paired per episode (mean ± 95 % interval)\n\n'
              + table(['family', 'difference'] + cols, true_paired))

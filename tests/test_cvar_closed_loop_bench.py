@@ -18,7 +18,7 @@ def test_true_rows_without_danger_all_drive_like_the_oracle(tmp_path):
   for label in cvar_closed_loop.TRUE_LABELS.values():
     assert f'| {label} |' in text
   rows = [r for r in text.splitlines() if r.startswith('| lead_brake | true')]
-  assert len(rows) == 3
+  assert len(rows) == 3 and all('| +0.0 ± 0.0 | – |' in r for r in rows)    # no pair differs
   work = tmp_path / 'cvar_closed_loop' / 'lead_brake_p0'
   eps = {k: json.load(open(work / f'true_{k}.json')) for k in ('cvar', 'one', 'oracle')}
   assert [len(e) for e in eps.values()] == [2, 2, 2]
@@ -27,3 +27,12 @@ def test_true_rows_without_danger_all_drive_like_the_oracle(tmp_path):
       assert a['status'] == b['status'] == 'horizon' and a['steps'] == 5
       assert abs(a['progress'] - b['progress']) < 0.05       # m, over 5 re-plans
   assert os.path.exists(work / 'true_medoid.json')
+
+
+def test_episodes_for_a_2pp_interval_follow_the_discordant_share():
+  """Paired 0/1 outcomes differing in 10 of 100 episodes (5 each way): var = 10/99, so a
+  +-2 pp half-width needs 1.96^2 * 0.101 / 0.0004 = 970 episodes; none differing: any n."""
+  import numpy as np
+  d = np.r_[np.ones(5), -np.ones(5), np.zeros(90)]
+  assert cvar_closed_loop.episodes_for(d) == str(int(np.ceil(1.96 ** 2 * (10 / 99) / 4e-4)))
+  assert cvar_closed_loop.episodes_for(np.zeros(100)) == '–'
