@@ -91,8 +91,10 @@ def main(argv=None):
   ap.add_argument('--horizon', type=float, default=5.0)
   ap.add_argument('--true_rows', default=','.join(tcl.KINDS),
                   help=f'true-distribution rows, a subset of {",".join(tcl.KINDS)} ("" for none)')
-  ap.add_argument('--draws', type=int, default=20, help='J: re-draws per scene (M of them, '
-                  'the nearest to what was observed, given to the planner)')
+  ap.add_argument('--draws', type=int, default=20, help='J: re-draws per scene (at most M of '
+                  'those consistent with what was observed given to the planner)')
+  ap.add_argument('--tolerance', type=float, default=0.5,
+                  help='m: a re-draw is kept while its agents stay this close to the observed')
   ap.add_argument('--num_samples', type=int, default=None,
                   help='M given to the planner (default: the config\'s eval.num_samples)')
   ap.add_argument('--methods', default='ours,dipp', help='the trained model\'s rows ("" for '
@@ -133,9 +135,10 @@ def main(argv=None):
   text = header('The risk suite in closed loop')
   text += (f'{what}; {args.episodes} episodes per family (risk scenes from seed {c.seed}, p = '
            f'{args.p:g}), {args.horizon:g} s, re-planning every 0.1 s. True-distribution rows '
-           f'(log replay, zero initial controls): of J = {args.draws} re-draws per scene, the '
-           f'M = {M} whose agents moved most like the observed ones so far '
-           '(`jaxplan.eval.true_closed_loop`); learned rows: fresh samples at every re-plan, '
+           f'(log replay, zero initial controls): of J = {args.draws} re-draws per scene, '
+           f'those whose agents have stayed within {args.tolerance:g} m of the observed ones '
+           f'at every step since now, at most M = {M} (the posterior by rejection, '
+           '`jaxplan.eval.true_closed_loop`); learned rows: fresh samples at every re-plan, '
            'the model\'s initial controls.\n')
   paired, true_paired = [], []
   t0 = time.time()
@@ -150,7 +153,7 @@ def main(argv=None):
       draws = _draws(fam, [c.seed + i for i in range(len(scenes))], args.p, args.draws, kw)
       eps = {}
       for kind in kinds:
-        fn = tcl.plan_fn(draws, kind, M, fcfg, weights, pcfg, settings)
+        fn = tcl.plan_fn(draws, kind, M, fcfg, weights, pcfg, settings, args.tolerance)
         eps[kind] = cl.simulate(fn, scenes, fcfg, ccfg, progress=True)
         _save(os.path.join(out, f'true_{kind}.json'), eps[kind])
       text += (f'\n### {fam}, true distribution, log replay\n\n'

@@ -37,28 +37,30 @@ def _shifted(scene, row, from_step, dy):
   return dataclasses.replace(scene, tracks=tr)
 
 
-def test_draws_are_ranked_by_the_largest_deviation_since_now():
+def test_draws_are_kept_while_they_stay_within_the_tolerance_of_what_was_observed():
   log = _road()
   t0 = log.current_index
   draws = [_shifted(log, 1, t0 + 5, 3.0), _shifted(log, 1, t0 + 10, 1.0),
-           _shifted(log, 2, t0 + 2, 0.5), log]
-  # before any draw deviates, every one ties: draw order
+           _shifted(log, 2, t0 + 2, 0.3), log]
+  # before any draw deviates, every one is kept: draw order, at most m
   assert [tcl.deviation(d, log, t0 + 1) for d in draws] == [0.0] * 4
-  np.testing.assert_array_equal(tcl.nearest_draws(draws, log, t0 + 1, 4), [0, 1, 2, 3])
-  # at t0 + 7: draw 0 is 3 m off, draw 2 0.5 m, draw 1 not yet
-  np.testing.assert_allclose([tcl.deviation(d, log, t0 + 7) for d in draws], [3, 0, 0.5, 0])
-  np.testing.assert_array_equal(tcl.nearest_draws(draws, log, t0 + 7, 3), [1, 3, 2])
-  # at t0 + 12 draw 1 is 1 m off; the EV's own track never counts
-  ev_moved = _shifted(log, 0, t0, 10.0)
-  assert tcl.deviation(ev_moved, log, t0 + 12) == 0.0
-  np.testing.assert_array_equal(tcl.nearest_draws(draws, log, t0 + 12, 2), [3, 2])
+  np.testing.assert_array_equal(tcl.consistent_draws(draws, log, t0 + 1, 4), [0, 1, 2, 3])
+  np.testing.assert_array_equal(tcl.consistent_draws(draws, log, t0 + 1, 2), [0, 1])
+  # at t0 + 7: draw 0 is 3 m off (rejected), draw 2 0.3 m (kept at 0.5 m), draw 1 not yet
+  np.testing.assert_allclose([tcl.deviation(d, log, t0 + 7) for d in draws], [3, 0, 0.3, 0])
+  np.testing.assert_array_equal(tcl.consistent_draws(draws, log, t0 + 7, 4), [1, 2, 3])
+  np.testing.assert_array_equal(tcl.consistent_draws(draws, log, t0 + 7, 4, 0.2), [1, 3])
+  # the deviation is the largest since now: draw 1, 1 m off from t0 + 10, stays rejected
+  np.testing.assert_array_equal(tcl.consistent_draws(draws, log, t0 + 12, 4), [2, 3])
+  # none kept: the nearest alone
+  np.testing.assert_array_equal(tcl.consistent_draws(draws[:2], log, t0 + 12, 4), [1])
+  # the EV's own track never counts
+  assert tcl.deviation(_shifted(log, 0, t0, 10.0), log, t0 + 12) == 0.0
   # an agent invalid in the draw is not compared where it is invalid
   gone = log.tracks.copy()
   gone[1, t0 + 3:, VALID] = 0.0
   gone[1, t0 + 3:, X] += 50.0
   assert tcl.deviation(dataclasses.replace(log, tracks=gone), log, t0 + 20) == 0.0
-  with pytest.raises(ValueError, match='5 samples asked of 4 draws'):
-    tcl.nearest_draws(draws, log, t0, 5)
   with pytest.raises(ValueError, match='not a draw of this scene'):
     tcl.deviation(scene_from_tracks([log.tracks[0], log.tracks[1]]), log, t0)
 
@@ -119,21 +121,24 @@ def test_draws_equal_to_the_log_plan_like_the_oracle(road_episodes):
     assert np.isfinite(e['traj']).all() and e['progress'] > 5.0
 
 
-def test_a_dangerous_draw_changes_the_cvar_plan_but_not_the_single_draw():
-  """A draw in which the parked car pulls into the EV's lane 10 m ahead right after now: it
-  ties with the log at now and is kept among the M = 2 nearest, so CVaR over {log, danger}
-  brakes for it at every re-plan; the single nearest draw is the log (first in draw order at
-  now, then the only one matching what was observed), so that row drives like the oracle."""
+def test_a_dangerous_draw_is_hedged_against_until_the_observation_rules_it_out():
+  """A draw in which the parked car pulls into the EV's lane 10 m ahead 0.8 s after now: it
+  matches the observed (log) until then, so CVaR over {log, danger} brakes for it at the first
+  8 re-plans, and afterwards plans against the log alone; the first kept draw is the log at
+  every re-plan, so that row drives like the oracle."""
   log = _road(0)
   t0 = log.current_index
   tr = log.tracks.copy()
-  tr[2, t0 + 1:, Y] = 0.0                        # into the EV's lane at x = 15 m
+  tr[2, t0 + 8:, Y] = 0.0                        # into the EV's lane at x = 15 m
   danger = dataclasses.replace(log, tracks=tr)
-  cfg = ClosedLoopConfig(horizon=1.0)
+  cfg = ClosedLoopConfig(horizon=1.5)
   run = lambda kind: simulate(tcl.plan_fn([[log, danger]], kind, 2, FCFG, W, PCFG, SETTINGS),
                               [log], FCFG, cfg)[0]
   cvar, one, oracle = run('cvar'), run('one'), run('oracle')
   np.testing.assert_allclose(one['traj'][:, :2], oracle['traj'][:, :2], atol=2e-2)
   assert cvar['progress'] < one['progress'] - 1.0
+  # after the danger draw is ruled out (step 8 on) CVaR's plan speeds up again
+  speed = np.linalg.norm(np.diff(cvar['traj'][:, :2], axis=0), axis=-1) / 0.1
+  assert speed[-1] > speed[8] + 0.1
   with pytest.raises(ValueError, match='kind must be one of'):
     tcl.plan_fn([[log]], 'mean', 2, FCFG, W, PCFG, SETTINGS)
