@@ -40,11 +40,11 @@ def test_results_pipeline_smoke(tmp_path):
     assert '| womd | 0 |' not in text and '| av2 | 0 |' not in text     # windows were converted
     # the raw scenarios in closed loop, log replay and reactive, every valid agent checked
     closed = text.split('### Closed loop (the raw scenario')[1].split('\n\n')[1]
-    rows = [r.split(' | ') for r in closed.splitlines()[2:]]
-    assert {(r[0].split()[0].strip('| '), r[1], r[2]) for r in rows} == {
+    rows = [[c.strip() for c in r.strip().strip('|').split('|')] for r in closed.splitlines()[2:]]
+    assert {(r[0].split()[0], r[1], r[2]) for r in rows} == {
         (s, a, m) for s in ('womd', 'av2') for a in ('log', 'reactive') for m in ('ours', 'dipp')}
     assert all(int(r[3]) >= 1 and r[4] in ('horizon', 'collision', 'off_route') for r in rows)
-    assert all(int(r[-1].strip(' |')) >= 1 for r in rows)
+    assert all(int(r[-1]) >= 1 for r in rows)
   assert (tmp_path / 'synthetic' / 'fig5_scenarios.png').exists()
   minutes = text.split('Training minutes on this machine: ')[1].split('.\n')[0]
   assert '–' not in minutes and 'default/0' in minutes, minutes
