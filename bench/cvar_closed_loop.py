@@ -74,12 +74,6 @@ def _paired(eps_a, eps_b):
   return cells
 
 
-def _save(path, eps):
-  with open(path, 'w') as f:
-    json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log', 'frames')}
-               for e in eps], f, indent=1)
-
-
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   ap.add_argument('--trained', default=None, help='a train.py workdir (the learned rows and '
@@ -155,7 +149,7 @@ def main(argv=None):
       for kind in kinds:
         fn = tcl.plan_fn(draws, kind, M, fcfg, weights, pcfg, settings, args.tolerance)
         eps[kind] = cl.simulate(fn, scenes, fcfg, ccfg, progress=True)
-        _save(os.path.join(out, f'true_{kind}.json'), eps[kind])
+        cl.save_episodes(os.path.join(out, f'true_{kind}.json'), eps[kind])
       text += (f'\n### {fam}, true distribution, log replay\n\n'
                + ol.table3({TRUE_LABELS[k]: cl.confidence(e) for k, e in eps.items()},
                            cl.TABLE4[:9]))

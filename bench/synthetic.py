@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from bench.common import across_seeds, code_version, config_hash, fmt, header  # noqa: E402
+from bench.common import across_seeds, code_version, config_hash, fmt, header, write  # noqa: E402
 from configs import gameformer, synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
@@ -637,11 +637,7 @@ def real_only(args):
   text += (f'The runs of `python bench/synthetic.py` in `{args.workdir}`, trained by code '
            f'version `{prov.get("train", {}).get("code", "unknown")}`; evaluated by this '
            f'command\'s code version `{code_version()}`.\n\n')
-  text += _real(args, cfg0, seeds[0])
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  with open(args.out, 'w') as f:
-    f.write(text)
-  print(text)
+  write(os.path.abspath(args.out), text + _real(args, cfg0, seeds[0]))
 
 
 if __name__ == '__main__':

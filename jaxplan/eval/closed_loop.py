@@ -22,6 +22,7 @@ which is where the time goes.
     reads the true draws of the future of the agents in the batch).
 """
 import dataclasses
+import json
 
 import jax
 import numpy as np
@@ -169,6 +170,13 @@ def simulate(plan_fn, scenes, fcfg, cfg: ClosedLoopConfig = ClosedLoopConfig(),
   for ep, c in zip(eps, checked):
     ep['checked_agents'] = int(c.sum())
   return eps
+
+
+def save_episodes(path: str, episodes):
+  """Writes the episodes' metrics to a JSON list (the trajectories and frames left out)."""
+  with open(path, 'w') as f:
+    json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log', 'frames')}
+               for e in episodes], f, indent=1)
 
 
 def braking_drives_into(sim, t0, stop, brake_decel):

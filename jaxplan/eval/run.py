@@ -259,9 +259,7 @@ def closed_loop_runs(config, model, params, key, ablations, out: str,
       if kind == 'closed_loop':
         episodes[name] = eps
       parts[kind][name] = cl.confidence(eps)
-      with open(os.path.join(out, f'{kind}_{name}.json'), 'w') as f:
-        json.dump([{k: v for k, v in e.items() if k not in ('traj', 'log', 'frames')}
-                   for e in eps], f, indent=1)
+      cl.save_episodes(os.path.join(out, f'{kind}_{name}.json'), eps)
     if not names:
       continue
     agents = 'log replay' if run_cfg.agents == 'log' else 'reactive agents (IDM)'

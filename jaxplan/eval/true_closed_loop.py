@@ -20,8 +20,8 @@ which no draw knows.
 
 Rows (`KINDS`): 'cvar' plans against the kept draws (at most M) with CVaR, 'one' against the
 first kept one, 'medoid' against the medoid of the kept ones, 'oracle' against the log's own
-future (exact in log replay). Every row plans from zero initial controls with the same weights, so only the futures
-differ (as bench/cvar.py's open-loop rows).
+future (exact in log replay). Every row plans from zero initial controls with the same
+weights, so only the futures differ (as bench/cvar.py's open-loop rows).
 
     fn = plan_fn(draws, 'cvar', 10, fcfg, weights, planner_cfg, settings)
     episodes = closed_loop.simulate(fn, scenes, fcfg, ClosedLoopConfig())
