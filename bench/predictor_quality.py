@@ -38,6 +38,11 @@ from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 # name -> (what it changes, overrides; a callable value maps the base config's value)
 LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
+    'agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), pre-training only',
+                    {'predictor.residual_frame': 'agent'}),
+    'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
+                          'config\'s joint stage', {'joint': True,
+                                                    'predictor.residual_frame': 'agent'}),
     'lr2e-3': ('peak learning rate x2', {'train.learning_rate': lambda v: 2 * v}),
     'lr5e-4': ('peak learning rate / 2', {'train.learning_rate': lambda v: v / 2}),
     'long': ('pre-training 2x longer', {'train.pretrain_steps': lambda v: 2 * v}),

@@ -111,6 +111,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # 4.71 -> 1.85 m at 1200 pre-training steps (bench/results/predictor_quality.md)
   p.anchor = 'ctrv'
   p.dt = get_data_config().dt  # s, the CTRV anchor's step
+  # x0's planar vectors in the 'ev' frame (the paper) or in each 'agent''s own frame at the
+  # current step (x along its heading; not in the paper)
+  p.residual_frame = 'ev'
   # the DDPM loss on the per-step 'actions' (the paper) or on the 'states' they integrate to
   p.loss_space = 'states'
   # what x0 holds: the per-step 'actions' (the paper) or the 'states' relative to the anchor's,

@@ -29,6 +29,7 @@ ANCHORS = ('none', 'ctrv')
 LOSS_SPACES = ('actions', 'states')
 SAMPLE_SPACES = ('actions', 'states')
 LOSS_WEIGHTINGS = ('uniform', 'min_snr')
+RESIDUAL_FRAMES = ('ev', 'agent')
 DENOISERS = ('joint', 'factorized')
 LEARNED_WEIGHTS = ('speed', 'acc', 'jerk', 'steer', 'steer_rate', 'lane_xy', 'lane_heading')
 
@@ -60,6 +61,12 @@ class PredictorConfig:
   # CTRV; not in the paper); dt is the data's step (s), used by the CTRV extrapolation
   anchor: str = 'none'
   dt: float = 0.1
+  # The frame x0's planar vectors (dx, dy) and (dvx, dvy), or (x, y) and (vx, vy) with
+  # sample_space 'states', are expressed in: 'ev' (the batch's EV frame, the paper) or 'agent'
+  # (each agent's own frame at the current step: x along its heading, y to its left; not in the
+  # paper). In the EV frame "this agent slows down" is a heading-dependent mix of both channels;
+  # in its own frame it is one channel whatever the agent's heading (`to_agent_frame`)
+  residual_frame: str = 'ev'
   # DDPM loss on the per-step actions ('actions', the paper) or on the states they integrate to
   # ('states': the cumulative error, diffusion.ddpm_loss(cumulative_axis); not in the paper)
   loss_space: str = 'actions'
@@ -117,6 +124,15 @@ class PredictorConfig:
                        f'got {out.encoder!r}')
     if out.anchor not in ANCHORS:
       raise ValueError(f'predictor config: anchor must be one of {ANCHORS}, got {out.anchor!r}')
+    if out.residual_frame not in RESIDUAL_FRAMES:
+      raise ValueError(f'predictor config: residual_frame must be one of {RESIDUAL_FRAMES}, '
+                       f'got {out.residual_frame!r}')
+    if out.residual_frame == 'agent' and (out.action_scale[0] != out.action_scale[1]
+                                          or out.action_scale[3] != out.action_scale[4]
+                                          or out.state_scale[0] != out.state_scale[1]
+                                          or out.state_scale[3] != out.state_scale[4]):
+      raise ValueError("predictor config: residual_frame 'agent' rotates (x, y) and (vx, vy); "
+                       'action_scale and state_scale need equal x / y and vx / vy entries')
     if out.denoiser not in DENOISERS:
       raise ValueError(f'predictor config: denoiser must be one of {DENOISERS}, '
                        f'got {out.denoiser!r}')
@@ -269,6 +285,8 @@ class Predictor(PlanningHeads):
     'states' differenced from the current states."""
     lead = (slice(None),) + (None,) * (x.ndim - 4)
     anchor = enc.anchor[lead]
+    if self.cfg.residual_frame == 'agent':
+      x = to_agent_frame(x, enc.current[lead][..., 2], inverse=True)
     if self.cfg.sample_space == 'actions':
       return self.unnormalise(x) + anchor
     states = x * self._state_scale() + anchor
@@ -307,12 +325,20 @@ class Predictor(PlanningHeads):
       res = batch.future - (self.anchor_states(batch) if anchor is None else anchor)
       res = res.at[..., 2].set(wrap_angle(res[..., 2]))
       mask = batch.future_valid & batch.agents_valid[:, :, -1:]
-      return jnp.where(mask[..., None], res / self._state_scale(), 0.0), mask
+      return jnp.where(mask[..., None], self._in_frame(batch, res / self._state_scale()),
+                       0.0), mask
     actions = diffusion.states_to_actions(batch.agents[:, :, -1], batch.future)
     actions = actions - (self.anchor_actions(batch) if anchor is None else anchor)
     prev_valid = jnp.concatenate([batch.agents_valid[:, :, -1:], batch.future_valid[:, :, :-1]], -1)
     mask = batch.future_valid & prev_valid & batch.agents_valid[:, :, -1:]
-    return jnp.where(mask[..., None], self.normalise(actions), 0.0), mask
+    return jnp.where(mask[..., None], self._in_frame(batch, self.normalise(actions)), 0.0), mask
+
+  def _in_frame(self, batch, x):
+    """EV-frame residuals x [B, A, T, 5] in cfg.residual_frame (the scales are x / y
+    symmetric, so normalising and rotating commute)."""
+    if self.cfg.residual_frame == 'ev':
+      return x
+    return to_agent_frame(x, batch.agents[:, :, -1, 2])
 
   def predictor_loss(self, params, enc: Encoding, batch, key):
     """The predictor's own training loss given the encoding: DDPM in the x0 parameterisation
@@ -351,6 +377,18 @@ class Predictor(PlanningHeads):
     x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
     return self.to_actions(enc, jnp.moveaxis(x, 0, 1))
 
+
+
+def to_agent_frame(x, heading, inverse: bool = False):
+  """Rotates the planar vectors of x [B, ..., A, T, 5] (channels 0-1 and 3-4) from the EV
+  frame into each agent's frame, heading [B, ..., A] (rad, EV frame): x along the agent's
+  heading, y to its left. inverse: from the agent's frame back into the EV frame."""
+  h = -heading if not inverse else heading
+  c, s = jnp.cos(h)[..., None], jnp.sin(h)[..., None]
+  rot = lambda u, v: (c * u - s * v, s * u + c * v)
+  x0, x1 = rot(x[..., 0], x[..., 1])
+  v0, v1 = rot(x[..., 3], x[..., 4])
+  return jnp.stack([x0, x1, x[..., 2], v0, v1], -1)
 
 
 def learned_cost_weights(raw, weight_scale, fixed_weights) -> dict:

@@ -190,19 +190,24 @@ def test_ctrv_anchor_makes_a_zero_sample_the_ctrv_future(batch, nets):
                                                         jax.random.PRNGKey(0))), 0.0)
 
 
-@pytest.mark.parametrize('anchor,power', [('ctrv', 1.0), ('none', 0.0)])
-def test_state_sample_space_round_trips_the_log(batch, nets, anchor, power):
-  """sample_space 'states': a sampler that returns the targets reproduces the logged future
-  (x0 -> states -> actions -> integrated states), and a zero sample is the anchor's future
-  (CTRV, or standing still at the current state for 'none'). Jitted encode reused."""
+@pytest.mark.parametrize('anchor,power,frame,space', [
+    ('ctrv', 1.0, 'ev', 'states'), ('none', 0.0, 'ev', 'states'),
+    ('ctrv', 1.0, 'agent', 'states'), ('ctrv', 1.0, 'agent', 'actions')])
+def test_state_sample_space_round_trips_the_log(batch, nets, anchor, power, frame, space):
+  """sample_space 'states' (and 'actions' with residuals in the agents' frames): a sampler
+  that returns the targets reproduces the logged future (x0 -> states -> actions -> integrated
+  states), and a zero sample is the anchor's future (CTRV, or standing still at the current
+  state for 'none'). Jitted encode reused."""
   net, params = nets['graph']
-  cfg = dataclasses.replace(net.cfg, sample_space='states', loss_space='states', anchor=anchor,
-                            state_scale_power=power)
+  cfg = dataclasses.replace(net.cfg, sample_space=space, loss_space='states', anchor=anchor,
+                            state_scale_power=power, residual_frame=frame)
   st = dataclasses.replace(net, cfg=cfg)
   enc = jax.jit(st.encode)(params, batch)
   x0, mask = st.targets(batch, enc.anchor)
-  # every step logged while the agent is valid now counts, whatever its neighbours
-  np.testing.assert_array_equal(mask, batch.future_valid & batch.agents_valid[:, :, -1:])
+  # every step logged while the agent is valid now counts, whatever its neighbours (with
+  # actions: and the step before it)
+  if space == 'states':
+    np.testing.assert_array_equal(mask, batch.future_valid & batch.agents_valid[:, :, -1:])
   # the residuals are of order 1 in normalised units
   assert 0.02 < float(jnp.sqrt(jnp.sum(x0 ** 2) / jnp.sum(mask) / 5)) < 3.0
   back = st.to_actions(enc, x0[:, None])                             # [B, 1, A, T, 5]
@@ -279,3 +284,29 @@ def test_samples_cover_several_modes_on_junction_scenes():
   out = multimodality_check.main()
   min_fde, mean_fde = out['min_fde'], out['mean_fde']
   assert min_fde < 0.8 * mean_fde, (min_fde, mean_fde)   # measured: 11.7 vs 17.0 m
+
+
+def test_agent_frame_by_hand():
+  """to_agent_frame: an agent heading +90 deg (EV frame) that moves 1 m along +y and has a
+  velocity residual of -2 m/s along +y holds +1 m and -2 m/s on its own x axis (along its
+  heading), 0 on its y axis; heading residuals untouched; the inverse undoes it."""
+  from jaxplan.nn.predictor import to_agent_frame
+  x = jnp.array([[[[0.0, 1.0, 0.3, 0.0, -2.0]], [[1.0, 0.0, -0.1, 0.5, 0.0]]]])  # [1, 2, 1, 5]
+  heading = jnp.array([[np.pi / 2, np.pi]])                                       # [1, 2]
+  got = np.asarray(to_agent_frame(x, heading))
+  np.testing.assert_allclose(got[0, 0, 0], [1.0, 0.0, 0.3, -2.0, 0.0], atol=1e-6)
+  # heading 180 deg: EV-frame +x is the agent's backwards
+  np.testing.assert_allclose(got[0, 1, 0], [-1.0, 0.0, -0.1, -0.5, 0.0], atol=1e-6)
+  np.testing.assert_allclose(np.asarray(to_agent_frame(jnp.asarray(got), heading, inverse=True)),
+                             np.asarray(x), atol=1e-6)
+
+
+def test_residual_frame_config_errors():
+  from configs import default
+  p = default.get_predictor_config()
+  p.residual_frame = 'world'
+  with pytest.raises(ValueError, match="residual_frame must be one of .* got 'world'"):
+    PredictorConfig.from_config(p)
+  p.residual_frame, p.action_scale = 'agent', (1.0, 2.0, 0.05, 0.3, 0.3)
+  with pytest.raises(ValueError, match='equal x / y'):
+    PredictorConfig.from_config(p)
