@@ -40,6 +40,15 @@ LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
     'agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), pre-training only',
                     {'predictor.residual_frame': 'agent'}),
+    'relative': ('the relative-pose encoder (predictor.encoder graph_relative: agent-agent and '
+                 'agent-lane keys seen from the querying agent\'s pose), pre-training only',
+                 {'predictor.encoder': 'graph_relative'}),
+    'relative_agent_frame': ('the relative-pose encoder and x0 in each agent\'s own frame, '
+                             'pre-training only', {'predictor.encoder': 'graph_relative',
+                                                   'predictor.residual_frame': 'agent'}),
+    'joint_relative': ('the relative-pose encoder (predictor.encoder graph_relative), then the '
+                       'config\'s joint stage', {'joint': True,
+                                                 'predictor.encoder': 'graph_relative'}),
     'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
                           'config\'s joint stage', {'joint': True,
                                                     'predictor.residual_frame': 'agent'}),

@@ -109,6 +109,11 @@ class _Common(nnx.Module):
     x = last
     for blk in self.a2a:
       x = blk(x, x, agent_mask, agent_mask)
+    return self._fuse(batch, motion, agent_mask, last, x, lane_feat, lane_tokens, lane_mask)
+
+  def _fuse(self, batch, motion, agent_mask, last, x, lane_feat, lane_tokens, lane_mask):
+    """After agent-agent attention (x [B, A, D]): crosswalks, fusion, agent-scene attention,
+    broadcast over the history. -> (O [B, A, H, D], agent_mask)."""
     cw = self._crosswalks(batch)
     a2c = masked_attention(self.a2c, last, cw, batch.crosswalks_valid, agent_mask)
     inter = self.fuse(jnp.concatenate([x, lane_feat, a2c], -1))
@@ -179,3 +184,8 @@ def register_encoder(name: str, cls) -> None:
   if name in ENCODERS:
     raise KeyError(f'encoder {name!r} already registered; known: {sorted(ENCODERS)}')
   ENCODERS[name] = cls
+
+
+# the relative-pose variant of SceneEncoder lives in its own module (it subclasses SceneEncoder)
+from jaxplan.nn.relative import RelativeSceneEncoder  # noqa: E402
+ENCODERS['graph_relative'] = RelativeSceneEncoder

@@ -1,0 +1,127 @@
+"""Relative-pose attention: the paper's graph encoder with every agent-agent and agent-lane key
+seen from the querying agent's own pose (not in the paper; HiVT / QCNet-style relative encodings).
+
+In the paper's encoder an agent's query and its keys (the other agents, the lane nodes) are each
+embedded from their own EV-frame coordinates, so "the lane under me" or "the gap to my leader"
+is a difference of two absolute positions that dot-product attention has to recover. Here the
+key and value of j for query i are W (h_j + r_ij), r_ij an MLP of j's pose in i's frame at the
+current step (position, heading difference, velocity; for a lane node its first, middle and last
+points and its heading), so those quantities are inputs:
+
+    encoder = 'graph_relative'        (predictor.encoder; ENCODERS in jaxplan/nn/encoders.py)
+
+Everything else (motion LSTM, lane MLP and graph attention, crosswalks, scene fusion) is the
+paper's `SceneEncoder`; masks as there: padded agents and lanes are never keys, and a query with
+no valid key gets a zero attention output.
+"""
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from jaxplan.nn.encoders import MLP, SceneEncoder
+
+POSITION_SCALE = 20.0     # m: relative positions enter the MLPs divided by this
+SPEED_SCALE = 10.0        # m/s: relative velocities likewise
+
+
+def _rotate(xy, heading):
+  """xy [..., 2] by -heading [...]: EV-frame vectors into the frame of heading."""
+  c, s = jnp.cos(heading), jnp.sin(heading)
+  return jnp.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
+
+
+def agent_pair_features(current):
+  """current [B, A, 5] (x, y, heading, vx, vy; EV frame) -> [B, A(i), A(j), 7]: j's position
+  and velocity in i's frame (scaled), cos / sin of its heading relative to i's."""
+  pos, head, vel = current[..., :2], current[..., 2], current[..., 3:5]
+  hi = head[:, :, None]
+  dp = _rotate(pos[:, None, :, :] - pos[:, :, None, :], hi) / POSITION_SCALE
+  dv = _rotate(jnp.broadcast_to(vel[:, None], dp.shape), hi) / SPEED_SCALE
+  dh = head[:, None, :] - hi
+  return jnp.concatenate([dp, jnp.cos(dh)[..., None], jnp.sin(dh)[..., None], dv,
+                          jnp.linalg.norm(dp, axis=-1, keepdims=True)], -1)
+
+
+def lane_pair_features(current, lanes):
+  """current [B, A, 5], lanes [B, L, P, 5] -> [B, A, L, 8]: the node's first, middle and last
+  points in each agent's frame (scaled) and cos / sin of its middle heading relative to it."""
+  p = lanes.shape[2]
+  pts = lanes[:, :, jnp.array([0, p // 2, p - 1]), :2]                 # [B, L, 3, 2]
+  pos, head = current[..., :2], current[..., 2]
+  d = pts[:, None] - pos[:, :, None, None]                              # [B, A, L, 3, 2]
+  d = _rotate(d, head[:, :, None, None]) / POSITION_SCALE
+  dh = lanes[:, None, :, p // 2, 2] - head[:, :, None]                  # [B, A, L]
+  b, a, l = dh.shape
+  return jnp.concatenate([d.reshape(b, a, l, 6), jnp.cos(dh)[..., None], jnp.sin(dh)[..., None]],
+                         -1)
+
+
+class RelativeAttention(nnx.Module):
+  """Multi-head attention whose keys and values carry the relative pose of each key to each
+  query: __call__(x [B, Q, D], kv [B, K, D], rel [B, Q, K, D], mask [B, Q, K]) -> [B, Q, D]."""
+
+  def __init__(self, dim, heads, *, rngs: nnx.Rngs):
+    if dim % heads:
+      raise ValueError(f'relative attention: dim {dim} not divisible by heads {heads}')
+    self.heads = heads
+    self.q = nnx.Linear(dim, dim, rngs=rngs)
+    self.k = nnx.Linear(dim, dim, rngs=rngs)
+    self.v = nnx.Linear(dim, dim, rngs=rngs)
+    self.o = nnx.Linear(dim, dim, rngs=rngs)
+
+  def __call__(self, x, kv, rel, mask):
+    b, q_len, d = x.shape
+    h = self.heads
+    kin = kv[:, None] + rel                                              # [B, Q, K, D]
+    q = self.q(x).reshape(b, q_len, h, d // h)
+    k = self.k(kin).reshape(b, q_len, -1, h, d // h)
+    v = self.v(kin).reshape(b, q_len, -1, h, d // h)
+    logits = jnp.einsum('bqhe,bqkhe->bqhk', q, k) / jnp.sqrt(d / h)
+    logits = jnp.where(mask[:, :, None], logits, -1e30)
+    w = jax.nn.softmax(logits, -1) * mask[:, :, None]
+    out = self.o(jnp.einsum('bqhk,bqkhe->bqhe', w, v).reshape(b, q_len, d))
+    return jnp.where(jnp.any(mask, -1)[..., None], out, 0.0)
+
+
+class RelativeBlock(nnx.Module):
+  """Post-norm block as encoders.AttentionBlock, with RelativeAttention."""
+
+  def __init__(self, dim, heads, *, rngs: nnx.Rngs):
+    self.att = RelativeAttention(dim, heads, rngs=rngs)
+    self.ln1 = nnx.LayerNorm(dim, rngs=rngs)
+    self.ff = MLP([dim, 2 * dim, dim], rngs=rngs)
+    self.ln2 = nnx.LayerNorm(dim, rngs=rngs)
+
+  def __call__(self, x, kv, rel, mask, x_mask):
+    x = self.ln1(x + self.att(x, kv, rel, mask))
+    x = self.ln2(x + self.ff(x))
+    return jnp.where(x_mask[..., None], x, 0.0)
+
+
+class RelativeSceneEncoder(SceneEncoder):
+  """SceneEncoder with relative-pose agent-agent and agent-lane attention. Same interface:
+  __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
+
+  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs):
+    super().__init__(dim, heads, gat_layers, rngs=rngs)
+    del self.a2a, self.a2l                # replaced by their relative versions below
+    self.agent_rel = MLP([7, dim, dim], rngs=rngs)
+    self.lane_rel = MLP([8, dim, dim], rngs=rngs)
+    self.rel_a2a = nnx.List([RelativeBlock(dim, heads, rngs=rngs) for _ in range(2)])
+    self.rel_a2l = RelativeAttention(dim, heads, rngs=rngs)
+
+  def __call__(self, batch):
+    motion, agent_mask = self._motion(batch)
+    last = motion[:, :, -1]
+    current = jnp.where(agent_mask[..., None], batch.agents[:, :, -1], 0.0)
+    lanes = self.lanes(batch)
+    lane_mask = agent_mask[:, :, None] & batch.lanes_valid[:, None, :]   # [B, A, L]
+    a2l = self.rel_a2l(last, lanes, self.lane_rel(lane_pair_features(current, batch.lanes)),
+                       lane_mask)
+    a2l = jnp.where(agent_mask[..., None], a2l, 0.0)
+    pair_mask = agent_mask[:, :, None] & agent_mask[:, None, :]          # [B, A, A]
+    rel = self.agent_rel(agent_pair_features(current))
+    x = last
+    for blk in self.rel_a2a:
+      x = blk(x, x, rel, pair_mask, agent_mask)
+    return self._fuse(batch, motion, agent_mask, last, x, a2l, lanes, batch.lanes_valid)
