@@ -49,6 +49,13 @@ LEVERS = {
     'joint_relative': ('the relative-pose encoder (predictor.encoder graph_relative), then the '
                        'config\'s joint stage', {'joint': True,
                                                  'predictor.encoder': 'graph_relative'}),
+    'joint_relative_af_long': ('the relative-pose encoder and x0 in each agent\'s own frame, '
+                               'pre-training 1.5x as long (configs/synthetic.py: 3000 + 1000 '
+                               'instead of 2000 + 1000), then the config\'s joint stage',
+                               {'joint': True, 'predictor.encoder': 'graph_relative',
+                                'predictor.residual_frame': 'agent',
+                                'train.pretrain_steps': lambda v: v * 3 // 2,
+                                'train.num_steps': lambda v: v + 1000}),
     'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
                           'config\'s joint stage', {'joint': True,
                                                     'predictor.residual_frame': 'agent'}),
@@ -176,7 +183,7 @@ LEVERS = {
                                     'train.planner_grad_to_ev': False}),
 }
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
-# them again (true_redrawn_*: the future given the observable past; jaxplan.data.redraws)
+# them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 COLUMNS = ('minADE m', 'minFDE m', 'coverage', 'precision', 'diversity ratio',
            'energy score m', 'sample diversity m', 'coverage (r)', 'precision (r)', 'ratio (r)',
            'energy score (r) m')
@@ -227,7 +234,7 @@ def validation_at(workdir: str, step: int) -> dict:
 # predictor keys added after runs of this bench were saved: left out of the hash at the value
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
 ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
-                        'sample_space', 'state_scale', 'state_scale_power')
+                        'sample_space', 'state_scale', 'state_scale_power', 'residual_frame')
 
 
 def run_hash(cfg) -> str:

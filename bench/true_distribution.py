@@ -9,6 +9,7 @@ best any predictor can do, up to J). Coverage / precision / diversity / energy s
 `jaxplan.eval.distribution`; writes bench/results/true_distribution.md.
 """
 import argparse
+import json
 import os
 import platform
 import subprocess
@@ -19,11 +20,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from configs import synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
-from jaxplan.eval import baselines, distribution as D, open_loop as ol  # noqa: E402
+from jaxplan.eval import baselines, distribution as D, metrics as M, open_loop as ol  # noqa: E402
 from jaxplan.train.checkpoint import load_trained  # noqa: E402
 
 
@@ -57,6 +59,21 @@ def _scored(states, draws, draws_valid, batch):
   return res
 
 
+def log_floors(src, red, m: int) -> dict:
+  """name -> (minADE, minFDE, windows) of one true draw and of the best of m draws against
+  the logged future of the same windows."""
+  arrays = pipeline.stack([src[int(i)] for i in red.index])
+  fut = jnp.asarray(arrays['future'][:, 1:, :, :2])
+  fv = jnp.asarray(arrays['future_valid'][:, 1:] & arrays['agents_valid'][:, 1:, -1:])
+  out = {}
+  for name, k in (('one true draw (M = 1)', 1),
+                  (f'best of {min(m, red.future.shape[1])} true draws', m)):
+    ade, fde, ok = jax.device_get(M.min_ade_fde(jnp.asarray(red.future[:, :k, 1:, :, :2]), fut,
+                                                fv))
+    out[name] = (float(ade[ok].mean()), float(fde[ok].mean()), int(ok.sum()))
+  return out
+
+
 def main():
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   ap.add_argument('--trained', default=os.path.join(ROOT, 'runs', 'synthetic'))
@@ -66,7 +83,11 @@ def main():
                   help="'redrawn': the hidden junction choices drawn again (jaxplan.data.redraws)")
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'true_distribution.md'))
   args = ap.parse_args()
-  config = synthetic_config.get_config()       # the run's config (its seed does not matter here)
+  config = synthetic_config.get_config()       # the run's config, with the run's seed
+  run_cfg = os.path.join(args.trained, 'config.json')
+  if os.path.exists(run_cfg):
+    with open(run_cfg) as f:
+      config.seed = int(json.load(f)['seed'])
   src = pipeline.make_source(config, 'val')
   if not os.path.isdir(os.path.join(args.trained, 'checkpoints')):
     print(f'{args.trained}: no trained run; training configs/synthetic.py there (~10-70 min)')
@@ -106,6 +127,7 @@ def main():
                 'one true draw (M = 1)': one_draw,
                 f'{args.draws // 2} true draws (vs the other {args.draws - args.draws // 2})':
                 true_draws}, src, red, e.batch_size)
+  floors = log_floors(src, red, e.num_samples)
   commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT, capture_output=True,
                           text=True).stdout.strip()
   cpu = platform.processor() or platform.machine()
@@ -134,6 +156,10 @@ def main():
       mean, half, _ = ci[k]
       cells.append(f'{mean * scale:.2f}' + ('' if half != half else f' ± {half * scale:.2f}'))
     lines.append(f'| {name} | ' + ' | '.join(cells) + f' | {ci["energy_score"][2]} |')
+  lines += ['', 'The true draws as predictions of the log (joint minADE / minFDE over the '
+            'surrounding agents, as the open-loop tables score a predictor):', '',
+            '| predictor | minADE m | minFDE m | windows |', '|---|---|---|---|']
+  lines += [f'| {name} | {a:.2f} | {f:.2f} | {n} |' for name, (a, f, n) in floors.items()]
   text = '\n'.join(lines) + '\n'
   with open(args.out, 'w') as f:
     f.write(text)

@@ -237,8 +237,10 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.true_draws = 10
   e.true_draw_scenes = 12
   # which draws (jaxplan.data.redraws.ROUTES): 'kept' (metrics true_*: the vehicles keep the
-  # junction choices drawn before now, which the past barely shows) and 'redrawn'
-  # (true_redrawn_*: those choices drawn again, the future given the observable past). The
+  # junction choices drawn before now, which the past barely shows), 'redrawn'
+  # (true_redrawn_*: those choices drawn again; the drivers' hidden parameters still shared with
+  # the log, so narrower than the future given the observable past) and 'drivers'
+  # (true_drivers_*: those parameters drawn again from their prior too, so wider). The
   # main job draws only the second (each kind costs ~30 s of simulation on 2 cores);
   # configs/synthetic.py both
   e.true_draw_routes = ('redrawn',)

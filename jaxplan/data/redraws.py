@@ -15,7 +15,12 @@ hidden choices. 'redrawn' draws those choices again too (`generate_scene(redraw_
 closer to the future given the observable past alone, which is all a predictor sees. On the
 held-out synthetic split the log is as close to the 'redrawn' draws as one of them is to the
 others (bench/results/predictor_quality.md): drawing the choices again does not contradict the
-past, while it widens the true spread five-fold.
+past, while it widens the true spread five-fold. 'drivers' also draws every other vehicle's
+hidden driver parameters (desired speed, headway, accelerations, accepted gap: drawn once per
+scene, shared by the log and the other kinds' draws) again from their prior
+(`generate_scene(redraw_drivers=True)`): the prior ignores what the past reveals of them, so
+these draws are wider than the future given the past, where 'redrawn' is narrower. The two
+bracket it.
 
 The cache file sits beside the split's pool folder; its key covers the draw counts, the feature and
 generator configs and the generator's source code, so a changed generator never reuses old draws.
@@ -36,7 +41,7 @@ _GENERATOR_FILES = ('synthetic.py', 'traffic.py', 'layouts.py', 'features.py', '
                     'lane_graph.py')
 
 
-ROUTES = ('kept', 'redrawn')
+ROUTES = ('kept', 'redrawn', 'drivers')
 
 
 class Redraws(NamedTuple):
@@ -61,7 +66,8 @@ def scene_redraws(seed: int, fcfg: FeatureConfig, num_draws: int, synthetic: dic
   fut, ok = [], []
   for j in range(num_draws):
     s = make_sample(generate_scene(seed, current_index=t, future_seed=j,
-                                   redraw_routes=routes == 'redrawn', **kw), t, fcfg, prep,
+                                   redraw_routes=routes != 'kept',
+                                   redraw_drivers=routes == 'drivers', **kw), t, fcfg, prep,
                     local_map=False)
     if not (np.array_equal(s.agents, ref.agents) and np.array_equal(s.agents_valid,
                                                                     ref.agents_valid)):

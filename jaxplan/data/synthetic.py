@@ -28,6 +28,13 @@ from jaxplan.scene import Scene
 DEFAULT_LAYOUT_WEIGHTS = {'junction4': 0.4, 'tjunction': 0.25, 'straight': 0.2, 'merge': 0.15}
 
 
+# Each vehicle's hidden driver parameters, uniform on these ranges (drawn once per scene; the
+# past shows them only through its motion): desired speed / limit, IDM time headway (s), maximum
+# and comfortable accelerations (m/s^2), accepted time gap at conflicts (s)
+DRIVER_PRIOR = {'v_factor': (0.85, 1.1), 'headway': (1.0, 1.8), 'a_max': (1.2, 2.0),
+                'b_comf': (1.8, 2.6), 'gap_accept': (1.5, 5.0)}
+
+
 def _spawn_vehicles(rng, layout, net):
   vehicles = []
   for lid in layout.entries:
@@ -41,12 +48,14 @@ def _spawn_vehicles(rng, layout, net):
     while s > lo:
       if rng.random() < 0.7:
         veh_len, veh_w = rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.1)
-        v_factor = rng.uniform(0.85, 1.1)
+        v_factor = rng.uniform(*DRIVER_PRIOR['v_factor'])
         v = lane.speed_limit * v_factor * rng.uniform(0.4, 0.9)
         vehicles.append(Vehicle(path=[lid], offsets=[0.0, length], s=float(s), v=float(v),
                                 length=veh_len, width=veh_w, v_factor=v_factor,
-                                headway=rng.uniform(1.0, 1.8), a_max=rng.uniform(1.2, 2.0),
-                                b_comf=rng.uniform(1.8, 2.6), gap_accept=rng.uniform(1.5, 5.0)))
+                                headway=rng.uniform(*DRIVER_PRIOR['headway']),
+                                a_max=rng.uniform(*DRIVER_PRIOR['a_max']),
+                                b_comf=rng.uniform(*DRIVER_PRIOR['b_comf']),
+                                gap_accept=rng.uniform(*DRIVER_PRIOR['gap_accept'])))
       s -= rng.uniform(14.0, 35.0)
   return vehicles
 
@@ -87,7 +96,8 @@ def _choose_ev(rng, layout, net, vehicles):
 
 def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: float = 0.1,
                    current_index: int = 19, warmup: float = 2.0, future_seed: int = None,
-                   layout_weights=None, redraw_routes: bool = False) -> Scene:
+                   layout_weights=None, redraw_routes: bool = False,
+                   redraw_drivers: bool = False) -> Scene:
   """One synthetic Scene (world frame).
 
   Args:
@@ -101,9 +111,15 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
       lanes a vehicle has not entered yet (the simulator draws them 20 m ahead; the past barely
       shows them). Without it the re-draws share those hidden choices with the log, and their
       spread is the future's given the past *and* the routes (traffic.Simulator).
+    redraw_drivers: with future_seed, also draw every other vehicle's hidden driver parameters
+      (DRIVER_PRIOR) again at now, from the prior: the re-draws then no longer share the log's
+      driver types, which the past only partly reveals. The prior ignores what the past does
+      reveal (a steady cruiser's desired speed), so these draws are wider than the future given
+      the past: an upper bound on its spread, where redraw_routes alone is a lower one.
   """
-  if redraw_routes and future_seed is None:
-    raise ValueError('synthetic: redraw_routes needs a future_seed (the log keeps its routes)')
+  if (redraw_routes or redraw_drivers) and future_seed is None:
+    raise ValueError('synthetic: redraw_routes / redraw_drivers need a future_seed (the log '
+                     'keeps its routes and drivers)')
   if layout is not None and layout not in LAYOUTS:
     raise ValueError(f'synthetic: unknown layout {layout!r}; known: {sorted(LAYOUTS)}')
   if not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -132,7 +148,8 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
   rng_past = np.random.default_rng([seed, 1])
   rng_future = rng_past if future_seed is None else np.random.default_rng([seed, 2, future_seed])
   sim = Simulator(net, vehicles, peds, dt, rng_past, rng_future,
-                  switch_step=n_warm + current_index - 1, redraw_routes=redraw_routes)
+                  switch_step=n_warm + current_index - 1, redraw_routes=redraw_routes,
+                  driver_prior=DRIVER_PRIOR if redraw_drivers else None)
   tracks = sim.run(n_warm, n_steps)                           # [A, S, 10]
   return Scene.build(tracks=tracks, track_ids=np.arange(tracks.shape[0]), sdc_index=0, dt=dt,
                      current_index=current_index, lanes=lay.lanes, crosswalks=lay.crosswalks,

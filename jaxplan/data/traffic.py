@@ -14,7 +14,8 @@ Random draws made up to the scene's current step come from `rng_past`, later one
 future. A junction choice is drawn EXTEND_AT metres before the lane ends, so at the switch a
 vehicle may already hold a choice it has not acted on (the past shows at most weak traces of it:
 the turn's lower desired speed, yielding at its conflicts). `redraw_routes=True` forgets those
-choices at the switch, so they are drawn again from `rng_future` like every later decision.
+choices at the switch, so they are drawn again from `rng_future` like every later decision;
+`driver_prior` also draws every other vehicle's hidden driver parameters again there.
 """
 import bisect
 import dataclasses
@@ -142,10 +143,11 @@ class Simulator:
   """Steps vehicles and pedestrians; `run` returns tracks [A, S, 10]."""
 
   def __init__(self, net: Network, vehicles, pedestrians, dt, rng_past, rng_future,
-               switch_step, redraw_routes: bool = False):
+               switch_step, redraw_routes: bool = False, driver_prior: dict = None):
     self.net, self.veh, self.ped, self.dt = net, vehicles, pedestrians, dt
     self.rng_past, self.rng_future, self.switch_step = rng_past, rng_future, switch_step
     self.redraw_routes = redraw_routes
+    self.driver_prior = driver_prior     # name -> (low, high): re-drawn at the switch (or None)
     self.step_index = 0
     self._sizes = np.array([(v.length, v.width) for v in vehicles]).reshape(-1, 2)   # [V, 2]
 
@@ -215,8 +217,11 @@ class Simulator:
   # --- decisions --------------------------------------------------------------------------
   def step(self):
     dt = self.dt
-    if self.redraw_routes and self.step_index == self.switch_step + 1:
-      self._forget_unentered_lanes()
+    if self.step_index == self.switch_step + 1:
+      if self.redraw_routes or self.driver_prior:
+        self._forget_unentered_lanes()
+      if self.driver_prior:
+        self._redraw_drivers()
     for veh in self.veh:
       self._extend_drawn(veh)
     poses = np.array([self.position(v) for v in self.veh]).reshape(-1, 3)
@@ -244,6 +249,18 @@ class Simulator:
         del veh.path[k + 1:]
         del veh.offsets[k + 2:]
         veh.ended = False
+
+  def _redraw_drivers(self):
+    """Every other vehicle's driver parameters drawn again from `driver_prior` (uniform), and
+    the gaps it accepted at conflict zones it has not committed to forgotten (drawn again at the
+    next encounter)."""
+    for veh in self.veh:
+      if veh.is_ev:
+        continue
+      for name in sorted(self.driver_prior):
+        lo, hi = self.driver_prior[name]
+        setattr(veh, name, float(self.rng_future.uniform(lo, hi)))
+      veh.accept = {k: g for k, g in veh.accept.items() if k in veh.committed}
 
   def _extend_drawn(self, veh):
     # offsets has len(path) + 1 entries: the start of each lane and the end of the last one.

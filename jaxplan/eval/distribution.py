@@ -34,7 +34,7 @@ from jaxplan.eval.metrics import sample_diversity
 
 THRESHOLD = 2.0   # m, endpoint distance that counts as "the same mode"
 # metric-name prefix per kind of true draw (jaxplan.data.redraws.ROUTES)
-PREFIX = {'kept': 'true_', 'redrawn': 'true_redrawn_'}
+PREFIX = {'kept': 'true_', 'redrawn': 'true_redrawn_', 'drivers': 'true_drivers_'}
 
 
 def _endpoint_distances(samples, draws):

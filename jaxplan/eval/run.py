@@ -87,11 +87,15 @@ def true_distribution(config, model, params, src, key, progress: bool = False,
 
 
 # results.json key and table title per kind of true draw (jaxplan.data.redraws.ROUTES)
-TRUE_DISTRIBUTION = {'kept': 'true_distribution', 'redrawn': 'true_distribution_redrawn'}
+TRUE_DISTRIBUTION = {'kept': 'true_distribution', 'redrawn': 'true_distribution_redrawn',
+                     'drivers': 'true_distribution_drivers'}
 TRUE_DRAWS_TITLE = {
     'kept': "True draws keeping the vehicles' hidden junction choices (true_*)",
-    'redrawn': 'True draws with the hidden junction choices drawn again: the future given the '
-               'observable past (true_redrawn_*)'}
+    'redrawn': 'True draws with the hidden junction choices drawn again, the drivers kept: '
+               'narrower than the future given the observable past (true_redrawn_*)',
+    'drivers': "True draws with the junction choices and the other vehicles' driver parameters "
+               'drawn again from their prior: wider than the future given the past '
+               '(true_drivers_*)'}
 
 CLOSED_LOOP_SOURCES = ('synthetic', 'risk', 'womd', 'av2')
 

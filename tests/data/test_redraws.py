@@ -88,7 +88,10 @@ def test_redrawn_routes_are_their_own_cached_draws_with_the_same_past(tiny, red)
   rr = redraws.split_redraws(cfg, 'val', src.directory, 0, 3, progress=False, routes='redrawn')
   redraws.check_against_source(rr, src)                       # the same past
   assert rr.future.shape == red.future.shape
+  rd = redraws.split_redraws(cfg, 'val', src.directory, 0, 3, progress=False, routes='drivers')
+  redraws.check_against_source(rd, src)
+  assert not np.array_equal(rd.future, rr.future)              # other draws, the same past
   folder = os.path.join(os.path.dirname(src.directory), 'redraws')
-  assert len([f for f in os.listdir(folder) if f.startswith('val-')]) >= 2
+  assert len([f for f in os.listdir(folder) if f.startswith('val-')]) >= 3
   with pytest.raises(ValueError, match="routes must be one of"):
     redraws.split_redraws(cfg, 'val', src.directory, 0, 3, routes='some')

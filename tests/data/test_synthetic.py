@@ -154,5 +154,52 @@ def test_generator_redraw_routes_keeps_the_log_past():
   for j in range(2):
     s = generate_scene(3, layout='junction4', future_seed=j, redraw_routes=True)
     np.testing.assert_array_equal(s.tracks[:, :t + 1], log.tracks[:, :t + 1])
-  with pytest.raises(ValueError, match='redraw_routes needs a future_seed'):
+  with pytest.raises(ValueError, match='redraw_routes / redraw_drivers need a future_seed'):
     generate_scene(3, redraw_routes=True)
+  with pytest.raises(ValueError, match='redraw_routes / redraw_drivers need a future_seed'):
+    generate_scene(3, redraw_drivers=True)
+
+
+def test_redraw_drivers_draws_the_hidden_parameters_again_from_the_prior():
+  """At the switch every other vehicle's driver parameters are drawn again, uniform within
+  DRIVER_PRIOR, differently per future seed; the EV keeps its own; before the switch nothing
+  changes. A vehicle in free flow then heads for another desired speed."""
+  from jaxplan.data.layouts import LAYOUTS
+  from jaxplan.data.synthetic import DRIVER_PRIOR
+  from jaxplan.data.traffic import Network, Simulator, Vehicle
+  lay = LAYOUTS['straight'](np.random.default_rng(0))
+  net = Network.create(lay)
+  lid = lay.entries[0]
+  end = float(net.cum[lid][-1])
+
+  def run(future_seed, prior):
+    mk = lambda s, ev: Vehicle(path=[lid], offsets=[0.0, end], s=s, v=5.0, length=4.5, width=2.0,
+                               v_factor=1.0, headway=1.5, a_max=1.5, b_comf=2.0, gap_accept=2.0,
+                               is_ev=ev)
+    vehs = [mk(5.0, True), mk(60.0, False)]
+    sim = Simulator(net, vehs, [], 0.1, np.random.default_rng(0),
+                    np.random.default_rng([1, future_seed]), switch_step=9, driver_prior=prior)
+    xs = []
+    for _ in range(40):
+      sim.step()
+      xs.append(vehs[1].s)
+    return vehs, np.array(xs)
+
+  (ev0, other0), xs0 = run(0, DRIVER_PRIOR)
+  _, xs1 = run(1, DRIVER_PRIOR)
+  _, xs_kept = run(0, None)
+  np.testing.assert_array_equal(xs0[:10], xs_kept[:10])           # the past: the same bits
+  for name, (lo, hi) in DRIVER_PRIOR.items():
+    assert lo <= getattr(other0, name) <= hi, name
+  assert (ev0.v_factor, ev0.a_max, ev0.headway) == (1.0, 1.5, 1.5)   # the EV keeps its own
+  assert other0.v_factor != 1.0 and other0.a_max != 1.5
+  # free flow from 5 m/s: the future depends on the re-drawn a_max and desired speed
+  assert abs(xs0[-1] - xs1[-1]) > 0.05 and abs(xs0[-1] - xs_kept[-1]) > 0.05
+
+
+def test_generator_redraw_drivers_keeps_the_log_past():
+  log = generate_scene(5)
+  t = 19
+  s = generate_scene(5, future_seed=0, redraw_drivers=True)
+  np.testing.assert_array_equal(s.tracks[:, :t + 1], log.tracks[:, :t + 1])
+  assert not np.array_equal(np.nan_to_num(s.tracks[:, t + 1:]), np.nan_to_num(log.tracks[:, t + 1:]))
