@@ -33,6 +33,7 @@ from bench.true_distribution import _rows, _scored  # noqa: E402
 from configs import default as default_config, synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import baselines, metrics as M  # noqa: E402
+from jaxplan.eval.distribution import PREFIX  # noqa: E402
 from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 
 # name -> (what it changes, overrides; a callable value maps the base config's value)
@@ -184,13 +185,17 @@ LEVERS = {
 }
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
+# and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
+# than the future given the past: the two bracket it)
 COLUMNS = ('minADE m', 'minFDE m', 'coverage', 'precision', 'diversity ratio',
            'energy score m', 'sample diversity m', 'coverage (r)', 'precision (r)', 'ratio (r)',
-           'energy score (r) m')
-REDRAWN = ('true_redrawn_coverage', 'true_redrawn_precision', 'true_redrawn_diversity_ratio',
-           'true_redrawn_energy_score')
+           'energy score (r) m', 'coverage (d)', 'precision (d)', 'ratio (d)',
+           'energy score (d) m')
+_LATER = ('coverage', 'precision', 'diversity_ratio', 'energy_score')
+REDRAWN = tuple('true_redrawn_' + k for k in _LATER)
+DRIVERS = tuple('true_drivers_' + k for k in _LATER)
 KEYS = ('min_ade', 'min_fde', 'true_coverage', 'true_precision', 'true_diversity_ratio',
-        'true_energy_score', 'diversity') + REDRAWN
+        'true_energy_score', 'diversity') + REDRAWN + DRIVERS
 
 
 def base_config(size: str):
@@ -263,8 +268,12 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   if os.path.exists(done):
     with open(done) as f:
       out = json.load(f)
-    if REDRAWN[0] not in out['metrics']:
-      out['metrics'].update(redrawn_metrics(cfg, wd))
+    added = False
+    for routes, keys in (('redrawn', REDRAWN), ('drivers', DRIVERS)):
+      if keys[0] not in out['metrics']:
+        out['metrics'].update(redrawn_metrics(cfg, wd, routes))
+        added = True
+    if added:
       with open(done, 'w') as f:
         json.dump(out, f, indent=1)
     return out
@@ -272,6 +281,9 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   final, _ = train_and_evaluate(cfg, wd, progress=True)
   out = {'metrics': final, 'minutes': (time.time() - t0) / 60,
          'steps': (cfg.train.pretrain_steps, cfg.train.num_steps)}
+  for routes, keys in (('redrawn', REDRAWN), ('drivers', DRIVERS)):
+    if keys[0] not in final:
+      out['metrics'].update(redrawn_metrics(cfg, wd, routes))
   if cfg.train.num_steps > cfg.train.pretrain_steps:
     out['pretrain_metrics'] = validation_at(wd, cfg.train.pretrain_steps)
   with open(done, 'w') as f:
@@ -279,15 +291,19 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   return out
 
 
-def redrawn_metrics(cfg, workdir: str) -> dict:
-  """true_redrawn_* of a finished run's final checkpoint (runs made before those draws
-  existed), with validation's key: the samples its true_* metrics scored."""
+def redrawn_metrics(cfg, workdir: str, routes: str = 'redrawn') -> dict:
+  """true_<routes>_* of a finished run's final checkpoint (kinds of draw its validation did
+  not score), with validation's key: the samples its true_* metrics scored."""
   from jaxplan.eval.run import true_distribution
   from jaxplan.train.checkpoint import load_trained
   src = pipeline.make_source(cfg, 'val')
   model, params, _ = load_trained(cfg, workdir, src)
-  ci = true_distribution(cfg, model, params, src, jax.random.key(cfg.seed + 1), routes='redrawn')
-  return {'true_redrawn_' + k: v[0] for k, v in ci.items()}
+  ci = true_distribution(cfg, model, params, src, jax.random.key(cfg.seed + 1), routes=routes)
+  return {PREFIX[routes] + k: v[0] for k, v in ci.items()}
+
+
+DRAW_LABEL = {'kept': 'kept routes', 'redrawn': 'routes redrawn',
+              'drivers': 'routes and drivers redrawn'}
 
 
 def references(size: str):
@@ -325,18 +341,19 @@ def references(size: str):
 
   j = red.future.shape[1]
   sampler = f'{j // 2} true re-draws as samples vs the other {j - j // 2}'
-  rows = {'CTRV (M = 1)': ctrv, f'{sampler} (kept routes)': {},
-          f'{sampler} (routes redrawn)': {}}
-  for routes, prefix in (('kept', 'true_'), ('redrawn', 'true_redrawn_')):
+  rows = {'CTRV (M = 1)': ctrv}
+  rows.update({f'{sampler} ({DRAW_LABEL[routes]})': {} for routes in redraws_lib.ROUTES})
+  for routes in redraws_lib.ROUTES:
+    prefix = PREFIX[routes]
     ci = _rows({'ctrv': ctrv_dist, 'halves': halves}, src, reds[routes], e.batch_size)
     ctrv.update({f'{prefix}{k}': v[0] for k, v in ci['ctrv'].items()})
     ctrv[f'{prefix}diversity_ratio'] = float('nan')
-    rows[f'{sampler} ({"kept routes" if routes == "kept" else "routes redrawn"})'].update(
+    rows[f'{sampler} ({DRAW_LABEL[routes]})'].update(
         {f'{prefix}{k}': v[0] for k, v in ci['halves'].items()})
 
   arrays = pipeline.stack([src[int(i)] for i in red.index])
   fut, fv = arrays['future'], arrays['future_valid'] & arrays['agents_valid'][:, :, -1:]
-  for routes, label in (('kept', 'kept routes'), ('redrawn', 'routes redrawn')):
+  for routes, label in DRAW_LABEL.items():
     draws = reds[routes].future
     for name, k in (('one true re-draw (M = 1)', 1),
                     (f'best of {min(m, draws.shape[1])} true re-draws', m)):
@@ -414,7 +431,11 @@ def main():
   text += ('Columns marked (r) score the same samples against draws whose hidden junction '
            'choices (drawn 20 m before a junction, before "now", not yet acted on) are drawn '
            'again (`jaxplan.data.redraws`): the unmarked ones condition on choices the past '
-           'barely shows.\n\n')
+           'barely shows. Columns marked (d) score them against draws that also draw every '
+           'other vehicle\'s hidden driver parameters (desired speed, headway, accelerations, '
+           'accepted gap) again from their prior: the (r) draws share those with the log and are '
+           'narrower than the future given the past, the (d) draws ignore what the past reveals '
+           'of them and are wider; the two bracket it.\n\n')
   text += table(('lever', 'what', 'steps (pre + joint)', 'train min') + COLUMNS, rows)
   text += ('\nIs the log a typical true draw? Endpoint distance of each agent (valid at the '
            f'last step everywhere) to the nearest of {cfg.eval.true_draws - 1} draws, for the '
