@@ -47,6 +47,11 @@ LEVERS = {
     'relative_agent_frame': ('the relative-pose encoder and x0 in each agent\'s own frame, '
                              'pre-training only', {'predictor.encoder': 'graph_relative',
                                                    'predictor.residual_frame': 'agent'}),
+    'relative_af_long': ('the relative-pose encoder and x0 in each agent\'s own frame, '
+                         'pre-training 2x longer (pre-training only)',
+                         {'predictor.encoder': 'graph_relative',
+                          'predictor.residual_frame': 'agent',
+                          'train.pretrain_steps': lambda v: 2 * v}),
     'joint_relative': ('the relative-pose encoder (predictor.encoder graph_relative), then the '
                        'config\'s joint stage', {'joint': True,
                                                  'predictor.encoder': 'graph_relative'}),
