@@ -86,7 +86,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # interactive decoding of `gameformer.modes` joint modes; it shares encoder, dim, heads,
   # gat_layers, memory_stride, action_scale and the weight settings below)
   p.kind = 'diffusion'
-  p.encoder = 'graph'          # 'graph' (directed lane graph + GAT) or 'vector' (DIPP-style)
+  # 'graph' (directed lane graph + GAT), 'vector' (DIPP-style) or 'graph_relative' (graph with
+  # keys in the querying agent's frame: jaxplan/nn/relative.py, not in the paper)
+  p.encoder = 'graph'
   p.dim = 64                   # embedding width
   p.heads = 4
   p.gat_layers = 2

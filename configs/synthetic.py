@@ -14,7 +14,9 @@ def get_config(size: str = 'full'):
   c.eval.ablations = ('ours', 'dipp', 'il', 'il_prediction', 'ctrv', 'no_init', 'oracle')
   c.eval.closed_loop.ablations = ('ours', 'dipp', 'ctrv', 'il')
   c.eval.closed_loop.reactive = ('ours', 'dipp')
-  c.eval.true_draw_routes = ('kept', 'redrawn')   # both kinds of true draw (configs/default.py)
+  # every kind of true draw (configs/default.py): 'redrawn' and 'drivers' bracket the future
+  # given the observable past
+  c.eval.true_draw_routes = ('kept', 'redrawn', 'drivers')
   if size == 'smoke':
     c.batch_size = 2
     c.predictor.dim = 16

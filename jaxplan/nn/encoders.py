@@ -9,6 +9,9 @@ feature is broadcast over time and concatenated with the motion features.
 VectorMapEncoder (DIPP-style ablation): the same, but each agent attends over its own 6 local
 lanes (per-point MLP + max-pool) instead of the shared lane graph.
 
+RelativeSceneEncoder ('graph_relative', jaxplan/nn/relative.py; not in the paper): SceneEncoder
+with the agent-agent and agent-lane keys seen from the querying agent's own pose.
+
 Masking: padded agents, lanes and crosswalks are zeroed before and after every block, are never
 attention keys, and an agent with no valid key gets a zero attention output, so changing padding
 never changes a real output.
