@@ -68,6 +68,12 @@ LEVERS = {
     'lr2e-3': ('peak learning rate x2', {'train.learning_rate': lambda v: 2 * v}),
     'lr5e-4': ('peak learning rate / 2', {'train.learning_rate': lambda v: v / 2}),
     'long': ('pre-training 2x longer', {'train.pretrain_steps': lambda v: 2 * v}),
+    'long4': ('pre-training 4x longer', {'train.pretrain_steps': lambda v: 4 * v}),
+    'relative_af_long4': ('the relative-pose encoder and x0 in each agent\'s own frame, '
+                          'pre-training 4x longer (pre-training only)',
+                          {'predictor.encoder': 'graph_relative',
+                           'predictor.residual_frame': 'agent',
+                           'train.pretrain_steps': lambda v: 4 * v}),
     'long_lr2e-3': ('pre-training 2x longer at peak learning rate x2',
                     {'train.pretrain_steps': lambda v: 2 * v,
                      'train.learning_rate': lambda v: 2 * v}),
