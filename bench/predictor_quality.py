@@ -257,7 +257,7 @@ def run_hash(cfg) -> str:
   """config_hash without eval.true_draw_routes and planner.test.track_best: which true draws
   validation scores against and which iterate the test-setting planner returns change neither
   the training nor this bench's prediction metrics; a run made before the redrawn kind existed
-  gets its true_redrawn_* metrics from its final checkpoint (`redrawn_metrics`). Keys of
+  gets its true_redrawn_* metrics from its final checkpoint (`draw_metrics`). Keys of
   ADDED_PREDICTOR_KEYS at their old value are left out too."""
   c = cfg.copy_and_resolve_references()
   with c.unlocked():
@@ -279,12 +279,7 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   if os.path.exists(done):
     with open(done) as f:
       out = json.load(f)
-    added = False
-    for routes, keys in (('redrawn', REDRAWN), ('drivers', DRIVERS)):
-      if keys[0] not in out['metrics']:
-        out['metrics'].update(redrawn_metrics(cfg, wd, routes))
-        added = True
-    if added:
+    if _add_draw_metrics(out['metrics'], cfg, wd):
       with open(done, 'w') as f:
         json.dump(out, f, indent=1)
     return out
@@ -292,9 +287,7 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   final, _ = train_and_evaluate(cfg, wd, progress=True)
   out = {'metrics': final, 'minutes': (time.time() - t0) / 60,
          'steps': (cfg.train.pretrain_steps, cfg.train.num_steps)}
-  for routes, keys in (('redrawn', REDRAWN), ('drivers', DRIVERS)):
-    if keys[0] not in final:
-      out['metrics'].update(redrawn_metrics(cfg, wd, routes))
+  _add_draw_metrics(out['metrics'], cfg, wd)
   if cfg.train.num_steps > cfg.train.pretrain_steps:
     out['pretrain_metrics'] = validation_at(wd, cfg.train.pretrain_steps)
   with open(done, 'w') as f:
@@ -302,7 +295,17 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
   return out
 
 
-def redrawn_metrics(cfg, workdir: str, routes: str = 'redrawn') -> dict:
+def _add_draw_metrics(metrics: dict, cfg, workdir: str) -> bool:
+  """Adds to `metrics` (in place) the redrawn / drivers metrics it lacks (kinds of draw the
+  run's validation did not score); True if it added any."""
+  missing = [routes for routes, keys in (('redrawn', REDRAWN), ('drivers', DRIVERS))
+             if keys[0] not in metrics]
+  for routes in missing:
+    metrics.update(draw_metrics(cfg, workdir, routes))
+  return bool(missing)
+
+
+def draw_metrics(cfg, workdir: str, routes: str) -> dict:
   """true_<routes>_* of a finished run's final checkpoint (kinds of draw its validation did
   not score), with validation's key: the samples its true_* metrics scored."""
   from jaxplan.eval.run import true_distribution

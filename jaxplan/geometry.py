@@ -1,8 +1,15 @@
 """Vehicle geometry shared by the data checks (numpy), the metrics and the planner (jax.numpy):
-oriented boxes (pass the array module as `xp`; one separating-axis test for the whole project)
-and DIPP's circle decomposition."""
+oriented boxes (pass the array module as `xp`; one separating-axis test for the whole project),
+DIPP's circle decomposition and vectors seen from a heading."""
 import jax.numpy as jnp
 import numpy as np
+
+
+def rotate_into(xy, heading, xp=jnp):
+  """Vectors xy [..., 2] expressed in the frame of heading [...] (rad, broadcast): x along the
+  heading, y to its left (a rotation by -heading; rotate_into(., -h) undoes rotate_into(., h))."""
+  c, s = xp.cos(heading), xp.sin(heading)
+  return xp.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
 def box_corners(x, y, heading, length, width, xp=np):

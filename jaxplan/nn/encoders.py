@@ -191,4 +191,4 @@ def register_encoder(name: str, cls) -> None:
 
 # the relative-pose variant of SceneEncoder lives in its own module (it subclasses SceneEncoder)
 from jaxplan.nn.relative import RelativeSceneEncoder  # noqa: E402
-ENCODERS['graph_relative'] = RelativeSceneEncoder
+register_encoder('graph_relative', RelativeSceneEncoder)

@@ -20,6 +20,7 @@ from flax import nnx
 
 from jaxplan import diffusion
 from jaxplan.ctrv import ctrv
+from jaxplan.geometry import rotate_into
 from jaxplan.nn.denoiser import Denoiser, FactorizedDenoiser
 from jaxplan.nn.encoders import ENCODERS, MLP
 from jaxplan.planner.dynamics import wrap_angle
@@ -383,12 +384,9 @@ def to_agent_frame(x, heading, inverse: bool = False):
   """Rotates the planar vectors of x [B, ..., A, T, 5] (channels 0-1 and 3-4) from the EV
   frame into each agent's frame, heading [B, ..., A] (rad, EV frame): x along the agent's
   heading, y to its left. inverse: from the agent's frame back into the EV frame."""
-  h = -heading if not inverse else heading
-  c, s = jnp.cos(h)[..., None], jnp.sin(h)[..., None]
-  rot = lambda u, v: (c * u - s * v, s * u + c * v)
-  x0, x1 = rot(x[..., 0], x[..., 1])
-  v0, v1 = rot(x[..., 3], x[..., 4])
-  return jnp.stack([x0, x1, x[..., 2], v0, v1], -1)
+  h = (-heading if inverse else heading)[..., None]                  # [B, ..., A, 1] over T
+  return jnp.concatenate([rotate_into(x[..., 0:2], h), x[..., 2:3], rotate_into(x[..., 3:5], h)],
+                         -1)
 
 
 def learned_cost_weights(raw, weight_scale, fixed_weights) -> dict:

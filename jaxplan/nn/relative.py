@@ -18,16 +18,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from jaxplan.geometry import rotate_into
 from jaxplan.nn.encoders import MLP, SceneEncoder
 
 POSITION_SCALE = 20.0     # m: relative positions enter the MLPs divided by this
 SPEED_SCALE = 10.0        # m/s: relative velocities likewise
-
-
-def _rotate(xy, heading):
-  """xy [..., 2] by -heading [...]: EV-frame vectors into the frame of heading."""
-  c, s = jnp.cos(heading), jnp.sin(heading)
-  return jnp.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
 def agent_pair_features(current):
@@ -35,8 +30,8 @@ def agent_pair_features(current):
   and velocity in i's frame (scaled), cos / sin of its heading relative to i's."""
   pos, head, vel = current[..., :2], current[..., 2], current[..., 3:5]
   hi = head[:, :, None]
-  dp = _rotate(pos[:, None, :, :] - pos[:, :, None, :], hi) / POSITION_SCALE
-  dv = _rotate(jnp.broadcast_to(vel[:, None], dp.shape), hi) / SPEED_SCALE
+  dp = rotate_into(pos[:, None, :, :] - pos[:, :, None, :], hi) / POSITION_SCALE
+  dv = rotate_into(jnp.broadcast_to(vel[:, None], dp.shape), hi) / SPEED_SCALE
   dh = head[:, None, :] - hi
   return jnp.concatenate([dp, jnp.cos(dh)[..., None], jnp.sin(dh)[..., None], dv,
                           jnp.linalg.norm(dp, axis=-1, keepdims=True)], -1)
@@ -49,7 +44,7 @@ def lane_pair_features(current, lanes):
   pts = lanes[:, :, jnp.array([0, p // 2, p - 1]), :2]                 # [B, L, 3, 2]
   pos, head = current[..., :2], current[..., 2]
   d = pts[:, None] - pos[:, :, None, None]                              # [B, A, L, 3, 2]
-  d = _rotate(d, head[:, :, None, None]) / POSITION_SCALE
+  d = rotate_into(d, head[:, :, None, None]) / POSITION_SCALE
   dh = lanes[:, None, :, p // 2, 2] - head[:, :, None]                  # [B, A, L]
   b, a, l = dh.shape
   return jnp.concatenate([d.reshape(b, a, l, 6), jnp.cos(dh)[..., None], jnp.sin(dh)[..., None]],
