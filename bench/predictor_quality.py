@@ -65,6 +65,17 @@ LEVERS = {
     'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
                           'config\'s joint stage', {'joint': True,
                                                     'predictor.residual_frame': 'agent'}),
+    'noise4': ('4 noise draws per encoded scene in the DDPM loss (predictor.noise_draws), '
+               'pre-training only', {'predictor.noise_draws': 4}),
+    'relative_af_noise4': ('the relative-pose encoder, x0 in each agent\'s own frame and 4 noise '
+                           'draws per encoded scene, pre-training only',
+                           {'predictor.encoder': 'graph_relative',
+                            'predictor.residual_frame': 'agent', 'predictor.noise_draws': 4}),
+    'joint_relative_af_noise4': ('the relative-pose encoder, x0 in each agent\'s own frame and 4 '
+                                 'noise draws per encoded scene, then the config\'s joint stage',
+                                 {'joint': True, 'predictor.encoder': 'graph_relative',
+                                  'predictor.residual_frame': 'agent',
+                                  'predictor.noise_draws': 4}),
     'lr2e-3': ('peak learning rate x2', {'train.learning_rate': lambda v: 2 * v}),
     'lr5e-4': ('peak learning rate / 2', {'train.learning_rate': lambda v: v / 2}),
     'long': ('pre-training 2x longer', {'train.pretrain_steps': lambda v: 2 * v}),
@@ -250,7 +261,8 @@ def validation_at(workdir: str, step: int) -> dict:
 # predictor keys added after runs of this bench were saved: left out of the hash at the value
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
 ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
-                        'sample_space', 'state_scale', 'state_scale_power', 'residual_frame')
+                        'sample_space', 'state_scale', 'state_scale_power', 'residual_frame',
+                        'noise_draws')
 
 
 def run_hash(cfg) -> str:

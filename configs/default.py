@@ -127,6 +127,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # snr_gamma), Hang et al. 2023; not in the paper)
   p.loss_weighting = 'uniform'
   p.snr_gamma = 5.0
+  # noise draws (diffusion step and noise) per encoded scene in the DDPM loss, averaged: n
+  # denoiser passes and one encoder pass per scene (1: the paper)
+  p.noise_draws = 1
   # EDM-style preconditioning of the denoiser for x0 of std sigma_data (normalised units; not in
   # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
   p.precondition = False

@@ -86,6 +86,11 @@ class PredictorConfig:
   # (min(SNR_k, snr_gamma), normalised to mean 1: diffusion.min_snr_weights; not in the paper)
   loss_weighting: str = 'uniform'
   snr_gamma: float = 5.0
+  # Noise draws per encoded scene in the DDPM loss: each draws its own diffusion step and noise,
+  # the loss is their mean. The encoding is computed once, so n draws cost n denoiser passes
+  # and one encoder pass, and the gradient's variance over the diffusion step drops; 1: the
+  # paper (as MAR's diffusion batch multiplier, Li et al. 2024; not in the paper)
+  noise_draws: int = 1
   # Preconditioning of the denoiser (Karras et al. 2022, EDM, in the variance-preserving form):
   # x0_hat = c_skip(k) x_k + c_out(k) F(c_in(k) x_k, k), so the network F sees unit-variance
   # inputs and predicts a unit-variance correction to the linear MMSE estimate c_skip x_k, for
@@ -160,6 +165,9 @@ class PredictorConfig:
                        f'got {out.loss_weighting!r}')
     if not out.snr_gamma > 0:
       raise ValueError(f'predictor config: snr_gamma must be > 0, got {out.snr_gamma}')
+    if not (isinstance(out.noise_draws, int) and out.noise_draws >= 1):
+      raise ValueError(f'predictor config: noise_draws must be an integer >= 1, got '
+                       f'{out.noise_draws!r}')
     if not out.temperature >= 0:
       raise ValueError(f'predictor config: temperature must be >= 0, got {out.temperature}')
     if out.precondition and out.skip_connection:
@@ -349,9 +357,13 @@ class Predictor(PlanningHeads):
     axis = 2 if (self.cfg.loss_space == 'states' and self.cfg.sample_space == 'actions') else None
     weights = (diffusion.min_snr_weights(self.schedule, self.cfg.snr_gamma)
                if self.cfg.loss_weighting == 'min_snr' else None)
-    loss, _ = diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k), self.schedule,
-                                  x0, mask[..., None], key, cumulative_axis=axis,
-                                  step_weights=weights)
+    one = lambda kk: diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k),
+                                         self.schedule, x0, mask[..., None], kk,
+                                         cumulative_axis=axis, step_weights=weights)[0]
+    if self.cfg.noise_draws == 1:
+      loss = one(key)
+    else:                    # n draws of (k, noise) against one encoding: their mean
+      loss = jnp.mean(jax.vmap(one)(jax.random.split(key, self.cfg.noise_draws)))
     return loss, {'denoise_loss': loss}
 
   def loss(self, params, batch, key):

@@ -310,3 +310,23 @@ def test_residual_frame_config_errors():
   p.residual_frame, p.action_scale = 'agent', (1.0, 2.0, 0.05, 0.3, 0.3)
   with pytest.raises(ValueError, match='equal x / y'):
     PredictorConfig.from_config(p)
+
+
+def test_noise_draws_average_the_loss_of_their_keys(batch, nets, jitted):
+  """predictor.noise_draws n: the loss is the mean of n single-draw losses, one per key of
+  jax.random.split(key, n), against the same encoding (each draw its own step and noise)."""
+  net, params = nets['graph']
+  enc = jitted['graph']['encode'](params, batch)
+  key = jax.random.key(3)
+  multi = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, noise_draws=3))
+  got = float(jax.jit(multi.predictor_loss)(params, enc, batch, key)[0])
+  one = jax.jit(net.predictor_loss)
+  each = [float(one(params, enc, batch, k)[0]) for k in jax.random.split(key, 3)]
+  # float32 sums over ~10^4 entries, batched by vmap in one and not in the other
+  np.testing.assert_allclose(got, np.mean(each), rtol=1e-4)
+  assert np.std(each) > 1e-3 * np.mean(each)     # the draws differ: the mean is not one of them
+  from configs import default
+  p = default.get_predictor_config()
+  p.noise_draws = 0
+  with pytest.raises(ValueError, match='noise_draws must be an integer >= 1, got 0'):
+    PredictorConfig.from_config(p)
