@@ -71,6 +71,19 @@ LEVERS = {
                            'draws per encoded scene, pre-training only',
                            {'predictor.encoder': 'graph_relative',
                             'predictor.residual_frame': 'agent', 'predictor.noise_draws': 4}),
+    'input_scale': ('the encoder\'s input positions / 20 m and velocities / 10 m/s '
+                    '(predictor.input_scale), pre-training only',
+                    {'predictor.input_scale': (20.0, 10.0)}),
+    'relative_af_input_scale': ('the relative-pose encoder, x0 in each agent\'s own frame and the '
+                                'encoder\'s inputs / (20 m, 10 m/s), pre-training only',
+                                {'predictor.encoder': 'graph_relative',
+                                 'predictor.residual_frame': 'agent',
+                                 'predictor.input_scale': (20.0, 10.0)}),
+    'relative_af_lr2e-3': ('the relative-pose encoder and x0 in each agent\'s own frame at peak '
+                           'learning rate x2, pre-training only',
+                           {'predictor.encoder': 'graph_relative',
+                            'predictor.residual_frame': 'agent',
+                            'train.learning_rate': lambda v: 2 * v}),
     'joint_relative_af_noise4': ('the relative-pose encoder, x0 in each agent\'s own frame and 4 '
                                  'noise draws per encoded scene, then the config\'s joint stage',
                                  {'joint': True, 'predictor.encoder': 'graph_relative',
@@ -262,7 +275,7 @@ def validation_at(workdir: str, step: int) -> dict:
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
 ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
                         'sample_space', 'state_scale', 'state_scale_power', 'residual_frame',
-                        'noise_draws')
+                        'noise_draws', 'input_scale')
 
 
 def run_hash(cfg) -> str:

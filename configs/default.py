@@ -130,6 +130,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # noise draws (diffusion step and noise) per encoded scene in the DDPM loss, averaged: n
   # denoiser passes and one encoder pass per scene (1: the paper)
   p.noise_draws = 1
+  # (m, m/s) the encoder's input positions and velocities are divided by ((1, 1): raw, the
+  # paper)
+  p.input_scale = (1.0, 1.0)
   # EDM-style preconditioning of the denoiser for x0 of std sigma_data (normalised units; not in
   # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
   p.precondition = False

@@ -69,20 +69,34 @@ class AttentionBlock(nnx.Module):
     return jnp.where(x_mask[..., None], x, 0.0)
 
 
-def motion_inputs(batch):
-  """[B, A, H, 9]: x, y, cos h, sin h, vx, vy, length, width, valid (zero where invalid)."""
+def motion_inputs(batch, position_scale: float = 1.0, speed_scale: float = 1.0):
+  """[B, A, H, 9]: x / position_scale, y / position_scale, cos h, sin h, vx / speed_scale,
+  vy / speed_scale, length, width, valid (zero where invalid)."""
   a = batch.agents
   v = batch.agents_valid[..., None].astype(a.dtype)
   size = jnp.broadcast_to(batch.agents_size[:, :, None, :], a.shape[:3] + (2,))
-  feats = jnp.concatenate([a[..., :2], jnp.cos(a[..., 2:3]), jnp.sin(a[..., 2:3]), a[..., 3:5],
-                           size, v], -1)
+  feats = jnp.concatenate([a[..., :2] / position_scale, jnp.cos(a[..., 2:3]),
+                           jnp.sin(a[..., 2:3]), a[..., 3:5] / speed_scale, size, v], -1)
   return feats * v
+
+
+def map_inputs(points, position_scale: float = 1.0, speed_scale: float = 1.0):
+  """Map points [..., F] (x, y, then for lanes heading and speed limit, then anything) with
+  x, y divided by position_scale and the speed limit (F >= 4) by speed_scale."""
+  xy = points[..., :2] / position_scale
+  if points.shape[-1] < 4:
+    return jnp.concatenate([xy, points[..., 2:]], -1)
+  return jnp.concatenate([xy, points[..., 2:3], points[..., 3:4] / speed_scale, points[..., 4:]],
+                         -1)
 
 
 class _Common(nnx.Module):
   """Motion LSTM, agent-agent attention, crosswalk encoder, scene fusion (shared parts)."""
 
-  def _init_common(self, dim, heads, rngs):
+  def _init_common(self, dim, heads, rngs, input_scale=(1.0, 1.0)):
+    # (m, m/s) positions and velocities (agents, lanes, crosswalks) are divided by before
+    # their first layer (predictor.input_scale; (1, 1): raw metres, the paper)
+    self.position_scale, self.speed_scale = (float(x) for x in input_scale)
     self.motion_in = nnx.Linear(9, dim, rngs=rngs)
     self.type_embed = nnx.Embed(4, dim, rngs=rngs)
     self.lstm = nnx.RNN(nnx.LSTMCell(dim, dim, rngs=rngs), rngs=False)
@@ -95,7 +109,8 @@ class _Common(nnx.Module):
 
   def _motion(self, batch):
     b, a, h, _ = batch.agents.shape
-    x = self.motion_in(motion_inputs(batch)) + self.type_embed(batch.agents_type)[:, :, None]
+    x = (self.motion_in(motion_inputs(batch, self.position_scale, self.speed_scale))
+         + self.type_embed(batch.agents_type)[:, :, None])
     x = x * batch.agents_valid[..., None]
     d = x.shape[-1]
     zeros = jnp.zeros((b * a, d), x.dtype)
@@ -104,9 +119,12 @@ class _Common(nnx.Module):
     return jnp.where(batch.agents_valid[..., None], seq, 0.0), agent_mask
 
   def _crosswalks(self, batch):
-    cw = self.cw_mlp(batch.crosswalks)                                  # [B, C, Pc, D]
+    cw = self.cw_mlp(self._map(batch.crosswalks))                       # [B, C, Pc, D]
     cw = jnp.max(cw, axis=2)
     return jnp.where(batch.crosswalks_valid[..., None], cw, 0.0)
+
+  def _map(self, points):
+    return map_inputs(points, self.position_scale, self.speed_scale)
 
   def _finish(self, batch, motion, agent_mask, last, lane_feat, lane_tokens, lane_mask):
     x = last
@@ -132,15 +150,15 @@ class _Common(nnx.Module):
 class SceneEncoder(_Common):
   """The directed-lane-graph encoder. __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
 
-  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs):
-    self._init_common(dim, heads, rngs)
+  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
+    self._init_common(dim, heads, rngs, input_scale)
     self.lane_mlp = MLP([5, dim, dim], rngs=rngs)
     self.gat = GraphAttention(dim, heads, gat_layers, rngs=rngs)
     self.a2l = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False, keep_rngs=False)
 
   def lanes(self, batch):
     """Lane-node features [B, L, D] after graph attention."""
-    pts = self.lane_mlp(batch.lanes)                                    # [B, L, P, D]
+    pts = self.lane_mlp(self._map(batch.lanes))                         # [B, L, P, D]
     nodes = jnp.where(batch.lanes_valid[..., None], jnp.max(pts, axis=2), 0.0)
     return self.gat(nodes, batch.lane_edges, batch.lanes_valid)
 
@@ -155,9 +173,9 @@ class SceneEncoder(_Common):
 class VectorMapEncoder(_Common):
   """DIPP-style per-agent local map encoder, same interface as SceneEncoder."""
 
-  def __init__(self, dim, heads, gat_layers=0, *, rngs: nnx.Rngs):
+  def __init__(self, dim, heads, gat_layers=0, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
     del gat_layers
-    self._init_common(dim, heads, rngs)
+    self._init_common(dim, heads, rngs, input_scale)
     self.local_mlp = MLP([4, dim, dim], rngs=rngs)
     self.a2l = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False, keep_rngs=False)
 
@@ -165,7 +183,7 @@ class VectorMapEncoder(_Common):
     motion, agent_mask = self._motion(batch)
     last = motion[:, :, -1]
     b, a = agent_mask.shape
-    loc = jnp.max(self.local_mlp(batch.local_lanes), axis=3)             # [B, A, 6, D]
+    loc = jnp.max(self.local_mlp(self._map(batch.local_lanes)), axis=3)  # [B, A, 6, D]
     loc_mask = batch.local_lanes_valid & agent_mask[..., None]
     loc = jnp.where(loc_mask[..., None], loc, 0.0)
     q = last.reshape(b * a, 1, -1)
@@ -182,8 +200,9 @@ ENCODERS = {'graph': SceneEncoder, 'vector': VectorMapEncoder}
 
 def register_encoder(name: str, cls) -> None:
   """Adds a scene encoder under `name` (then `predictor.encoder = name` in a config picks it);
-  refuses duplicates. cls(dim, heads, gat_layers, *, rngs) is an nnx.Module whose
-  __call__(batch) returns (O [B, A, H, D], agent_mask [B, A]), like SceneEncoder."""
+  refuses duplicates. cls(dim, heads, gat_layers, *, rngs, input_scale) is an nnx.Module whose
+  __call__(batch) returns (O [B, A, H, D], agent_mask [B, A]), like SceneEncoder; input_scale
+  (m, m/s) is predictor.input_scale, what positions and velocities are divided by."""
   if name in ENCODERS:
     raise KeyError(f'encoder {name!r} already registered; known: {sorted(ENCODERS)}')
   ENCODERS[name] = cls

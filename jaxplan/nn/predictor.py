@@ -91,6 +91,10 @@ class PredictorConfig:
   # and one encoder pass, and the gradient's variance over the diffusion step drops; 1: the
   # paper (as MAR's diffusion batch multiplier, Li et al. 2024; not in the paper)
   noise_draws: int = 1
+  # (m, m/s) the encoder divides positions and velocities by (agents' histories, lane and
+  # crosswalk points, speed limits) before its first layers; (1, 1): raw metres and m/s, the
+  # paper. Raw EV-frame positions reach 50-100 m, so the motion LSTM's gates start saturated
+  input_scale: tuple = (1.0, 1.0)
   # Preconditioning of the denoiser (Karras et al. 2022, EDM, in the variance-preserving form):
   # x0_hat = c_skip(k) x_k + c_out(k) F(c_in(k) x_k, k), so the network F sees unit-variance
   # inputs and predicts a unit-variance correction to the linear MMSE estimate c_skip x_k, for
@@ -165,6 +169,9 @@ class PredictorConfig:
                        f'got {out.loss_weighting!r}')
     if not out.snr_gamma > 0:
       raise ValueError(f'predictor config: snr_gamma must be > 0, got {out.snr_gamma}')
+    if len(out.input_scale) != 2 or not all(float(x) > 0 for x in out.input_scale):
+      raise ValueError(f'predictor config: input_scale needs 2 positive numbers (m, m/s), got '
+                       f'{out.input_scale!r}')
     if not (isinstance(out.noise_draws, int) and out.noise_draws >= 1):
       raise ValueError(f'predictor config: noise_draws must be an integer >= 1, got '
                        f'{out.noise_draws!r}')
@@ -201,7 +208,8 @@ class Encoding(NamedTuple):
 
 class PredictorNet(nnx.Module):
   def __init__(self, cfg: PredictorConfig, num_agents, history, horizon, *, rngs: nnx.Rngs):
-    self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs)
+    self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs,
+                                         input_scale=cfg.input_scale)
     args = (num_agents, horizon, history, cfg.dim, cfg.heads, cfg.denoiser_layers, cfg.ff_mult,
             cfg.memory_stride, cfg.steps_per_token)
     self.denoiser = (FactorizedDenoiser(*args, rngs=rngs) if cfg.denoiser == 'factorized'

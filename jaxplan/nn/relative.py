@@ -97,8 +97,8 @@ class RelativeSceneEncoder(SceneEncoder):
   """SceneEncoder with relative-pose agent-agent and agent-lane attention. Same interface:
   __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
 
-  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs):
-    super().__init__(dim, heads, gat_layers, rngs=rngs)
+  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
+    super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale)
     del self.a2a, self.a2l                # replaced by their relative versions below
     self.agent_rel = MLP([7, dim, dim], rngs=rngs)
     self.lane_rel = MLP([8, dim, dim], rngs=rngs)
