@@ -79,6 +79,27 @@ LEVERS = {
                                 {'predictor.encoder': 'graph_relative',
                                  'predictor.residual_frame': 'agent',
                                  'predictor.input_scale': (20.0, 10.0)}),
+    'joint_input_scale': ('the encoder\'s inputs / (20 m, 10 m/s) (predictor.input_scale), then '
+                          'the config\'s joint stage',
+                          {'joint': True, 'predictor.input_scale': (20.0, 10.0)}),
+    'joint_relative_af_input_scale': ('the relative-pose encoder, x0 in each agent\'s own frame '
+                                      'and the encoder\'s inputs / (20 m, 10 m/s), then the '
+                                      'config\'s joint stage',
+                                      {'joint': True, 'predictor.encoder': 'graph_relative',
+                                       'predictor.residual_frame': 'agent',
+                                       'predictor.input_scale': (20.0, 10.0)}),
+    'mean_head': ('a per-agent regression head for x0\'s conditional mean, the diffusion over '
+                  'the residual to it (predictor.mean_head), pre-training only',
+                  {'predictor.mean_head': True}),
+    'relative_af_mean_head': ('the relative-pose encoder, x0 in each agent\'s own frame and the '
+                              'mean head, pre-training only',
+                              {'predictor.encoder': 'graph_relative',
+                               'predictor.residual_frame': 'agent', 'predictor.mean_head': True}),
+    'joint_relative_af_mean_head': ('the relative-pose encoder, x0 in each agent\'s own frame and '
+                                    'the mean head, then the config\'s joint stage',
+                                    {'joint': True, 'predictor.encoder': 'graph_relative',
+                                     'predictor.residual_frame': 'agent',
+                                     'predictor.mean_head': True}),
     'relative_af_lr2e-3': ('the relative-pose encoder and x0 in each agent\'s own frame at peak '
                            'learning rate x2, pre-training only',
                            {'predictor.encoder': 'graph_relative',
@@ -275,7 +296,7 @@ def validation_at(workdir: str, step: int) -> dict:
 # those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
 ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
                         'sample_space', 'state_scale', 'state_scale_power', 'residual_frame',
-                        'noise_draws', 'input_scale')
+                        'noise_draws', 'input_scale', 'mean_head', 'mean_head_weight')
 
 
 def run_hash(cfg) -> str:

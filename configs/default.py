@@ -133,6 +133,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # (m, m/s) the encoder's input positions and velocities are divided by ((1, 1): raw, the
   # paper)
   p.input_scale = (1.0, 1.0)
+  # a per-agent regression head predicting x0's conditional mean, the diffusion modelling the
+  # residual to it (a learned anchor; False: the paper), and its loss's weight
+  p.mean_head = False
+  p.mean_head_weight = 1.0
   # EDM-style preconditioning of the denoiser for x0 of std sigma_data (normalised units; not in
   # the paper): x0_hat = c_skip x_k + c_out F(c_in x_k, k)
   p.precondition = False

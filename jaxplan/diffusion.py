@@ -96,15 +96,24 @@ def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulativ
   k = jax.random.randint(k_key, (x0.shape[0],), 0, schedule.num_steps)
   noise = jax.random.normal(n_key, x0.shape, x0.dtype)
   x0_hat = denoise_fn(q_sample(schedule, x0, k, noise), k)
-  mask = jnp.broadcast_to(mask, x0.shape).astype(x0.dtype)
-  err = (x0_hat - x0) * mask
+  weights = (None if step_weights is None
+             else step_weights[k].reshape((-1,) + (1,) * (x0.ndim - 1)))
+  return masked_square_error(x0_hat - x0, mask, cumulative_axis, weights), x0_hat
+
+
+def masked_square_error(err, mask, cumulative_axis=None, weights=None):
+  """Mean over valid entries of the squared error `err` (mask broadcastable to it, 1 =
+  counts), per entry or, along `cumulative_axis`, cumulative as in `ddpm_loss`; `weights`
+  broadcastable to err multiplies the squares."""
+  mask = jnp.broadcast_to(mask, err.shape).astype(err.dtype)
+  err = err * mask
   if cumulative_axis is not None:
-    n = x0.shape[cumulative_axis]
+    n = err.shape[cumulative_axis]
     err = jnp.cumsum(err, cumulative_axis) * mask / np.sqrt((n + 1) / 2)
   sq = err ** 2
-  if step_weights is not None:
-    sq = sq * step_weights[k].reshape((-1,) + (1,) * (x0.ndim - 1))
-  return jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0), x0_hat
+  if weights is not None:
+    sq = sq * weights
+  return jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def ddim_timesteps(num_train: int, num_inference: int):

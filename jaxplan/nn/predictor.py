@@ -95,6 +95,12 @@ class PredictorConfig:
   # crosswalk points, speed limits) before its first layers; (1, 1): raw metres and m/s, the
   # paper. Raw EV-frame positions reach 50-100 m, so the motion LSTM's gates start saturated
   input_scale: tuple = (1.0, 1.0)
+  # A per-agent regression head on the agent's current encoding predicts the conditional mean
+  # of x0 (its squared error, in the loss space, is added to the DDPM loss at mean_head_weight);
+  # the diffusion then models x0's residual to that mean (held fixed in the DDPM target) and
+  # every sample adds it back: a learned anchor on top of `anchor` (not in the paper)
+  mean_head: bool = False
+  mean_head_weight: float = 1.0
   # Preconditioning of the denoiser (Karras et al. 2022, EDM, in the variance-preserving form):
   # x0_hat = c_skip(k) x_k + c_out(k) F(c_in(k) x_k, k), so the network F sees unit-variance
   # inputs and predicts a unit-variance correction to the linear MMSE estimate c_skip x_k, for
@@ -169,6 +175,9 @@ class PredictorConfig:
                        f'got {out.loss_weighting!r}')
     if not out.snr_gamma > 0:
       raise ValueError(f'predictor config: snr_gamma must be > 0, got {out.snr_gamma}')
+    if out.mean_head and not out.mean_head_weight > 0:
+      raise ValueError(f'predictor config: mean_head_weight must be > 0, got '
+                       f'{out.mean_head_weight}')
     if len(out.input_scale) != 2 or not all(float(x) > 0 for x in out.input_scale):
       raise ValueError(f'predictor config: input_scale needs 2 positive numbers (m, m/s), got '
                        f'{out.input_scale!r}')
@@ -204,6 +213,8 @@ class Encoding(NamedTuple):
   # [B, A, T, 5] what the samples are residuals to, physical: actions (sample_space 'actions')
   # or states (sample_space 'states'), see Predictor.anchor_actions / anchor_states
   anchor: jax.Array
+  # [B, A, T, 5] normalised x0 the samples are residuals to (mean_head), or None (x0 itself)
+  x0_mean: Optional[jax.Array] = None
 
 
 class PredictorNet(nnx.Module):
@@ -216,6 +227,8 @@ class PredictorNet(nnx.Module):
                      else Denoiser(*args, cfg.agent_head, rngs=rngs))
     self.controls = MLP([horizon * 5, 2 * cfg.dim, horizon * 2], rngs=rngs)
     self.weights = MLP([1, 32, len(LEARNED_WEIGHTS)], rngs=rngs)
+    self.mean_head = (MLP([cfg.dim, 2 * cfg.dim, horizon * 5], rngs=rngs) if cfg.mean_head
+                      else None)
 
 
 class PlanningHeads:
@@ -268,7 +281,13 @@ class Predictor(PlanningHeads):
     memory, mem_mask = net.denoiser.memory(obs, batch.agents_valid)
     anchor = (self.anchor_states(batch) if self.cfg.sample_space == 'states'
               else self.anchor_actions(batch))
-    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], obs[:, :, -1], anchor)
+    feat = obs[:, :, -1]
+    mean = None
+    if net.mean_head is not None:
+      b, a = agent_mask.shape
+      mean = jnp.where(agent_mask[:, :, None, None],
+                       net.mean_head(feat).reshape(b, a, self.horizon, 5), 0.0)
+    return Encoding(memory, mem_mask, agent_mask, batch.agents[:, :, -1], feat, anchor, mean)
 
   def anchor_actions(self, batch):
     """[B, A, T, 5] physical actions x0 = 0 stands for: zeros ('none') or each agent's CTRV
@@ -365,6 +384,11 @@ class Predictor(PlanningHeads):
     axis = 2 if (self.cfg.loss_space == 'states' and self.cfg.sample_space == 'actions') else None
     weights = (diffusion.min_snr_weights(self.schedule, self.cfg.snr_gamma)
                if self.cfg.loss_weighting == 'min_snr' else None)
+    metrics = {}
+    if enc.x0_mean is not None:     # the mean head's regression, then x0's residual to it
+      fit = diffusion.masked_square_error(enc.x0_mean - x0, mask[..., None], axis)
+      metrics['mean_head_loss'] = fit
+      x0 = (x0 - jax.lax.stop_gradient(enc.x0_mean)) * mask[..., None]
     one = lambda kk: diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k),
                                          self.schedule, x0, mask[..., None], kk,
                                          cumulative_axis=axis, step_weights=weights)[0]
@@ -372,7 +396,10 @@ class Predictor(PlanningHeads):
       loss = one(key)
     else:                    # n draws of (k, noise) against one encoding: their mean
       loss = jnp.mean(jax.vmap(one)(jax.random.split(key, self.cfg.noise_draws)))
-    return loss, {'denoise_loss': loss}
+    metrics['denoise_loss'] = loss
+    if enc.x0_mean is not None:
+      loss = loss + self.cfg.mean_head_weight * metrics['mean_head_loss']
+    return loss, metrics
 
   def loss(self, params, batch, key):
     """`predictor_loss` of a batch (pre-training)."""
@@ -395,8 +422,10 @@ class Predictor(PlanningHeads):
                                    num_steps=num_steps or self.cfg.ddim_steps,
                                    eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip,
                                    temperature=self.cfg.temperature)
-    x = jax.vmap(one)(jax.random.split(key, m))                          # [M, B, A, T, 5]
-    return self.to_actions(enc, jnp.moveaxis(x, 0, 1))
+    x = jnp.moveaxis(jax.vmap(one)(jax.random.split(key, m)), 0, 1)      # [B, M, A, T, 5]
+    if enc.x0_mean is not None:
+      x = x + enc.x0_mean[:, None]
+    return self.to_actions(enc, x)
 
 
 

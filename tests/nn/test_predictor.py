@@ -330,3 +330,50 @@ def test_noise_draws_average_the_loss_of_their_keys(batch, nets, jitted):
   p.noise_draws = 0
   with pytest.raises(ValueError, match='noise_draws must be an integer >= 1, got 0'):
     PredictorConfig.from_config(p)
+
+
+@pytest.fixture(scope='module')
+def mean_head_net(batch):
+  cfg = dataclasses.replace(CFG, anchor='ctrv', loss_space='states', mean_head=True,
+                            mean_head_weight=0.5)
+  return init(jax.random.PRNGKey(1), batch, cfg)
+
+
+def test_mean_head_is_added_to_every_sample_and_is_its_own_regression(batch, mean_head_net):
+  """predictor.mean_head: a zero diffusion sample is the head's mean (not the anchor); the loss
+  is the DDPM loss of x0's residual to the mean plus weight x the mean's own squared error;
+  the DDPM term sends no gradient into the head, its regression does."""
+  net, params = mean_head_net
+  enc = jax.jit(net.encode)(params, batch)
+  valid = np.asarray(batch.agents_valid[:, :, -1])
+  mean = np.asarray(enc.x0_mean)
+  assert np.abs(mean[valid]).max() > 1e-3 and np.abs(mean[~valid]).max() == 0.0
+  zero = dataclasses.replace(net, sampler=lambda den, schedule, shape, key: jnp.zeros(shape))
+  got = np.asarray(jax.jit(lambda p, e: zero.sample(p, e, jax.random.PRNGKey(0),
+                                                    num_samples=2))(params, enc))
+  want = np.asarray(net.to_actions(enc, enc.x0_mean[:, None]))
+  np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), atol=1e-6)
+  plain = np.asarray(net.to_actions(enc, jnp.zeros_like(enc.x0_mean)[:, None]))   # = CTRV
+  assert np.abs(got[:, 0] - plain[:, 0])[valid].max() > 1e-3
+
+  key = jax.random.key(5)
+  loss, metrics = jax.jit(net.predictor_loss)(params, enc, batch, key)
+  x0, mask = net.targets(batch, enc.anchor)
+  m = mask[..., None]
+  den = lambda x, k: net.denoise(params, enc, x, k)
+  from jaxplan import diffusion
+  ddpm, _ = jax.jit(lambda: diffusion.ddpm_loss(den, net.schedule, (x0 - enc.x0_mean) * m, m,
+                                                key, cumulative_axis=2))()
+  fit = diffusion.masked_square_error(enc.x0_mean - x0, m, 2)
+  np.testing.assert_allclose(float(metrics['denoise_loss']), float(ddpm), rtol=1e-5)
+  np.testing.assert_allclose(float(metrics['mean_head_loss']), float(fit), rtol=1e-5)
+  np.testing.assert_allclose(float(loss), float(ddpm) + 0.5 * float(fit), rtol=1e-5)
+
+  def terms(p):                       # both terms' gradients in one program
+    out = lambda q: net.predictor_loss(q, net.encode(q, batch), batch, key)[1]
+    return (jax.grad(lambda q: out(q)['denoise_loss'])(p),
+            jax.grad(lambda q: out(q)['mean_head_loss'])(p))
+  g_ddpm, g_fit = jax.jit(terms)(params)
+  head = lambda g: np.concatenate([np.ravel(x) for x in jax.tree.leaves(g['mean_head'])])
+  assert np.abs(head(g_ddpm)).max() == 0.0
+  assert np.abs(head(g_fit)).max() > 1e-4
