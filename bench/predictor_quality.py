@@ -62,6 +62,12 @@ LEVERS = {
                                 'predictor.residual_frame': 'agent',
                                 'train.pretrain_steps': lambda v: v * 3 // 2,
                                 'train.num_steps': lambda v: v + 1000}),
+    'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
+                                      {'joint': True, 'predictor.encoder': 'graph_relative',
+                                       'predictor.residual_frame': 'agent',
+                                       'train.pretrain_steps': lambda v: v * 3 // 2,
+                                       'train.num_steps': lambda v: v + 1000,
+                                       'train.learning_rate': lambda v: 2 * v}),
     'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
                           'config\'s joint stage', {'joint': True,
                                                     'predictor.residual_frame': 'agent'}),
