@@ -103,9 +103,10 @@ def check_workdir_config(config, workdir: str):
   path = os.path.join(workdir, 'config.json')
   if not os.path.exists(path):
     return
+  legacy = json.loads(json.dumps(LEGACY_DEFAULTS))      # as config.json holds them: tuples -> lists
   with open(path) as f:
-    old = {**LEGACY_DEFAULTS, **_flat(json.load(f))}
-  new = {**LEGACY_DEFAULTS, **_flat(json.loads(config.to_json()))}
+    old = {**legacy, **_flat(json.load(f))}
+  new = {**legacy, **_flat(json.loads(config.to_json()))}
   relevant = lambda k: (any(k == p or k.startswith(p + '.') for p in SHAPE_KEYS)
                         and k not in SAMPLING_KEYS)
   diff = sorted(k for k in set(old) | set(new) if relevant(k) and old.get(k) != new.get(k))

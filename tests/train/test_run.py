@@ -202,7 +202,8 @@ def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
   cfg = default.get_config()
   saved = json.loads(cfg.to_json())
   for k in ('anchor', 'loss_space', 'dt', 'precondition', 'sigma_data', 'temperature',
-            'loss_weighting', 'snr_gamma'):
+            'loss_weighting', 'snr_gamma', 'state_scale', 'input_scale', 'noise_draws',
+            'mean_head'):                                        # (tuple-valued ones too)
     del saved['predictor'][k]                                    # a run from before these keys
   (tmp_path / 'config.json').write_text(json.dumps(saved))
   old = copy.deepcopy(cfg)
