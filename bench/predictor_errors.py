@@ -1,12 +1,12 @@
 """Where a trained predictor's error lives: per agent, by speed at "now", against the truth's own.
 
-  python bench/predictor_errors.py --run DIR [--size full] [--lever joint_relative_af_long] \
-      [--seed 0] [--out bench/results/predictor_errors.md]
+  python bench/predictor_errors.py --runs DIR[,DIR...] [--size full] \
+      [--lever joint_relative_af_long] [--out bench/results/predictor_errors.md]
 
-The run is a finished `bench/predictor_quality.py` lever run (or, with `--lever base`, a
-train.py run of configs/<size>.py). On the first window of eval.true_draw_scenes held-out
-scenes, each predictor's samples [M, A, T] are scored against the logged future of each
-surrounding agent, three ways:
+The runs are finished `bench/predictor_quality.py` runs of one lever, one per seed (or, with
+`--lever base` / `joint`, train.py runs of configs/<size>.py; their seeds from config.json).
+On the first window of eval.true_draw_scenes held-out scenes, each predictor's samples
+[M, A, T] are scored against the logged future of each surrounding agent, three ways:
 
 - mean: the ADE of the samples' per-agent mean (a point prediction; for the true draws, the
   conditional mean of the future, up to J),
@@ -20,6 +20,7 @@ draws' mean says how far the predictor is from knowing the future's centre; the 
 "marginal" and "joint" what the joint choice costs.
 """
 import argparse
+import json
 import os
 import sys
 
@@ -29,7 +30,7 @@ sys.path.insert(0, ROOT)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.common import header, table, write  # noqa: E402
+from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
 from bench.predictor_quality import lever_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import baselines  # noqa: E402
@@ -52,72 +53,91 @@ def per_agent_errors(samples, future, valid):
   return mean, ade.min(1), joint
 
 
-def rows_by_speed(name, errors, agent_valid, speed):
-  out = []
+def by_speed(errors, agent_valid, speed) -> dict:
+  """(mean, marginal, joint) per-agent ADEs [B, A] each -> {speed class: (3 means, agents)}."""
+  out = {}
   for lo, hi in ((0.0, np.inf),) + SPEEDS:
     m = agent_valid & (speed >= lo) & (speed < hi)
-    label = 'all' if hi == np.inf and lo == 0.0 else (f'>= {lo:g}' if hi == np.inf
-                                                        else f'[{lo:g}, {hi:g})')
-    out.append([name, label, int(m.sum())] + [f'{e[m].mean():.2f}' for e in errors])
+    label = 'all' if (lo, hi) == (0.0, np.inf) else (f'>= {lo:g}' if hi == np.inf
+                                                     else f'[{lo:g}, {hi:g})')
+    out[label] = (tuple(float(e[m].mean()) for e in errors), int(m.sum()))
   return out
 
 
-def main():
+def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-  ap.add_argument('--run', required=True, help='a finished run (its workdir)')
+  ap.add_argument('--runs', required=True,
+                  help='comma-separated finished runs (workdirs) of the same lever, one per seed')
   ap.add_argument('--size', default='full', choices=('default', 'full', 'smoke'))
-  ap.add_argument('--lever', default='base', help='the bench/predictor_quality.py lever it ran')
-  ap.add_argument('--seed', type=int, default=0)
+  ap.add_argument('--lever', default='base', help='the bench/predictor_quality.py lever they ran')
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results',
                                                 'predictor_errors.md'))
-  args = ap.parse_args()
-  cfg = lever_config(args.size, args.lever, args.seed)
-  check_workdir_config(cfg, args.run)
-  src = pipeline.make_source(cfg, 'val')
-  model, params, step = load_trained(cfg, args.run, src)
-  e = cfg.eval
-  reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
-  index = reds['kept'].index
-  arrays = pipeline.stack([src[int(i)] for i in index])
-  future = arrays['future'][:, 1:, :, :2]
-  valid = (arrays['future_valid'] & arrays['agents_valid'][:, :, -1:])[:, 1:]
-  agent_valid = valid.any(-1)
-  speed = np.linalg.norm(arrays['agents'][:, 1:, -1, 3:5], axis=-1)
-  horizon = future.shape[2]
+  args = ap.parse_args(argv)
+  runs = args.runs.split(',')
+  ours, one_step = {}, {}
+  for run in runs:
+    with open(os.path.join(run, 'config.json')) as f:
+      seed = int(json.load(f)['seed'])
+    cfg = lever_config(args.size, args.lever, seed)
+    check_workdir_config(cfg, run)
+    src = pipeline.make_source(cfg, 'val')
+    model, params, step = load_trained(cfg, run, src)
+    e = cfg.eval
+    reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
+    index = reds['kept'].index
+    arrays = pipeline.stack([src[int(i)] for i in index])
+    future = arrays['future'][:, 1:, :, :2]
+    valid = (arrays['future_valid'] & arrays['agents_valid'][:, :, -1:])[:, 1:]
+    agent_valid = valid.any(-1)
+    speed = np.linalg.norm(arrays['agents'][:, 1:, -1, 3:5], axis=-1)
 
-  def ours(ddim_steps):
-    fn = jax.jit(lambda p, batch, key: baselines.sample_futures(model, p, batch, key,
-                                                                e.num_samples, ddim_steps)[1])
-    samples = []
-    for i, lo in enumerate(range(0, len(index), e.batch_size)):
-      take = np.minimum(np.arange(lo, lo + e.batch_size), len(index) - 1)
-      batch = pipeline.to_batch(pipeline.stack([src[int(index[j])] for j in take]))
-      st = np.asarray(fn(params, batch, jax.random.key(i)))
-      samples.append(st[:min(e.batch_size, len(index) - lo)])
-    return np.concatenate(samples)
+    def scored(states):
+      errs = per_agent_errors(states[:, :, 1:, :, :2].astype(np.float64), future, valid)
+      return by_speed(errs, agent_valid, speed)
 
-  predictors = {f'ours (M = {e.num_samples} in {e.ddim_steps} DDIM steps, step {step})':
-                ours(e.ddim_steps),
-                # one step from pure noise: x0_hat at the noisiest level, the denoiser's
-                # estimate of the conditional mean (its "mean" column)
-                f'ours, one step from pure noise (M = {e.num_samples})': ours(1),
-                'CTRV (M = 1)': np.asarray(
-                    baselines.ctrv(pipeline.to_batch(arrays), horizon))[:, None]}
+    def sample(ddim_steps):
+      fn = jax.jit(lambda p, batch, key: baselines.sample_futures(
+          model, p, batch, key, e.num_samples, ddim_steps)[1])
+      out = []
+      for i, lo in enumerate(range(0, len(index), e.batch_size)):
+        take = np.minimum(np.arange(lo, lo + e.batch_size), len(index) - 1)
+        batch = pipeline.to_batch(pipeline.stack([src[int(index[j])] for j in take]))
+        out.append(np.asarray(fn(params, batch, jax.random.key(i)))[:min(e.batch_size,
+                                                                          len(index) - lo)])
+      return np.concatenate(out)
+
+    ours[seed] = scored(sample(e.ddim_steps))
+    # one step from pure noise: x0_hat at the noisiest level, the denoiser's estimate of the
+    # conditional mean (its "mean" column)
+    one_step[seed] = scored(sample(1))
+  rows = {f'ours: M = {e.num_samples} in {e.ddim_steps} DDIM steps (step {step})': ours,
+          'ours: one step from pure noise (M = 10)': one_step,
+          'CTRV (M = 1)': {0: scored(np.asarray(baselines.ctrv(pipeline.to_batch(arrays),
+                                                               future.shape[2]))[:, None])}}
   for routes, red in reds.items():
-    predictors[f'{red.future.shape[1]} true draws, {routes}'] = np.asarray(red.future)
-  rows = []
-  for name, st in predictors.items():
-    errs = per_agent_errors(st[:, :, 1:, :, :2].astype(np.float64), future, valid)
-    rows += rows_by_speed(name, errs, agent_valid, speed)
+    rows[f'{red.future.shape[1]} true draws, {routes}'] = {0: scored(np.asarray(red.future))}
+  classes = list(next(iter(ours.values())))
+  counts = next(iter(ours.values()))
+  table_rows = []
+  for name, per_seed in rows.items():
+    cells = []
+    for c in classes:
+      vals = np.array([per_seed[s][c][0] for s in per_seed])            # [seeds, 3]
+      cells.append(' / '.join(fmt(*across_seeds(vals[:, q])[:2]) for q in range(3)))
+    table_rows.append([name] + cells)
   text = header('Where the predictor\'s error lives: per agent, by speed') + (
-      f'\nRun: `{args.run}` (lever `{args.lever}`, configs/{args.size}, seed {args.seed}). '
-      f'The first window of {len(index)} held-out scenes; per-agent ADE (m) against the logged '
-      'future of the surrounding agents (the EV left out), averaged over the agents of each '
-      'speed class (at the current step). mean: the ADE of the samples\' per-agent mean; '
-      'marginal min: each agent\'s best sample; joint min: each agent in the sample best for '
-      'the whole scene.\n\n')
-  text += table(['predictor', 'speed m/s', 'agents', 'mean', 'marginal min', 'joint min'], rows)
+      f'\nRuns: {", ".join(f"`{r}`" for r in runs)} (lever `{args.lever}`, configs/{args.size}; '
+      f'seeds {sorted(ours)}, mean ± t-interval over them). The first window of {len(index)} '
+      'held-out scenes. Each cell: per-agent ADE (m) against the logged future of the '
+      'surrounding agents (the EV left out), averaged over the agents of the speed class (at '
+      'the current step), three ways: **mean** (the ADE of the samples\' per-agent mean, a point '
+      'prediction; for the true draws, the future\'s conditional mean up to J) / **marginal '
+      'min** (each agent\'s best sample) / **joint min** (each agent in the one sample best for '
+      'the whole scene, the choice joint minADE makes).\n\n')
+  text += table(['predictor'] + [f'{c} m/s ({counts[c][1]} agents)' for c in classes],
+                table_rows)
   write(args.out, text)
+  return rows
 
 
 if __name__ == '__main__':
