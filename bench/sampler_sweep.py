@@ -1,6 +1,6 @@
 """How a trained model is sampled, one setting at a time, on the held-out synthetic split:
 
-  python bench/sampler_sweep.py --run DIR [--config configs/synthetic.py] \
+  python bench/sampler_sweep.py --run DIR[,DIR...] [--config configs/synthetic.py | --lever L] \
       [--settings 20,0,1 50,0,1 20,1,1] [--out bench/results/sampler_sweep.md]
 
 A setting is `ddim_steps,eta,temperature` (predictor.eta: DDIM stochasticity; temperature: the
@@ -11,6 +11,7 @@ precision, diversity ratio and energy score against both kinds of true draw
 for every setting.
 """
 import argparse
+import json
 import os
 import sys
 
@@ -21,7 +22,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.common import header, table, write  # noqa: E402
+from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import baselines, distribution as D, metrics as M  # noqa: E402
 from jaxplan.train.checkpoint import load_trained  # noqa: E402
@@ -75,35 +76,56 @@ def evaluate_setting(cfg, run, src, reds, batches, steps: int, eta: float, tempe
   return out
 
 
-def main():
+def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-  ap.add_argument('--run', required=True, help='a finished training run (its workdir)')
+  ap.add_argument('--run', required=True,
+                  help='finished training runs (workdirs), comma-separated: one per seed')
   ap.add_argument('--config', default='configs/synthetic.py')
+  ap.add_argument('--lever', default=None,
+                  help='runs of this bench/predictor_quality.py lever (configs/<--size>.py '
+                       'with its overrides) instead of --config as it is')
+  ap.add_argument('--size', default='full', choices=('default', 'full', 'smoke'))
   ap.add_argument('--settings', nargs='+', default=['20,0,1', '50,0,1', '20,0.5,1', '20,1,1',
                                                      '100,1,1', '20,0,0.6'])
   ap.add_argument('--out', default=os.path.join(ROOT, 'bench', 'results', 'sampler_sweep.md'))
-  args = ap.parse_args()
-  cfg = _config(args.config, args.run)
-  e = cfg.eval
-  src = pipeline.make_source(cfg, 'val')
-  reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
-  batches = [pipeline.to_batch(a) for a, _ in pipeline.eval_batches(src, e.batch_size, -1)]
+  args = ap.parse_args(argv)
+  runs = args.run.split(',')
+  per_run = []                                  # per run: {setting: metrics}
+  for run in runs:
+    if args.lever:
+      from bench.predictor_quality import lever_config
+      with open(os.path.join(run, 'config.json')) as f:
+        cfg = lever_config(args.size, args.lever, int(json.load(f)['seed']))
+      check_workdir_config(cfg, run)
+    else:
+      cfg = _config(args.config, run)
+    e = cfg.eval
+    src = pipeline.make_source(cfg, 'val')
+    reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
+    batches = [pipeline.to_batch(a) for a, _ in pipeline.eval_batches(src, e.batch_size, -1)]
+    out = {}
+    for s in args.settings:
+      steps, eta, temp = s.split(',')
+      out[s] = evaluate_setting(cfg, run, src, reds, batches, int(steps), float(eta), float(temp))
+      print(run, s, out[s], flush=True)
+    per_run.append(out)
   rows = []
+  names = ['min_ade', 'min_fde'] + [(routes, k) for routes in reds for k in KEYS]
   for s in args.settings:
-    steps, eta, temp = s.split(',')
-    r = evaluate_setting(cfg, args.run, src, reds, batches, int(steps), float(eta), float(temp))
-    rows.append([steps, eta, temp, f'{r["min_ade"]:.2f}', f'{r["min_fde"]:.2f}']
-                + [f'{r[routes, k]:.2f}' for routes in reds for k in KEYS])
-    print(rows[-1], flush=True)
+    cell = lambda n: fmt(*across_seeds([r[s][n] for r in per_run])[:2])
+    rows.append(s.split(',') + [cell(n) for n in names])
+  what = f'lever `{args.lever}` of configs/{args.size}.py' if args.lever else f'config `{args.config}`'
   text = header('Sampling a trained model: DDIM steps, eta, temperature')
-  text += (f'Run `{args.run}` (config `{args.config}`, seed {cfg.seed}), M = {e.num_samples}; '
-           f'minADE / minFDE over {len(src)} held-out windows, the distribution columns on '
-           f'the first window of {len(reds["kept"].index)} scenes against {e.true_draws} true '
-           'draws keeping the hidden junction choices (kept) or drawing them again '
-           '(redrawn).\n\n')
+  text += (f'Runs {", ".join(f"`{r}`" for r in runs)} ({what}; mean ± t-interval over them '
+           f'where more than one), M = {e.num_samples}; minADE / minFDE over {len(src)} held-out '
+           f'windows, the distribution columns on the first window of {len(reds["kept"].index)} '
+           f'scenes against {e.true_draws} true draws of each kind (jaxplan.data.redraws.ROUTES: '
+           'kept junction choices, redrawn ones, and redrawn ones with every driver\'s hidden '
+           'parameters drawn again).\n\n')
   text += table(('DDIM steps', 'eta', 'temperature', 'minADE m', 'minFDE m')
                 + tuple(f'{k} ({routes})' for routes in reds for k in KEYS), rows)
   write(args.out, text)
+  return per_run
 
 
 if __name__ == '__main__':
