@@ -31,7 +31,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
-from bench.predictor_quality import lever_config  # noqa: E402
+from bench.predictor_quality import CONFIG_NAME, lever_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import baselines  # noqa: E402
 from jaxplan.train.checkpoint import load_trained  # noqa: E402
@@ -126,7 +126,8 @@ def main(argv=None):
       cells.append(' / '.join(fmt(*across_seeds(vals[:, q])[:2]) for q in range(3)))
     table_rows.append([name] + cells)
   text = header('Where the predictor\'s error lives: per agent, by speed') + (
-      f'\nRuns: {", ".join(f"`{r}`" for r in runs)} (lever `{args.lever}`, configs/{args.size}; '
+      f'\nRuns: {", ".join(f"`{r}`" for r in runs)} (lever `{args.lever}` of '
+      f'{CONFIG_NAME[args.size]}; '
       f'seeds {sorted(ours)}, mean ± t-interval over them). The first window of {len(index)} '
       'held-out scenes. Each cell: per-agent ADE (m) against the logged future of the '
       'surrounding agents (the EV left out), averaged over the agents of the speed class (at '

@@ -260,6 +260,11 @@ KEYS = ('min_ade', 'min_fde', 'true_coverage', 'true_precision', 'true_diversity
         'true_energy_score', 'diversity') + REDRAWN + DRIVERS
 
 
+# the config file each --size stands for
+CONFIG_NAME = {'default': 'configs/default.py', 'full': 'configs/synthetic.py',
+               'smoke': 'configs/synthetic.py:smoke'}
+
+
 def base_config(size: str):
   if size == 'default':
     return default_config.get_config()

@@ -93,7 +93,7 @@ def main(argv=None):
   per_run = []                                  # per run: {setting: metrics}
   for run in runs:
     if args.lever:
-      from bench.predictor_quality import lever_config
+      from bench.predictor_quality import CONFIG_NAME, lever_config
       with open(os.path.join(run, 'config.json')) as f:
         cfg = lever_config(args.size, args.lever, int(json.load(f)['seed']))
       check_workdir_config(cfg, run)
@@ -114,7 +114,8 @@ def main(argv=None):
   for s in args.settings:
     cell = lambda n: fmt(*across_seeds([r[s][n] for r in per_run])[:2])
     rows.append(s.split(',') + [cell(n) for n in names])
-  what = f'lever `{args.lever}` of configs/{args.size}.py' if args.lever else f'config `{args.config}`'
+  what = (f'lever `{args.lever}` of {CONFIG_NAME[args.size]}' if args.lever
+          else f'config `{args.config}`')
   text = header('Sampling a trained model: DDIM steps, eta, temperature')
   text += (f'Runs {", ".join(f"`{r}`" for r in runs)} ({what}; mean ± t-interval over them '
            f'where more than one), M = {e.num_samples}; minADE / minFDE over {len(src)} held-out '
