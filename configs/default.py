@@ -102,7 +102,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.agent_head = True          # per-agent output path added to the joint denoiser (not in paper)
   p.diffusion_steps = 100      # DDPM steps in training
   p.schedule = 'cosine'        # or 'linear'
-  p.ddim_steps = 20            # DDIM steps at test
+  # DDIM steps at test (the paper: 20). At 3, on configs/synthetic.py's 3 seeds, minADE 1.56 vs
+  # 1.66 m, precision, coverage and the energy score better against both kinds of true draw,
+  # the spread nearer the truth's (bench/results/sampler_sweep.md), 6x fewer denoiser passes
+  p.ddim_steps = 3
   p.eta = 0.0                  # DDIM stochasticity
   p.temperature = 1.0          # DDIM's initial-noise scale (1: DDIM; < 1: narrower samples)
   p.num_samples = 10           # M joint futures
@@ -241,7 +244,7 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e = ml_collections.ConfigDict()
   e.batch_size = 18
   e.num_samples = 10          # M
-  e.ddim_steps = 20
+  e.ddim_steps = 3           # as predictor.ddim_steps (the paper: 20)
   e.max_batches = -1          # -1: the whole split
   # Synthetic data only: the predicted distribution against J true draws of the future
   # (jaxplan/eval/distribution.py, jaxplan/data/redraws.py) for the first window of the first

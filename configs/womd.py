@@ -31,7 +31,7 @@ PAPER = {
     'train.loss_weights.planning': 1.0, 'train.loss_weights.denoise': 0.0,
     'planner.test.step_size': 0.2, 'planner.test.iterations': 50, 'planner.cvar_delta': 0.1,
     'planner.test.track_best': True,
-    'eval.ddim_steps': 20, 'train.clip_norm': 5.0,
+    'eval.ddim_steps': 20, 'predictor.ddim_steps': 20, 'train.clip_norm': 5.0,
     # Sec. III: L_pred on the surrounding agents; planner gradients into the predicted agents and
     # through the EV's actions; learned cost weights; one joint denoiser (no per-agent head);
     # L_cost the planner's cost itself
@@ -63,6 +63,9 @@ def paper_predictor(c):
   p.denoiser_layers = 4
   p.ff_mult = 4
   p.memory_stride = 1
+  # the paper's 20 DDIM steps at test (the CPU configs: 3, bench/results/sampler_sweep.md)
+  p.ddim_steps = 20
+  c.eval.ddim_steps = 20
   p.steps_per_token = 1
   p.agent_head = False          # the paper's joint denoiser has no per-agent output head
   p.anchor = 'none'             # x0 is the actions themselves, scored per step
