@@ -28,16 +28,16 @@ from jaxplan.nn.encoders import ENCODERS, MLP, SceneEncoder, register_encoder  #
 class NoGraphEncoder(SceneEncoder):
   """SceneEncoder whose lane nodes never exchange messages: the graph attention is left out."""
 
-  def __init__(self, dim, heads, gat_layers=0, *, rngs: nnx.Rngs):
+  def __init__(self, dim, heads, gat_layers=0, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
     del gat_layers
-    self._init_common(dim, heads, rngs)
+    self._init_common(dim, heads, rngs, input_scale)
     self.lane_mlp = MLP([5, dim, dim], rngs=rngs)
     self.a2l = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False,
                                       keep_rngs=False)
 
   def lanes(self, batch):
     """Lane-node features [B, L, D]: max-pooled point features of each segment alone."""
-    pts = self.lane_mlp(batch.lanes)                                    # [B, L, P, D]
+    pts = self.lane_mlp(self._map(batch.lanes))                         # [B, L, P, D]
     return jnp.where(batch.lanes_valid[..., None], jnp.max(pts, axis=2), 0.0)
 
 

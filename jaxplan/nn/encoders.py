@@ -200,9 +200,10 @@ ENCODERS = {'graph': SceneEncoder, 'vector': VectorMapEncoder}
 
 def register_encoder(name: str, cls) -> None:
   """Adds a scene encoder under `name` (then `predictor.encoder = name` in a config picks it);
-  refuses duplicates. cls(dim, heads, gat_layers, *, rngs, input_scale) is an nnx.Module whose
-  __call__(batch) returns (O [B, A, H, D], agent_mask [B, A]), like SceneEncoder; input_scale
-  (m, m/s) is predictor.input_scale, what positions and velocities are divided by."""
+  refuses duplicates. cls(dim, heads, gat_layers, *, rngs) is an nnx.Module whose
+  __call__(batch) returns (O [B, A, H, D], agent_mask [B, A]), like SceneEncoder. It gets the
+  keyword input_scale (m, m/s: what positions and velocities are divided by) only where
+  predictor.input_scale is not (1, 1)."""
   if name in ENCODERS:
     raise KeyError(f'encoder {name!r} already registered; known: {sorted(ENCODERS)}')
   ENCODERS[name] = cls

@@ -219,8 +219,10 @@ class Encoding(NamedTuple):
 
 class PredictorNet(nnx.Module):
   def __init__(self, cfg: PredictorConfig, num_agents, history, horizon, *, rngs: nnx.Rngs):
-    self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs,
-                                         input_scale=cfg.input_scale)
+    # input_scale only where it scales: encoders registered before it existed keep working
+    scale = ({} if tuple(cfg.input_scale) == (1.0, 1.0)
+             else {'input_scale': tuple(cfg.input_scale)})
+    self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs, **scale)
     args = (num_agents, horizon, history, cfg.dim, cfg.heads, cfg.denoiser_layers, cfg.ff_mult,
             cfg.memory_stride, cfg.steps_per_token)
     self.denoiser = (FactorizedDenoiser(*args, rngs=rngs) if cfg.denoiser == 'factorized'

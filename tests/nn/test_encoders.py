@@ -61,3 +61,28 @@ def test_input_scale_config_errors():
   p.input_scale = (20.0, 0.0)
   with pytest.raises(ValueError, match=r'input_scale needs 2 positive numbers \(m, m/s\)'):
     PredictorConfig.from_config(p)
+
+
+def test_an_encoder_without_input_scale_still_builds_at_the_default(batch):
+  """An encoder registered with the protocol from before predictor.input_scale (no such
+  keyword) builds at input_scale (1, 1): the keyword is passed only where it scales."""
+  import dataclasses
+  import jax
+  from jaxplan.nn.encoders import SceneEncoder, register_encoder
+  from jaxplan.nn.predictor import init
+
+  class Legacy(SceneEncoder):
+    def __init__(self, dim, heads, gat_layers, *, rngs):
+      super().__init__(dim, heads, gat_layers, rngs=rngs)
+
+  register_encoder('legacy_for_test', Legacy)
+  try:
+    cfg = PredictorConfig(encoder='legacy_for_test', dim=16, heads=2, gat_layers=1,
+                          denoiser_layers=1)
+    net, params = init(jax.random.PRNGKey(0), batch, cfg)
+    enc = net.encode(params, batch)
+    assert np.isfinite(np.asarray(enc.agent_feat)).all()
+    with pytest.raises(TypeError, match='input_scale'):
+      init(jax.random.PRNGKey(0), batch, dataclasses.replace(cfg, input_scale=(20.0, 10.0)))
+  finally:
+    del ENCODERS['legacy_for_test']
