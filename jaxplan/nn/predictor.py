@@ -93,7 +93,8 @@ class PredictorConfig:
   noise_draws: int = 1
   # (m, m/s) the encoder divides positions and velocities by (agents' histories, lane and
   # crosswalk points, speed limits) before its first layers; (1, 1): raw metres and m/s, the
-  # paper. Raw EV-frame positions reach 50-100 m, so the motion LSTM's gates start saturated
+  # paper. Raw EV-frame positions reach 50-100 m, so the motion LSTM's gates start saturated;
+  # scaling them changed nothing measurable (bench/results/predictor_quality.md)
   input_scale: tuple = (1.0, 1.0)
   # A per-agent regression head on the agent's current encoding predicts the conditional mean
   # of x0 (its squared error, in the loss space, is added to the DDPM loss at mean_head_weight);
