@@ -111,7 +111,7 @@ def main(argv=None):
     # conditional mean (its "mean" column)
     one_step[seed] = scored(sample(1))
   rows = {f'ours: M = {e.num_samples} in {e.ddim_steps} DDIM steps (step {step})': ours,
-          'ours: one step from pure noise (M = 10)': one_step,
+          f'ours: one step from pure noise (M = {e.num_samples})': one_step,
           'CTRV (M = 1)': {0: scored(np.asarray(baselines.ctrv(pipeline.to_batch(arrays),
                                                                future.shape[2]))[:, None])}}
   for routes, red in reds.items():

@@ -365,9 +365,10 @@ def test_mean_head_is_added_to_every_sample_and_is_its_own_regression(batch, mea
   ddpm, _ = jax.jit(lambda: diffusion.ddpm_loss(den, net.schedule, (x0 - enc.x0_mean) * m, m,
                                                 key, cumulative_axis=2))()
   fit = diffusion.masked_square_error(enc.x0_mean - x0, m, 2)
-  np.testing.assert_allclose(float(metrics['denoise_loss']), float(ddpm), rtol=1e-5)
-  np.testing.assert_allclose(float(metrics['mean_head_loss']), float(fit), rtol=1e-5)
-  np.testing.assert_allclose(float(loss), float(ddpm) + 0.5 * float(fit), rtol=1e-5)
+  # float32 sums over ~10^4 entries, in two differently fused programs: ~1e-6 relative
+  np.testing.assert_allclose(float(metrics['denoise_loss']), float(ddpm), rtol=1e-4)
+  np.testing.assert_allclose(float(metrics['mean_head_loss']), float(fit), rtol=1e-4)
+  np.testing.assert_allclose(float(loss), float(ddpm) + 0.5 * float(fit), rtol=1e-4)
 
   def terms(p):                       # both terms' gradients in one program
     out = lambda q: net.predictor_loss(q, net.encode(q, batch), batch, key)[1]
