@@ -97,7 +97,7 @@ def _choose_ev(rng, layout, net, vehicles):
 def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: float = 0.1,
                    current_index: int = 19, warmup: float = 2.0, future_seed: int = None,
                    layout_weights=None, redraw_routes: bool = False,
-                   redraw_drivers: bool = False) -> Scene:
+                   redraw_drivers: bool = False, hidden=()) -> Scene:
   """One synthetic Scene (world frame).
 
   Args:
@@ -116,6 +116,8 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
       driver types, which the past only partly reveals. The prior ignores what the past does
       reveal (a steady cruiser's desired speed), so these draws are wider than the future given
       the past: an upper bound on its spread, where redraw_routes alone is a lower one.
+    hidden: track indices taken out of the simulation at now (a diagnostic): after now nobody
+      sees them and they are invalid, so the others' futures are those without them.
   """
   if (redraw_routes or redraw_drivers) and future_seed is None:
     raise ValueError('synthetic: redraw_routes / redraw_drivers need a future_seed (the log '
@@ -149,7 +151,7 @@ def generate_scene(seed: int, *, layout: str = None, duration: float = 9.1, dt: 
   rng_future = rng_past if future_seed is None else np.random.default_rng([seed, 2, future_seed])
   sim = Simulator(net, vehicles, peds, dt, rng_past, rng_future,
                   switch_step=n_warm + current_index - 1, redraw_routes=redraw_routes,
-                  driver_prior=DRIVER_PRIOR if redraw_drivers else None)
+                  driver_prior=DRIVER_PRIOR if redraw_drivers else None, hidden=hidden)
   tracks = sim.run(n_warm, n_steps)                           # [A, S, 10]
   return Scene.build(tracks=tracks, track_ids=np.arange(tracks.shape[0]), sdc_index=0, dt=dt,
                      current_index=current_index, lanes=lay.lanes, crosswalks=lay.crosswalks,

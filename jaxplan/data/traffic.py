@@ -143,8 +143,19 @@ class Simulator:
   """Steps vehicles and pedestrians; `run` returns tracks [A, S, 10]."""
 
   def __init__(self, net: Network, vehicles, pedestrians, dt, rng_past, rng_future,
-               switch_step, redraw_routes: bool = False, driver_prior: dict = None):
+               switch_step, redraw_routes: bool = False, driver_prior: dict = None,
+               hidden=()):
     self.net, self.veh, self.ped, self.dt = net, vehicles, pedestrians, dt
+    # hidden: record rows (vehicles, then pedestrians) taken out of the simulation at the switch:
+    # after it nobody sees them and they are recorded as invalid where they stood (a diagnostic
+    # of what agents a predictor does not observe contribute to the others' futures)
+    self.all_veh, self.all_ped = list(vehicles), list(pedestrians)
+    self.hidden = frozenset(int(h) for h in hidden)
+    if self.hidden and not all(0 <= h < len(vehicles) + len(pedestrians) for h in self.hidden):
+      raise ValueError(f'traffic: hidden rows must be in [0, {len(vehicles) + len(pedestrians)}), '
+                       f'got {sorted(self.hidden)}')
+    if any(vehicles[h].is_ev for h in self.hidden if h < len(vehicles)):
+      raise ValueError('traffic: the EV cannot be hidden')
     self.rng_past, self.rng_future, self.switch_step = rng_past, rng_future, switch_step
     self.redraw_routes = redraw_routes
     self.driver_prior = driver_prior     # name -> (low, high): re-drawn at the switch (or None)
@@ -222,6 +233,8 @@ class Simulator:
         self._forget_unentered_lanes()
       if self.driver_prior:
         self._redraw_drivers()
+      if self.hidden:
+        self._hide()
     for veh in self.veh:
       self._extend_drawn(veh)
     poses = np.array([self.position(v) for v in self.veh]).reshape(-1, 3)
@@ -249,6 +262,13 @@ class Simulator:
         del veh.path[k + 1:]
         del veh.offsets[k + 2:]
         veh.ended = False
+
+  def _hide(self):
+    """Takes the hidden rows out of the simulation (the vehicles' sizes table follows)."""
+    nv = len(self.all_veh)
+    self.veh = [v for k, v in enumerate(self.all_veh) if k not in self.hidden]
+    self.ped = [p for k, p in enumerate(self.all_ped) if nv + k not in self.hidden]
+    self._sizes = np.array([(v.length, v.width) for v in self.veh]).reshape(-1, 2)
 
   def _redraw_drivers(self):
     """Every other vehicle's driver parameters drawn again from `driver_prior` (uniform), and
@@ -451,15 +471,16 @@ class Simulator:
   def record(self):
     """States of all agents now: [A, 10]."""
     rows = []
-    for veh in self.veh:
+    gone = self.hidden if self.step_index > self.switch_step + 1 else frozenset()   # after now
+    for k, veh in enumerate(self.all_veh):
       x, y, h = self.position(veh)
-      off_map = veh.ended and veh.s > veh.offsets[-1]
+      off_map = (veh.ended and veh.s > veh.offsets[-1]) or k in gone
       rows.append([x, y, h, veh.v * np.cos(h), veh.v * np.sin(h), veh.length, veh.width, 1.5,
                    0.0 if off_map else 1.0, VEHICLE])
-    for p in self.ped:
+    for k, p in enumerate(self.all_ped):
       d = (p.end - p.start) / p.length
       xy = p.start + min(p.s, p.length) * d
       v = p.v if p.state == 1 else 0.0
-      rows.append([xy[0], xy[1], np.arctan2(d[1], d[0]), v * d[0], v * d[1], 0.6, 0.6, 1.7, 1.0,
-                   PEDESTRIAN])
+      rows.append([xy[0], xy[1], np.arctan2(d[1], d[0]), v * d[0], v * d[1], 0.6, 0.6, 1.7,
+                   0.0 if len(self.all_veh) + k in gone else 1.0, PEDESTRIAN])
     return np.array(rows)

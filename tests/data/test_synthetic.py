@@ -6,7 +6,7 @@ import pytest
 
 from jaxplan.data import sanity
 from jaxplan.data.synthetic import generate_scene, main as synthetic_main
-from jaxplan.scene import X, Y
+from jaxplan.scene import VALID, X, Y
 
 
 @pytest.fixture(scope='module')
@@ -203,3 +203,49 @@ def test_generator_redraw_drivers_keeps_the_log_past():
   s = generate_scene(5, future_seed=0, redraw_drivers=True)
   np.testing.assert_array_equal(s.tracks[:, :t + 1], log.tracks[:, :t + 1])
   assert not np.array_equal(np.nan_to_num(s.tracks[:, t + 1:]), np.nan_to_num(log.tracks[:, t + 1:]))
+
+
+def test_hidden_agents_leave_the_simulation_at_now():
+  """A slow leader hidden at the switch: from then on the follower drives as if alone (the
+  same positions as a simulator holding only the follower from its state at now), where with
+  the leader it brakes; the hidden row is recorded valid up to now and invalid after it, and
+  the past is the same bits. The generator's past is kept too, and hiding nobody is the log."""
+  import copy
+  from jaxplan.data.layouts import LAYOUTS
+  from jaxplan.data.traffic import Network, Simulator, Vehicle
+  lay = LAYOUTS['straight'](np.random.default_rng(0))
+  net = Network.create(lay)
+  lid = lay.entries[0]
+  end = float(net.cum[lid][-1])
+  mk = lambda s, v, ev: Vehicle(path=[lid], offsets=[0.0, end], s=s, v=v, length=4.5, width=2.0,
+                                v_factor=1.0, headway=1.5, a_max=1.5, b_comf=2.0,
+                                gap_accept=2.0, is_ev=ev)
+
+  def sim(hidden):
+    return Simulator(net, [mk(5.0, 8.0, True), mk(30.0, 1.0, False)], [], 0.1,
+                     np.random.default_rng(0), np.random.default_rng(1), switch_step=9,
+                     hidden=hidden)
+
+  tracks = {h: sim(h).run(0, 40) for h in ((), (1,))}
+  np.testing.assert_array_equal(tracks[()][:, :11], tracks[(1,)][:, :11])   # up to now (step 10)
+  assert tracks[(1,)][1, :11, VALID].all() and not tracks[(1,)][1, 11:, VALID].any()
+  a = sim((1,))
+  for _ in range(10):
+    a.step()
+  alone = Simulator(net, [copy.deepcopy(a.veh[0])], [], 0.1, np.random.default_rng(0),
+                    np.random.default_rng(1), switch_step=0)
+  for _ in range(29):
+    a.step()
+    alone.step()
+    np.testing.assert_allclose(a.position(a.veh[0]), alone.position(alone.veh[0]), atol=1e-9)
+  x_kept, x_hidden = tracks[()][0, -1, X], tracks[(1,)][0, -1, X]
+  assert abs(x_hidden - x_kept) > 1.0     # the leader held it back
+  with pytest.raises(ValueError, match='EV cannot be hidden'):
+    sim((0,))
+  with pytest.raises(ValueError, match=r'hidden rows must be in \[0, 2\)'):
+    sim((2,))
+  log = generate_scene(5)
+  s = generate_scene(5, hidden=(3, 4))
+  np.testing.assert_array_equal(s.tracks[:, :20], log.tracks[:, :20])
+  assert not s.valid[[3, 4], 20:].any() and s.valid[[3, 4], 19].all()
+  np.testing.assert_array_equal(generate_scene(5, hidden=()).tracks, log.tracks)
