@@ -62,6 +62,14 @@ LEVERS = {
                                 'predictor.residual_frame': 'agent',
                                 'train.pretrain_steps': lambda v: v * 3 // 2,
                                 'train.num_steps': lambda v: v + 1000}),
+    'joint_relative_af_long2x': ('the relative-pose encoder and x0 in each agent\'s own frame, '
+                                 'pre-training 2x as long (configs/synthetic.py: 4000 + 1000 '
+                                 'instead of 2000 + 1000), then the config\'s joint stage: the '
+                                 '30-minute budget used',
+                                 {'joint': True, 'predictor.encoder': 'graph_relative',
+                                  'predictor.residual_frame': 'agent',
+                                  'train.pretrain_steps': lambda v: 2 * v,
+                                  'train.num_steps': lambda v: v + 2000}),
     'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
                                       {'joint': True, 'predictor.encoder': 'graph_relative',
                                        'predictor.residual_frame': 'agent',

@@ -1,5 +1,5 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
-seeds; about 16 minutes per seed on 2 cores):
+seeds; about 30 minutes per seed on 2 cores):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
   python train.py --config configs/synthetic.py:smoke --workdir /tmp/s   # tiny, for the tests
@@ -48,8 +48,17 @@ def get_config(size: str = 'full'):
   c.batch_size = 32
   c.input.train_scenes = 500
   c.input.val_scenes = 40
-  c.train.num_steps = 3000
-  c.train.pretrain_steps = 2000
+  # The predictor (not the paper's; bench/results/predictor_quality.md, 3 seeds): the
+  # relative-pose encoder (jaxplan/nn/relative.py, 1.3x a training step), x0 in each agent's
+  # own frame and 3000 pre-training steps instead of 2000 (minADE -0.14 +- 0.12 m, better in
+  # every seed), sampled in 5 DDIM steps (3 narrow its samples below the true spread of the
+  # future given the past: bench/results/sampler_sweep.md)
+  c.predictor.encoder = 'graph_relative'
+  c.predictor.residual_frame = 'agent'
+  c.predictor.ddim_steps = 5
+  c.eval.ddim_steps = 5
+  c.train.num_steps = 4000
+  c.train.pretrain_steps = 3000
   c.train.learning_rate = 1e-3
   c.train.warmup_steps = 100
   c.train.log_every = 50
