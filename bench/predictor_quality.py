@@ -36,7 +36,11 @@ from jaxplan.eval import baselines, metrics as M  # noqa: E402
 from jaxplan.eval.distribution import PREFIX  # noqa: E402
 from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 
-# name -> (what it changes, overrides; a callable value maps the base config's value)
+# name -> (what it changes, overrides; a callable value maps the base config's value). The
+# overrides apply to the size's config as it is now: since 2026-12-22 configs/synthetic.py is
+# itself the relative-pose encoder, agent frame and 3000 + 1000 steps, so `joint` on --size
+# full is what joint_relative_af_long was before (the descriptions below say what each was
+# measured on), and the old configs/synthetic.py is the lever `joint_graph_ev`.
 LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
     'agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), pre-training only',
@@ -62,14 +66,17 @@ LEVERS = {
                                 'predictor.residual_frame': 'agent',
                                 'train.pretrain_steps': lambda v: v * 3 // 2,
                                 'train.num_steps': lambda v: v + 1000}),
+    'joint_graph_ev': ('configs/synthetic.py as it was until 2026-12-22: the graph encoder, x0 in '
+                       'the EV frame, 2000 + 1000 steps',
+                       {'joint': True, 'predictor.encoder': 'graph', 'predictor.residual_frame': 'ev',
+                        'train.pretrain_steps': 2000, 'train.num_steps': 3000}),
     'joint_relative_af_long2x': ('the relative-pose encoder and x0 in each agent\'s own frame, '
-                                 'pre-training 2x as long (configs/synthetic.py: 4000 + 1000 '
-                                 'instead of 2000 + 1000), then the config\'s joint stage: the '
-                                 '30-minute budget used',
+                                 '1000 more pre-training steps (configs/synthetic.py: 4000 + '
+                                 '1000, 2x the old config\'s 2000), then the joint stage',
                                  {'joint': True, 'predictor.encoder': 'graph_relative',
                                   'predictor.residual_frame': 'agent',
-                                  'train.pretrain_steps': lambda v: 2 * v,
-                                  'train.num_steps': lambda v: v + 2000}),
+                                  'train.pretrain_steps': lambda v: v + 1000,
+                                  'train.num_steps': lambda v: v + 1000}),
     'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
                                       {'joint': True, 'predictor.encoder': 'graph_relative',
                                        'predictor.residual_frame': 'agent',
@@ -171,6 +178,7 @@ LEVERS = {
         'CTRV anchor, state loss, action_scale = the residuals\' std (unit-variance x0), '
         'pre-training 2x longer at peak learning rate x2',
         {'predictor.anchor': 'ctrv', 'predictor.loss_space': 'states',
+         'predictor.residual_frame': 'ev',       # per-axis scales: the EV frame (as measured)
          'predictor.action_scale': (0.17, 0.14, 0.02, 0.07, 0.065),
          'train.pretrain_steps': lambda v: 2 * v, 'train.learning_rate': lambda v: 2 * v}),
     'ema': ('evaluate a moving average of the weights (decay 0.999)',

@@ -3,7 +3,7 @@ method open and closed loop on held-out synthetic scenes, answer the central que
 planning against M samples with CVaR collide less than planning against one prediction?),
 run the seed-0 model on the real WOMD / AV2 samples, and write bench/results/synthetic.md.
 
-  python bench/synthetic.py                     # 3 seeds, about 45 min on 2 cores
+  python bench/synthetic.py                     # 3 seeds, about 2 h on 2 cores (+ the baselines)
   python bench/synthetic.py --size smoke --seeds 0,1 --workdir /tmp/r --out /tmp/r/r.md  # tests
 
 Every number in the output file comes from this command (training resumes / is skipped when a
