@@ -48,8 +48,8 @@ def scene_influence(seed: int, num_agents: int, future: int, draws: int, synthet
   kw = dict(duration=synthetic['duration'], warmup=synthetic['warmup'], current_index=t)
   log = generate_scene(seed, **kw)
   obs = select_agents(log, t, num_agents)
-  present = np.flatnonzero(log.valid[:, t])
-  hidden = tuple(int(a) for a in present if a != log.sdc_index and a not in set(obs.tolist()))
+  seen = set(obs.tolist()) | {log.sdc_index}
+  hidden = tuple(int(a) for a in np.flatnonzero(log.valid[:, t]) if a not in seen)
   fut = slice(t + 1, t + 1 + future)
   out = dict(speed=np.hypot(log.tracks[obs, t, VX], log.tracks[obs, t, VY]),
              log=log.tracks[obs, fut][..., [X, Y]], log_valid=log.valid[obs, fut],
