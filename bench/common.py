@@ -118,3 +118,46 @@ def write(path: str, text: str):
   with open(path, 'w') as f:
     f.write(text)
   print(text)
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class RevisionTrees:
+  """Context manager: {rev: path} of temporary git worktrees of earlier commits, removed on
+  exit (for benches that time this tree against them on the same machine, in one run)."""
+
+  def __init__(self, revs, prefix='bench_'):
+    self.revs, self.prefix, self.trees = list(revs), prefix, {}
+
+  def __enter__(self):
+    import tempfile
+    tmp = tempfile.mkdtemp(prefix=self.prefix)
+    try:
+      for rev in self.revs:
+        path = os.path.join(tmp, rev)
+        subprocess.run(['git', 'worktree', 'add', '--detach', '-q', path, rev], cwd=ROOT,
+                       check=True)
+        self.trees[rev] = path
+    except BaseException:
+      self.__exit__()
+      raise
+    return self.trees
+
+  def __exit__(self, *exc):
+    for path in self.trees.values():
+      subprocess.run(['git', 'worktree', 'remove', '--force', path], cwd=ROOT, check=False)
+
+
+def run_in_tree(tree, code, *args):
+  """Runs python `code` (which prints one line 'RESULT <json>') in the checkout `tree`, in its
+  own process, with this tree's XLA flags (jaxplan.xla_env: older trees' bench/common.py did not
+  apply them) and returns the parsed JSON."""
+  import json
+  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=os.environ.get('XLA_FLAGS', ''))
+  proc = subprocess.run([sys.executable, '-c', code, *args], cwd=tree, env=env,
+                        capture_output=True, text=True, check=False)
+  lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('RESULT ')]
+  if proc.returncode or not lines:
+    raise RuntimeError(f'{tree} {args}: timing failed:\n{proc.stderr[-2000:]}')
+  return json.loads(lines[-1][len('RESULT '):])

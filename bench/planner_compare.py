@@ -12,18 +12,14 @@ Run: python bench/planner_compare.py [--revs 4981fbb] [--circles REV ...] [--rou
      -> bench/results/planner_compare.md
 """
 import argparse
-import json
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import header, table, write  # noqa: E402  (applies jaxplan.xla_env)
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from bench.common import (ROOT, RevisionTrees, header, run_in_tree, table,  # noqa: E402
+                          write)  # (applies jaxplan.xla_env)
 
 # Timed in the revision's own tree (its bench/planner.py: problems, plan_fn, train_fwd_bwd, W);
 # `safety` is passed only where the revision's PlannerConfig knows the field.
@@ -54,16 +50,22 @@ print('RESULT ' + json.dumps(out))
 SETTINGS = ('test B=1', 'test B=32', 'train fwd+bwd B=32')
 
 
-def run_child(tree, safety):
-  # the same XLA flags for every revision: this tree's bench flags (jaxplan.xla_env), which
-  # older trees' bench/common.py did not apply
-  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=os.environ.get('XLA_FLAGS', ''))
-  proc = subprocess.run([sys.executable, '-c', CHILD, safety], cwd=tree, env=env,
-                        capture_output=True, text=True, check=False)
-  lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('RESULT ')]
-  if proc.returncode or not lines:
-    raise RuntimeError(f'{tree} ({safety}): timing failed:\n{proc.stderr[-2000:]}')
-  return json.loads(lines[-1][len('RESULT '):])
+def _rounds(trees, args):
+  # (label, tree, safety): earlier revisions run their default; this tree both gap models
+  runs = [(rev, path, 'frenet') for rev, path in trees.items()]
+  runs += [(f'{rev}, circles', trees[rev], 'circles') for rev in args.circles]
+  runs += [('this tree, frenet', ROOT, 'frenet'), ('this tree, circles', ROOT, 'circles')]
+  times = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
+  compile_s = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
+  for r in range(args.rounds):
+    for label, tree, safety in runs:
+      res = run_in_tree(tree, CHILD, safety)
+      for s in SETTINGS:
+        times[label][s].append(res[s][0])
+        compile_s[label][s].append(res[s][1])
+      print(f'round {r + 1}: {label}: ' + ', '.join(f'{s} {res[s][0]:.2f} ms' for s in SETTINGS),
+            flush=True)
+  return times, compile_s, runs
 
 
 def main():
@@ -75,30 +77,8 @@ def main():
   ap.add_argument('--rounds', type=int, default=2)
   ap.add_argument('--out', default='bench/results/planner_compare.md')
   args = ap.parse_args()
-  tmp = tempfile.mkdtemp(prefix='planner_compare_')
-  trees = {}
-  for rev in args.revs:
-    path = os.path.join(tmp, rev)
-    subprocess.run(['git', 'worktree', 'add', '--detach', '-q', path, rev], cwd=ROOT, check=True)
-    trees[rev] = path
-  # (label, tree, safety): earlier revisions run their default; this tree both gap models
-  runs = [(rev, path, 'frenet') for rev, path in trees.items()]
-  runs += [(f'{rev}, circles', trees[rev], 'circles') for rev in args.circles]
-  runs += [('this tree, frenet', ROOT, 'frenet'), ('this tree, circles', ROOT, 'circles')]
-  times = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
-  compile_s = {label: {s: [] for s in SETTINGS} for label, _, _ in runs}
-  try:
-    for r in range(args.rounds):
-      for label, tree, safety in runs:
-        res = run_child(tree, safety)
-        for s in SETTINGS:
-          times[label][s].append(res[s][0])
-          compile_s[label][s].append(res[s][1])
-        print(f'round {r + 1}: {label}: ' + ', '.join(f'{s} {res[s][0]:.2f} ms' for s in SETTINGS),
-              flush=True)
-  finally:
-    for path in trees.values():
-      subprocess.run(['git', 'worktree', 'remove', '--force', path], cwd=ROOT, check=False)
+  with RevisionTrees(args.revs, 'planner_compare_') as trees:
+    times, compile_s, runs = _rounds(trees, args)
   med = {lab: {s: statistics.median(v) for s, v in d.items()} for lab, d in times.items()}
   base = args.revs[0]
   rows = []

@@ -29,10 +29,13 @@ class MLP(nnx.Module):
     self.final_act = final_act
 
   def __call__(self, x):
-    for i, layer in enumerate(self.layers):
-      x = layer(x)
-      if i < len(self.layers) - 1 or self.final_act:
-        x = jax.nn.relu(x)
+    x = self.layers[-1](self.hidden(x))
+    return jax.nn.relu(x) if self.final_act else x
+
+  def hidden(self, x):
+    """The activations entering the last layer."""
+    for layer in self.layers[:-1]:
+      x = jax.nn.relu(layer(x))
     return x
 
 

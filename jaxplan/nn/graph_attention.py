@@ -26,29 +26,39 @@ def init_gat_layer(key, dim, num_heads):
 
 
 def graph_attention(params, h, edges, mask):
-  """One GAT layer. h [L, D], edges [L, L] int, mask [L] bool -> [L, D] (vmap for a batch)."""
-  num_l, dim = h.shape
+  """One GAT layer. h [..., L, D], edges [..., L, L] int, mask [..., L] bool -> [..., L, D]
+  (any leading batch axes, or none).
+
+  Dense over (i, j), the type of each edge selected by a mask rather than a gather: the
+  aggregation is one contraction over (type, neighbour) per head. The gather of z_t(j) by
+  type_ij it replaces (and its scatter-add in the backward pass) was 2.3x slower on CPU at
+  B = 32, L = 64 (bench/results/train.md); the function is the same."""
+  lead, (num_l, dim) = h.shape[:-2], h.shape[-2:]
+  h, edges, mask = (x.reshape((-1,) + x.shape[len(lead):]) for x in (h, edges, mask))
+  b = h.shape[0]
   heads, dh = params['a_dst'].shape
-  z = jnp.einsum('ld,tde->tle', h, params['w']).reshape(NUM_EDGE_TYPES, num_l, heads, dh)
-  types = jnp.where(jnp.eye(num_l, dtype=bool), 0, edges)                  # [L, L] (i, j)
-  adj = ((edges > 0) | jnp.eye(num_l, dtype=bool)) & mask[:, None] & mask[None, :]
-  src = jnp.einsum('tjhd,thd->tjh', z, params['a_src'])                    # [5, L, heads]
-  dst = jnp.einsum('ihd,hd->ih', z[0], params['a_dst'])                    # [L, heads]
-  src_ij = jnp.take_along_axis(src.transpose(1, 0, 2)[None], types[..., None, None], 2)[:, :, 0]
-  # src_ij [L(i), L(j), heads]: score of neighbour j under the type of edge (i, j)
-  logits = jax.nn.leaky_relu(dst[:, None, :] + src_ij, 0.2)
-  logits = jnp.where(adj[..., None], logits, -1e30)
-  alpha = jax.nn.softmax(logits, axis=1) * adj[..., None]
-  z_ij = jnp.take_along_axis(z.transpose(1, 0, 2, 3)[None], types[..., None, None, None], 2)[:, :, 0]
-  # z_ij [L(i), L(j), heads, dh]
-  out = jnp.einsum('ijh,ijhd->ihd', alpha, z_ij).reshape(num_l, dim)
+  z = jnp.einsum('bld,tde->btle', h, params['w']).reshape(b, NUM_EDGE_TYPES, num_l, heads, dh)
+  eye = jnp.eye(num_l, dtype=bool)
+  types = jnp.where(eye, 0, edges)                                         # [B, L(i), L(j)]
+  adj = ((edges > 0) | eye) & mask[:, :, None] & mask[:, None, :]
+  onehot = types[:, None] == jnp.arange(NUM_EDGE_TYPES)[None, :, None, None]   # [B, 5, L, L]
+  src = jnp.einsum('btjhd,thd->bthj', z, params['a_src'])                  # [B, 5, heads, L]
+  dst = jnp.einsum('bihd,hd->bhi', z[:, 0], params['a_dst'])               # [B, heads, L]
+  # score of neighbour j under the type of edge (i, j): [B, heads, L(i), L(j)]
+  src_ij = jnp.sum(jnp.where(onehot[:, :, None], src[:, :, :, None, :], 0.0), 1)
+  logits = jax.nn.leaky_relu(dst[..., None] + src_ij, 0.2)
+  logits = jnp.where(adj[:, None], logits, -1e30)
+  alpha = jax.nn.softmax(logits, axis=-1) * adj[:, None]
+  alpha_t = jnp.where(onehot[:, :, None], alpha[:, None], 0.0)             # [B, 5, heads, L, L]
+  out = jnp.einsum('bthij,btjhd->bihd', alpha_t, z).reshape(b, num_l, dim)
   out = jax.nn.elu(out) + h
-  return jnp.where(mask[:, None], out, 0.0)
+  out = jnp.where(mask[..., None], out, 0.0)
+  return out.reshape(lead + (num_l, dim))
 
 
 def graph_attention_stack(layers, h, edges, mask):
-  """Applies layers (a list of param dicts) in turn; [L, D] -> [L, D]."""
-  h = jnp.where(mask[:, None], h, 0.0)
+  """Applies layers (a list of param dicts) in turn; [..., L, D] -> [..., L, D]."""
+  h = jnp.where(mask[..., None], h, 0.0)
   for p in layers:
     h = graph_attention(p, h, edges, mask)
   return h
@@ -65,4 +75,4 @@ class GraphAttention(nnx.Module):
   def __call__(self, h, edges, mask):
     """h [B, L, D], edges [B, L, L], mask [B, L] -> [B, L, D]."""
     layers = [{k: v[...] for k, v in layer.items()} for layer in self.layers]
-    return jax.vmap(lambda a, b, c: graph_attention_stack(layers, a, b, c))(h, edges, mask)
+    return graph_attention_stack(layers, h, edges, mask)

@@ -53,7 +53,8 @@ def lane_pair_features(current, lanes):
 
 class RelativeAttention(nnx.Module):
   """Multi-head attention whose keys and values carry the relative pose of each key to each
-  query: __call__(x [B, Q, D], kv [B, K, D], rel [B, Q, K, D], mask [B, Q, K]) -> [B, Q, D]."""
+  query: __call__(x [B, Q, D], kv [B, K, D], rel_hidden [B, Q, K, E], rel_out, mask [B, Q, K])
+  -> [B, Q, D], with r_ij = rel_out(rel_hidden_ij) [D] added to kv_j before W_k and W_v."""
 
   def __init__(self, dim, heads, *, rngs: nnx.Rngs):
     if dim % heads:
@@ -64,13 +65,20 @@ class RelativeAttention(nnx.Module):
     self.v = nnx.Linear(dim, dim, rngs=rngs)
     self.o = nnx.Linear(dim, dim, rngs=rngs)
 
-  def __call__(self, x, kv, rel, mask):
+  def __call__(self, x, kv, rel_hidden, rel_out: nnx.Linear, mask):
+    """rel_hidden [B, Q, K, E]: the relative-pose MLP's last hidden layer, rel_out its output
+    layer (E -> D), so that r_ij = rel_out(rel_hidden_ij). The keys are W_k (kv_j + r_ij) =
+    W_k kv_j + rel_hidden_ij (rel_out.W W_k) + (rel_out.b W_k + b_k), values likewise: one
+    [E, 2D] product over the Q x K pairs where r_ij, W_k r_ij and W_v r_ij took three [., D]
+    ones (the same function and parameters; the pairs are the encoder's largest tensor)."""
     b, q_len, d = x.shape
     h = self.heads
-    kin = kv[:, None] + rel                                              # [B, Q, K, D]
+    w_out, b_out = rel_out.kernel[...], rel_out.bias[...]
+    w_kv = jnp.concatenate([self.k.kernel[...], self.v.kernel[...]], 1)              # [D, 2D]
+    rel_kv = rel_hidden @ (w_out @ w_kv) + b_out @ w_kv                            # [B, Q, K, 2D]
+    k = (self.k(kv)[:, None] + rel_kv[..., :d]).reshape(b, q_len, -1, h, d // h)
+    v = (self.v(kv)[:, None] + rel_kv[..., d:]).reshape(b, q_len, -1, h, d // h)
     q = self.q(x).reshape(b, q_len, h, d // h)
-    k = self.k(kin).reshape(b, q_len, -1, h, d // h)
-    v = self.v(kin).reshape(b, q_len, -1, h, d // h)
     logits = jnp.einsum('bqhe,bqkhe->bqhk', q, k) / jnp.sqrt(d / h)
     logits = jnp.where(mask[:, :, None], logits, -1e30)
     w = jax.nn.softmax(logits, -1) * mask[:, :, None]
@@ -87,8 +95,8 @@ class RelativeBlock(nnx.Module):
     self.ff = MLP([dim, 2 * dim, dim], rngs=rngs)
     self.ln2 = nnx.LayerNorm(dim, rngs=rngs)
 
-  def __call__(self, x, kv, rel, mask, x_mask):
-    x = self.ln1(x + self.att(x, kv, rel, mask))
+  def __call__(self, x, kv, rel_hidden, rel_out, mask, x_mask):
+    x = self.ln1(x + self.att(x, kv, rel_hidden, rel_out, mask))
     x = self.ln2(x + self.ff(x))
     return jnp.where(x_mask[..., None], x, 0.0)
 
@@ -111,12 +119,12 @@ class RelativeSceneEncoder(SceneEncoder):
     current = jnp.where(agent_mask[..., None], batch.agents[:, :, -1], 0.0)
     lanes = self.lanes(batch)
     lane_mask = agent_mask[:, :, None] & batch.lanes_valid[:, None, :]   # [B, A, L]
-    a2l = self.rel_a2l(last, lanes, self.lane_rel(lane_pair_features(current, batch.lanes)),
-                       lane_mask)
+    a2l = self.rel_a2l(last, lanes, self.lane_rel.hidden(lane_pair_features(current, batch.lanes)),
+                       self.lane_rel.layers[-1], lane_mask)
     a2l = jnp.where(agent_mask[..., None], a2l, 0.0)
     pair_mask = agent_mask[:, :, None] & agent_mask[:, None, :]          # [B, A, A]
-    rel = self.agent_rel(agent_pair_features(current))
+    rel = self.agent_rel.hidden(agent_pair_features(current))
     x = last
     for blk in self.rel_a2a:
-      x = blk(x, x, rel, pair_mask, agent_mask)
+      x = blk(x, x, rel, self.agent_rel.layers[-1], pair_mask, agent_mask)
     return self._fuse(batch, motion, agent_mask, last, x, a2l, lanes, batch.lanes_valid)

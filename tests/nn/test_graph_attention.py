@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxplan.nn.graph_attention import graph_attention_stack, init_gat_layer
+from jaxplan.nn.graph_attention import graph_attention, graph_attention_stack, init_gat_layer
 
 D, HEADS, L = 8, 2, 7
 
@@ -66,3 +66,42 @@ def test_edge_types_matter_and_padding_is_inert():
   h2[4] = 1e3
   np.testing.assert_allclose(_run(layers, h2, e, mask), pad, atol=1e-6)
   assert np.all(pad[4] == 0)
+
+
+def _reference_layer(p, h, e, mask):
+  """The module docstring's formula, node by node in float64 numpy."""
+  w, a_src, a_dst = (np.asarray(p[k], np.float64) for k in ('w', 'a_src', 'a_dst'))
+  heads, dh = a_dst.shape
+  out = np.zeros_like(h, np.float64)
+  for i in np.flatnonzero(mask):
+    nbrs = [(j, 0 if j == i else int(e[i, j])) for j in range(len(h))
+            if mask[j] and (j == i or e[i, j] > 0)]
+    zi = (h[i] @ w[0]).reshape(heads, dh)
+    zs = np.stack([(h[j] @ w[t]).reshape(heads, dh) for j, t in nbrs])           # [K, heads, dh]
+    s = np.stack([np.sum(a_dst * zi, -1) + np.sum(a_src[t] * zs[k], -1)
+                  for k, (_, t) in enumerate(nbrs)])                                 # [K, heads]
+    s = np.where(s > 0, s, 0.2 * s)
+    alpha = np.exp(s - s.max(0)) / np.exp(s - s.max(0)).sum(0)
+    agg = np.einsum('kh,khd->hd', alpha, zs).reshape(-1)
+    out[i] = np.where(agg > 0, agg, np.expm1(agg)) + h[i]
+  return out
+
+
+def test_layer_matches_a_node_by_node_reference_batched_or_not():
+  rng = np.random.default_rng(3)
+  b = 3
+  h = rng.normal(size=(b, L, D)).astype(np.float32)
+  e = rng.integers(1, 5, size=(b, L, L)) * (rng.random((b, L, L)) < 0.3)
+  mask = rng.random((b, L)) < 0.8
+  mask[:, 0] = True
+  (p,) = _layers(1, seed=4)
+  batched = np.asarray(jax.jit(graph_attention)(p, jnp.asarray(h), jnp.asarray(e),
+                                                jnp.asarray(mask)))
+  for k in range(b):
+    ref = _reference_layer(p, h[k].astype(np.float64), e[k], mask[k])
+    one = np.asarray(graph_attention(p, jnp.asarray(h[k]), jnp.asarray(e[k]),
+                                     jnp.asarray(mask[k])))
+    # float32 against float64: products of O(1) terms summed over <= L neighbours
+    np.testing.assert_allclose(batched[k], ref, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(one, ref, rtol=1e-4, atol=1e-4)
+    assert np.all(batched[k][~mask[k]] == 0)
