@@ -31,8 +31,10 @@ def graph_attention(params, h, edges, mask):
 
   Dense over (i, j), the type of each edge selected by a mask rather than a gather: the
   aggregation is one contraction over (type, neighbour) per head. The gather of z_t(j) by
-  type_ij it replaces (and its scatter-add in the backward pass) was 2.3x slower on CPU at
-  B = 32, L = 64 (bench/results/train.md); the function is the same."""
+  type_ij it replaces (and its scatter-add in the backward pass) was the largest cost of a
+  training step on CPU: without it configs/synthetic.py's step takes 0.73-0.76x as long, with
+  jaxplan/nn/relative.py's merged projections (bench/results/train_compare.md). Same function.
+  """
   lead, (num_l, dim) = h.shape[:-2], h.shape[-2:]
   h, edges, mask = (x.reshape((-1,) + x.shape[len(lead):]) for x in (h, edges, mask))
   b = h.shape[0]
