@@ -65,3 +65,56 @@ def test_features_do_not_change_under_a_rigid_motion_of_the_scene():
   np.testing.assert_allclose(agent_pair_features(c2), agent_pair_features(current), atol=1e-4)
   np.testing.assert_allclose(lane_pair_features(c2, l2), lane_pair_features(current, lanes),
                              atol=1e-4)
+
+
+def _reference_attention(att, mlp, x, kv, feats, mask):
+  """RelativeAttention as its docstring defines it, in float64 numpy: keys and values
+  W_k (kv_j + r_ij), W_v (kv_j + r_ij) with r_ij = mlp(feats_ij), softmax over valid j."""
+  p = lambda lin: (np.asarray(lin.kernel[...], np.float64), np.asarray(lin.bias[...], np.float64))
+  lin = lambda v, wb: v @ wb[0] + wb[1]
+  hid = feats
+  for layer in mlp.layers[:-1]:
+    hid = np.maximum(lin(hid, p(layer)), 0.0)
+  rel = lin(hid, p(mlp.layers[-1]))                                       # [B, Q, K, D]
+  kin = kv[:, None] + rel
+  b, q_len, d = x.shape
+  h = att.heads
+  q = lin(x, p(att.q)).reshape(b, q_len, h, d // h)
+  k = lin(kin, p(att.k)).reshape(b, q_len, -1, h, d // h)
+  v = lin(kin, p(att.v)).reshape(b, q_len, -1, h, d // h)
+  out = np.zeros((b, q_len, h, d // h))
+  for bi in range(b):
+    for qi in range(q_len):
+      keys = np.flatnonzero(mask[bi, qi])
+      for hi in range(h if keys.size else 0):
+        s = k[bi, qi, keys, hi] @ q[bi, qi, hi] / np.sqrt(d / h)
+        w = np.exp(s - s.max()) / np.exp(s - s.max()).sum()
+        out[bi, qi, hi] = w @ v[bi, qi, keys, hi]
+  out = lin(out.reshape(b, q_len, d), p(att.o))
+  return np.where(mask.any(-1)[..., None], out, 0.0)
+
+
+def test_relative_attention_matches_the_unmerged_reference():
+  """The merged key / value projection of the pose MLP's output layer is the same function as
+  adding r_ij to kv_j before W_k and W_v; a query with no valid key gets zero."""
+  from flax import nnx
+
+  from jaxplan.nn.encoders import MLP
+  from jaxplan.nn.relative import RelativeAttention
+  rngs = nnx.Rngs(0)
+  d, e = 8, 7
+  att, mlp = RelativeAttention(d, 2, rngs=rngs), MLP([e, d, d], rngs=rngs)
+  rng = np.random.default_rng(5)
+  for lin in (*mlp.layers, att.q, att.k, att.v, att.o):      # biases start at 0: make them count
+    lin.bias[...] = jnp.asarray(rng.normal(size=lin.bias[...].shape), jnp.float32)
+  x, kv = rng.normal(size=(2, 3, d)), rng.normal(size=(2, 4, d))
+  feats = rng.normal(size=(2, 3, 4, e))
+  mask = rng.random((2, 3, 4)) < 0.6
+  mask[0, 1] = False                                                      # no valid key
+  mask[1, 2] = True
+  out = att(jnp.asarray(x, jnp.float32), jnp.asarray(kv, jnp.float32),
+            mlp.hidden(jnp.asarray(feats, jnp.float32)), mlp.layers[-1], jnp.asarray(mask))
+  ref = _reference_attention(att, mlp, x, kv, feats, mask)
+  # float32 against float64, O(1) weights and inputs, sums over <= 8 terms
+  np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-4, atol=1e-5)
+  assert np.all(np.asarray(out)[0, 1] == 0)
