@@ -60,28 +60,27 @@ LEVERS = {
                        'config\'s joint stage', {'joint': True,
                                                  'predictor.encoder': 'graph_relative'}),
     'joint_relative_af_long': ('the relative-pose encoder and x0 in each agent\'s own frame, '
-                               'pre-training 1.5x as long (configs/synthetic.py: 3000 + 1000 '
-                               'instead of 2000 + 1000), then the config\'s joint stage',
+                               'pre-training 1.5x as long as the old config\'s (3000 + 1000 '
+                               'instead of 2000 + 1000; configs/synthetic.py from 2026-12-22 '
+                               'until the faster encoder), then the joint stage',
                                {'joint': True, 'predictor.encoder': 'graph_relative',
                                 'predictor.residual_frame': 'agent',
-                                'train.pretrain_steps': lambda v: v * 3 // 2,
-                                'train.num_steps': lambda v: v + 1000}),
+                                'train.pretrain_steps': 3000, 'train.num_steps': 4000}),
     'joint_graph_ev': ('configs/synthetic.py as it was until 2026-12-22: the graph encoder, x0 in '
                        'the EV frame, 2000 + 1000 steps',
                        {'joint': True, 'predictor.encoder': 'graph', 'predictor.residual_frame': 'ev',
                         'train.pretrain_steps': 2000, 'train.num_steps': 3000}),
     'joint_relative_af_long2x': ('the relative-pose encoder and x0 in each agent\'s own frame, '
-                                 '1000 more pre-training steps (configs/synthetic.py: 4000 + '
-                                 '1000, 2x the old config\'s 2000), then the joint stage',
+                                 '4000 + 1000 steps (2x the old config\'s 2000 pre-training '
+                                 'steps; configs/synthetic.py since 2026-12-22, later), then the '
+                                 'joint stage',
                                  {'joint': True, 'predictor.encoder': 'graph_relative',
                                   'predictor.residual_frame': 'agent',
-                                  'train.pretrain_steps': lambda v: v + 1000,
-                                  'train.num_steps': lambda v: v + 1000}),
+                                  'train.pretrain_steps': 4000, 'train.num_steps': 5000}),
     'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
                                       {'joint': True, 'predictor.encoder': 'graph_relative',
                                        'predictor.residual_frame': 'agent',
-                                       'train.pretrain_steps': lambda v: v * 3 // 2,
-                                       'train.num_steps': lambda v: v + 1000,
+                                       'train.pretrain_steps': 3000, 'train.num_steps': 4000,
                                        'train.learning_rate': lambda v: 2 * v}),
     'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
                           'config\'s joint stage', {'joint': True,

@@ -52,13 +52,15 @@ def get_config(size: str = 'full'):
   # relative-pose encoder (jaxplan/nn/relative.py, 1.3x a training step), x0 in each agent's
   # own frame and 3000 pre-training steps instead of 2000 (minADE -0.14 +- 0.12 m, better in
   # every seed), sampled in 5 DDIM steps (3 narrow its samples below the true spread of the
-  # future given the past: bench/results/sampler_sweep.md)
+  # future given the past: bench/results/sampler_sweep.md). 4000 pre-training steps since the
+  # encoder's step got 0.74x as long (bench/results/train_compare.md): minADE -0.05 m more,
+  # better in every seed, in the same training time (26 min alone on 2 cores)
   c.predictor.encoder = 'graph_relative'
   c.predictor.residual_frame = 'agent'
   c.predictor.ddim_steps = 5
   c.eval.ddim_steps = 5
-  c.train.num_steps = 4000
-  c.train.pretrain_steps = 3000
+  c.train.num_steps = 5000
+  c.train.pretrain_steps = 4000
   c.train.learning_rate = 1e-3
   c.train.warmup_steps = 100
   c.train.log_every = 50

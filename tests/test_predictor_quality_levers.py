@@ -16,13 +16,15 @@ def test_every_lever_builds_a_valid_config(size):
 
 def test_the_old_synthetic_config_is_a_lever():
   """configs/synthetic.py before 2026-12-22 (the results files' runs): the graph encoder in the
-  EV frame, 2000 + 1000 steps; the config as it is now: the relative-pose encoder in the agent
-  frame, 3000 + 1000, and 1000 more pre-training steps on top of that."""
+  EV frame, 2000 + 1000 steps; then the relative-pose encoder in the agent frame, 3000 + 1000;
+  the config as it is now: 4000 + 1000 (the lever that measured it names the same config)."""
   old = lever_config('full', 'joint_graph_ev', 0)
   assert (old.predictor.encoder, old.predictor.residual_frame, old.train.pretrain_steps,
           old.train.num_steps) == ('graph', 'ev', 2000, 3000)
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.train.pretrain_steps,
-          now.train.num_steps, now.eval.ddim_steps) == ('graph_relative', 'agent', 3000, 4000, 5)
-  more = lever_config('full', 'joint_relative_af_long2x', 0)
-  assert (more.train.pretrain_steps, more.train.num_steps) == (4000, 5000)
+          now.train.num_steps, now.eval.ddim_steps) == ('graph_relative', 'agent', 4000, 5000, 5)
+  assert lever_config('full', 'joint_relative_af_long2x', 0).to_dict() == now.to_dict()
+  before = lever_config('full', 'joint_relative_af_long', 0)
+  assert (before.predictor.encoder, before.predictor.residual_frame, before.train.pretrain_steps,
+          before.train.num_steps) == ('graph_relative', 'agent', 3000, 4000)
