@@ -1,10 +1,13 @@
-"""Shared benchmark helpers: timing jitted calls, machine facts, markdown output."""
+"""Shared benchmark helpers: timing jitted calls, machine facts, markdown output, worktrees of
+earlier commits for same-run comparisons."""
 import datetime
 import hashlib
+import json
 import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 
 from jaxplan import xla_env
@@ -131,7 +134,6 @@ class RevisionTrees:
     self.revs, self.prefix, self.trees = list(revs), prefix, {}
 
   def __enter__(self):
-    import tempfile
     tmp = tempfile.mkdtemp(prefix=self.prefix)
     try:
       for rev in self.revs:
@@ -153,7 +155,6 @@ def run_in_tree(tree, code, *args):
   """Runs python `code` (which prints one line 'RESULT <json>') in the checkout `tree`, in its
   own process, with this tree's XLA flags (jaxplan.xla_env: older trees' bench/common.py did not
   apply them) and returns the parsed JSON."""
-  import json
   env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=os.environ.get('XLA_FLAGS', ''))
   proc = subprocess.run([sys.executable, '-c', code, *args], cwd=tree, env=env,
                         capture_output=True, text=True, check=False)
