@@ -77,6 +77,14 @@ LEVERS = {
                                  {'joint': True, 'predictor.encoder': 'graph_relative',
                                   'predictor.residual_frame': 'agent',
                                   'train.pretrain_steps': 4000, 'train.num_steps': 5000}),
+    'joint_map_first': ('the agent-lane attention before the agent-agent one (predictor.encoder '
+                        'relative_map_first: agents meet each other map-aware), then the '
+                        'config\'s joint stage', {'joint': True,
+                                                 'predictor.encoder': 'relative_map_first'}),
+    'joint_occupancy': ('relative_map_first, and before it each lane node attends to the agents '
+                        '(predictor.encoder relative_occupancy: lanes carry their traffic), then '
+                        'the config\'s joint stage', {'joint': True,
+                                                     'predictor.encoder': 'relative_occupancy'}),
     'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
                                       {'joint': True, 'predictor.encoder': 'graph_relative',
                                        'predictor.residual_frame': 'agent',

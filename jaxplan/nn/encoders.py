@@ -10,7 +10,8 @@ VectorMapEncoder (DIPP-style ablation): the same, but each agent attends over it
 lanes (per-point MLP + max-pool) instead of the shared lane graph.
 
 RelativeSceneEncoder ('graph_relative', jaxplan/nn/relative.py; not in the paper): SceneEncoder
-with the agent-agent and agent-lane keys seen from the querying agent's own pose.
+with the agent-agent and agent-lane keys seen from the querying agent's own pose;
+'relative_map_first' and 'relative_occupancy' (the same module) reorder its interaction.
 
 Masking: padded agents, lanes and crosswalks are zeroed before and after every block, are never
 attention keys, and an agent with no valid key gets a zero attention output, so changing padding
@@ -213,5 +214,8 @@ def register_encoder(name: str, cls) -> None:
 
 
 # the relative-pose variant of SceneEncoder lives in its own module (it subclasses SceneEncoder)
-from jaxplan.nn.relative import RelativeSceneEncoder  # noqa: E402
+from jaxplan.nn.relative import (InteractionEncoder, OccupancyEncoder,  # noqa: E402
+                                 RelativeSceneEncoder)
 register_encoder('graph_relative', RelativeSceneEncoder)
+register_encoder('relative_map_first', InteractionEncoder)
+register_encoder('relative_occupancy', OccupancyEncoder)

@@ -13,6 +13,16 @@ points and its heading), so those quantities are inputs:
 Everything else (motion LSTM, lane MLP and graph attention, crosswalks, scene fusion) is the
 paper's `SceneEncoder`; masks as there: padded agents and lanes are never keys, and a query with
 no valid key gets a zero attention output.
+
+Two orderings of the interaction (not in the paper; `InteractionEncoder`):
+
+    encoder = 'relative_map_first'    the agent-lane attention first, so that agent-agent
+                                      attention acts on map-aware agents (HiVT / QCNet order):
+                                      in the paper's order "j is on a lane that crosses mine"
+                                      is invisible to i's agent-agent attention
+    encoder = 'relative_occupancy'    that, and before it each lane node attends to the agents
+                                      (the same relative pairs, seen from the node), so a lane
+                                      an agent queries carries who is on it or coming
 """
 import jax
 import jax.numpy as jnp
@@ -128,3 +138,48 @@ class RelativeSceneEncoder(SceneEncoder):
     for blk in self.rel_a2a:
       x = blk(x, x, rel, self.agent_rel.layers[-1], pair_mask, agent_mask)
     return self._fuse(batch, motion, agent_mask, last, x, a2l, lanes, batch.lanes_valid)
+
+
+def _transpose_pairs(mask_or_feats):
+  """[B, A, L, ...] -> [B, L, A, ...]."""
+  return jnp.swapaxes(mask_or_feats, 1, 2)
+
+
+class InteractionEncoder(RelativeSceneEncoder):
+  """RelativeSceneEncoder with the agent-lane attention before the agent-agent one
+  ('relative_map_first'), optionally after a lane-agent attention (`lane_occupancy`,
+  'relative_occupancy'). Same interface: __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
+  lane_occupancy = False
+
+  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
+    super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale)
+    self.map_ln = nnx.LayerNorm(dim, rngs=rngs)
+    if self.lane_occupancy:
+      self.occupancy_rel = MLP([8, dim, dim], rngs=rngs)
+      self.occupancy = RelativeBlock(dim, heads, rngs=rngs)
+
+  def __call__(self, batch):
+    motion, agent_mask = self._motion(batch)
+    last = motion[:, :, -1]
+    current = jnp.where(agent_mask[..., None], batch.agents[:, :, -1], 0.0)
+    lanes = self.lanes(batch)                                            # [B, L, D]
+    lane_mask = agent_mask[:, :, None] & batch.lanes_valid[:, None, :]   # [B, A, L]
+    pairs = lane_pair_features(current, batch.lanes)                     # [B, A, L, 8]
+    if self.lane_occupancy:                                              # lanes <- agents
+      lanes = self.occupancy(lanes, last, self.occupancy_rel.hidden(_transpose_pairs(pairs)),
+                             self.occupancy_rel.layers[-1], _transpose_pairs(lane_mask),
+                             batch.lanes_valid)
+    a2l = self.rel_a2l(last, lanes, self.lane_rel.hidden(pairs), self.lane_rel.layers[-1],
+                       lane_mask)
+    a2l = jnp.where(agent_mask[..., None], a2l, 0.0)
+    x = jnp.where(agent_mask[..., None], self.map_ln(last + a2l), 0.0)  # map-aware agents
+    pair_mask = agent_mask[:, :, None] & agent_mask[:, None, :]          # [B, A, A]
+    rel = self.agent_rel.hidden(agent_pair_features(current))
+    for blk in self.rel_a2a:
+      x = blk(x, x, rel, self.agent_rel.layers[-1], pair_mask, agent_mask)
+    return self._fuse(batch, motion, agent_mask, last, x, a2l, lanes, batch.lanes_valid)
+
+
+class OccupancyEncoder(InteractionEncoder):
+  """InteractionEncoder whose lane nodes first attend to the agents ('relative_occupancy')."""
+  lane_occupancy = True

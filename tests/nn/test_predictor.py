@@ -39,7 +39,7 @@ def nets(batch):
   """'graph' and 'vector': the two encoders with the joint denoiser; 'factorized': the graph
   encoder with the factorized denoiser."""
   out = {enc: init(jax.random.PRNGKey(0), batch, dataclasses.replace(CFG, encoder=enc))
-         for enc in ('graph', 'vector', 'graph_relative')}
+         for enc in ('graph', 'vector', 'graph_relative', 'relative_occupancy')}
   out['factorized'] = init(jax.random.PRNGKey(0), batch, FACTORIZED)
   return out
 
@@ -64,7 +64,7 @@ def _perturb_padding(b, key):
                    agents_size=b.agents_size.at[:, -1].set(7.0), lane_edges=edges)
 
 
-@pytest.mark.parametrize('enc', ['graph', 'vector', 'factorized', 'graph_relative'])
+@pytest.mark.parametrize('enc', ['graph', 'vector', 'factorized', 'graph_relative', 'relative_occupancy'])
 def test_padding_never_changes_real_outputs(batch, nets, jitted, enc):
   _, params = nets[enc]
   fn = jitted[enc]
