@@ -87,7 +87,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # gat_layers, memory_stride, action_scale and the weight settings below)
   p.kind = 'diffusion'
   # 'graph' (directed lane graph + GAT), 'vector' (DIPP-style) or 'graph_relative' (graph with
-  # keys in the querying agent's frame: jaxplan/nn/relative.py, not in the paper)
+  # keys in the querying agent's frame: jaxplan/nn/relative.py, not in the paper);
+  # 'relative_map_first' / 'relative_occupancy' reorder its interaction (agent-lane before
+  # agent-agent attention; lane nodes attending to the agents first: the same module)
   p.encoder = 'graph'
   p.dim = 64                   # embedding width
   p.heads = 4

@@ -378,3 +378,22 @@ def test_mean_head_is_added_to_every_sample_and_is_its_own_regression(batch, mea
   head = lambda g: np.concatenate([np.ravel(x) for x in jax.tree.leaves(g['mean_head'])])
   assert np.abs(head(g_ddpm)).max() == 0.0
   assert np.abs(head(g_fit)).max() > 1e-4
+
+
+@pytest.mark.parametrize('enc', ['graph_relative', 'relative_occupancy'])
+def test_encoders_are_equivariant_to_the_order_of_the_agents(batch, nets, enc):
+  """Permuting the surrounding agents' slots permutes their encodings O [B, A, H, D] and
+  changes nothing else: no attention, mask or pair feature mixes up which agent is which (the
+  EV keeps slot 0, the padded slot stays last). The denoiser's memory is slot-aware on purpose
+  (a learned embedding per slot), so it is the encoder that is checked."""
+  net, params = nets[enc]
+  a = batch.agents.shape[1]
+  perm = np.r_[0, np.random.default_rng(0).permutation(np.arange(1, a - 1)), a - 1]
+  per_agent = ('agents', 'agents_valid', 'agents_type', 'agents_size', 'future', 'future_valid',
+               'local_lanes', 'local_lanes_valid')
+  permuted = batch.replace(**{f: getattr(batch, f)[:, perm] for f in per_agent})
+  encode = jax.jit(lambda p, b: net._net(p).encoder(b))
+  (o1, m1), (o2, m2) = encode(params, batch), encode(params, permuted)
+  np.testing.assert_array_equal(np.asarray(m2), np.asarray(m1)[:, perm])
+  np.testing.assert_allclose(np.asarray(o2), np.asarray(o1)[:, perm], atol=2e-5)
+  assert np.abs(np.asarray(o1)[:, 1:-1] - np.asarray(o1)[:, perm[1:-1]]).max() > 1e-2
