@@ -85,6 +85,12 @@ LEVERS = {
                         '(predictor.encoder relative_occupancy: lanes carry their traffic), then '
                         'the config\'s joint stage', {'joint': True,
                                                      'predictor.encoder': 'relative_occupancy'}),
+    'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
+                               'pre-training steps and half the joint stage, in about the same '
+                               'time (a joint step costs 1.2x a pre-training one, and its 1000 '
+                               'steps left minADE where pre-training did): 5000 + 500',
+                               {'joint': True, 'train.pretrain_steps': 5000,
+                                'train.num_steps': 5500}),
     'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
                                       {'joint': True, 'predictor.encoder': 'graph_relative',
                                        'predictor.residual_frame': 'agent',
