@@ -196,7 +196,8 @@ LEVERS = {
          'train.pretrain_steps': lambda v: 2 * v, 'train.learning_rate': lambda v: 2 * v}),
     'ema': ('evaluate a moving average of the weights (decay 0.999)',
             {'train.ema_decay': 0.999}),
-    'joint': ('pre-training, then the config\'s joint stage (the paper\'s recipe)',
+    'joint': ('pre-training, then the config\'s joint stage (the paper\'s L_pred, the DDPM '
+              'term kept: train.loss_weights.denoise)',
               {'joint': True}),
     'joint_data4x': ('4x training scenes, then the config\'s joint stage',
                      {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
