@@ -123,26 +123,35 @@ class RelativeSceneEncoder(SceneEncoder):
     self.rel_a2a = nnx.List([RelativeBlock(dim, heads, rngs=rngs) for _ in range(2)])
     self.rel_a2l = RelativeAttention(dim, heads, rngs=rngs)
 
-  def __call__(self, batch):
+  def _inputs(self, batch):
+    """(motion [B, A, H, D], agent_mask [B, A], last [B, A, D], current agent states
+    [B, A, F] (zero where padded), lanes [B, L, D], lane-pair features [B, A, L, 8], lane
+    mask [B, A, L])."""
     motion, agent_mask = self._motion(batch)
-    last = motion[:, :, -1]
     current = jnp.where(agent_mask[..., None], batch.agents[:, :, -1], 0.0)
-    lanes = self.lanes(batch)
-    lane_mask = agent_mask[:, :, None] & batch.lanes_valid[:, None, :]   # [B, A, L]
-    a2l = self.rel_a2l(last, lanes, self.lane_rel.hidden(lane_pair_features(current, batch.lanes)),
-                       self.lane_rel.layers[-1], lane_mask)
-    a2l = jnp.where(agent_mask[..., None], a2l, 0.0)
+    lane_mask = agent_mask[:, :, None] & batch.lanes_valid[:, None, :]
+    return (motion, agent_mask, motion[:, :, -1], current, self.lanes(batch),
+            lane_pair_features(current, batch.lanes), lane_mask)
+
+  def _agent_lane(self, last, lanes, pairs, lane_mask, agent_mask):
+    """Relative agent-lane attention [B, A, D], zero at padded agents."""
+    a2l = self.rel_a2l(last, lanes, self.lane_rel.hidden(pairs), self.lane_rel.layers[-1],
+                       lane_mask)
+    return jnp.where(agent_mask[..., None], a2l, 0.0)
+
+  def _agent_agent(self, x, current, agent_mask):
+    """The relative agent-agent blocks on x [B, A, D]."""
     pair_mask = agent_mask[:, :, None] & agent_mask[:, None, :]          # [B, A, A]
     rel = self.agent_rel.hidden(agent_pair_features(current))
-    x = last
     for blk in self.rel_a2a:
       x = blk(x, x, rel, self.agent_rel.layers[-1], pair_mask, agent_mask)
+    return x
+
+  def __call__(self, batch):
+    motion, agent_mask, last, current, lanes, pairs, lane_mask = self._inputs(batch)
+    a2l = self._agent_lane(last, lanes, pairs, lane_mask, agent_mask)
+    x = self._agent_agent(last, current, agent_mask)
     return self._fuse(batch, motion, agent_mask, last, x, a2l, lanes, batch.lanes_valid)
-
-
-def _transpose_pairs(mask_or_feats):
-  """[B, A, L, ...] -> [B, L, A, ...]."""
-  return jnp.swapaxes(mask_or_feats, 1, 2)
 
 
 class InteractionEncoder(RelativeSceneEncoder):
@@ -159,24 +168,14 @@ class InteractionEncoder(RelativeSceneEncoder):
       self.occupancy = RelativeBlock(dim, heads, rngs=rngs)
 
   def __call__(self, batch):
-    motion, agent_mask = self._motion(batch)
-    last = motion[:, :, -1]
-    current = jnp.where(agent_mask[..., None], batch.agents[:, :, -1], 0.0)
-    lanes = self.lanes(batch)                                            # [B, L, D]
-    lane_mask = agent_mask[:, :, None] & batch.lanes_valid[:, None, :]   # [B, A, L]
-    pairs = lane_pair_features(current, batch.lanes)                     # [B, A, L, 8]
-    if self.lane_occupancy:                                              # lanes <- agents
-      lanes = self.occupancy(lanes, last, self.occupancy_rel.hidden(_transpose_pairs(pairs)),
-                             self.occupancy_rel.layers[-1], _transpose_pairs(lane_mask),
+    motion, agent_mask, last, current, lanes, pairs, lane_mask = self._inputs(batch)
+    if self.lane_occupancy:                      # lanes <- agents: the same pairs, [B, L, A]
+      lanes = self.occupancy(lanes, last, self.occupancy_rel.hidden(jnp.swapaxes(pairs, 1, 2)),
+                             self.occupancy_rel.layers[-1], jnp.swapaxes(lane_mask, 1, 2),
                              batch.lanes_valid)
-    a2l = self.rel_a2l(last, lanes, self.lane_rel.hidden(pairs), self.lane_rel.layers[-1],
-                       lane_mask)
-    a2l = jnp.where(agent_mask[..., None], a2l, 0.0)
+    a2l = self._agent_lane(last, lanes, pairs, lane_mask, agent_mask)
     x = jnp.where(agent_mask[..., None], self.map_ln(last + a2l), 0.0)  # map-aware agents
-    pair_mask = agent_mask[:, :, None] & agent_mask[:, None, :]          # [B, A, A]
-    rel = self.agent_rel.hidden(agent_pair_features(current))
-    for blk in self.rel_a2a:
-      x = blk(x, x, rel, self.agent_rel.layers[-1], pair_mask, agent_mask)
+    x = self._agent_agent(x, current, agent_mask)
     return self._fuse(batch, motion, agent_mask, last, x, a2l, lanes, batch.lanes_valid)
 
 

@@ -64,7 +64,8 @@ def _perturb_padding(b, key):
                    agents_size=b.agents_size.at[:, -1].set(7.0), lane_edges=edges)
 
 
-@pytest.mark.parametrize('enc', ['graph', 'vector', 'factorized', 'graph_relative', 'relative_occupancy'])
+@pytest.mark.parametrize('enc', ['graph', 'vector', 'factorized', 'graph_relative',
+                                 'relative_occupancy'])
 def test_padding_never_changes_real_outputs(batch, nets, jitted, enc):
   _, params = nets[enc]
   fn = jitted[enc]
@@ -395,5 +396,7 @@ def test_encoders_are_equivariant_to_the_order_of_the_agents(batch, nets, enc):
   encode = jax.jit(lambda p, b: net._net(p).encoder(b))
   (o1, m1), (o2, m2) = encode(params, batch), encode(params, permuted)
   np.testing.assert_array_equal(np.asarray(m2), np.asarray(m1)[:, perm])
+  # a permutation only reorders float32 sums (softmax over the keys, the contractions): a few
+  # eps per layer at |O| ~ 1 after the LayerNorms; 2e-5 is about 100 eps at |O| = 2
   np.testing.assert_allclose(np.asarray(o2), np.asarray(o1)[:, perm], atol=2e-5)
   assert np.abs(np.asarray(o1)[:, 1:-1] - np.asarray(o1)[:, perm[1:-1]]).max() > 1e-2
