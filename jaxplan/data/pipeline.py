@@ -7,8 +7,9 @@ pool), deterministic shuffling by seed, per-process sharding, checkpointable ite
     state = it.get_state(); it.set_state(state)    # exact resume (saved with the checkpoint)
 
 The synthetic default generates its scenes once (parallel workers, `jaxplan.data.convert`) into
-`input.cache_dir/synthetic-<hash>/<split>` and reuses them; the hash covers the feature config and
-the seeds, so a changed config never reads a stale pool.
+`input.cache_dir/synthetic-<hash>/<split>` and reuses them; the hash covers the feature config,
+the seeds and the generator's code (synthetic.source_digest), so neither a changed config nor a
+changed generator reads a stale pool.
 """
 import functools
 import glob
@@ -23,6 +24,7 @@ import numpy as np
 from jaxplan.batch import FIELDS, Batch
 from jaxplan.data.features import FeatureConfig
 from jaxplan.data.shards import expected_shapes, load_arrays, load_checked
+from jaxplan.data.synthetic import source_digest
 
 
 class ShardSource:
@@ -77,7 +79,8 @@ def synthetic_pool(cfg, split: str, progress: bool = True) -> str:
   if split == 'train' and inp.get('risk_share', 0.0) > 0:
     mix = dict(risk_share=float(inp.risk_share), risk_ps=tuple(float(p) for p in inp.risk_ps),
                risk_families=tuple(inp.risk_families))
-  spec = {'features': repr(fcfg), 'first': first, 'n': n, 'synthetic': dict(cfg.data.synthetic)}
+  spec = {'features': repr(fcfg), 'first': first, 'n': n, 'synthetic': dict(cfg.data.synthetic),
+          'source': source_digest()}
   if mix:                             # (no key without it: the default pools keep their folder)
     spec['risk'] = mix
   key = json.dumps(spec, sort_keys=True)

@@ -35,11 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxplan.data.features import FeatureConfig, make_sample, prepare, window_indices
-from jaxplan.data.synthetic import generate_scene
-
-_GENERATOR_FILES = ('synthetic.py', 'traffic.py', 'layouts.py', 'features.py', 'route.py',
-                    'lane_graph.py')
-
+from jaxplan.data.synthetic import generate_scene, source_digest
 
 ROUTES = ('kept', 'redrawn', 'drivers')
 
@@ -83,14 +79,9 @@ def _one(args):
 
 
 def _key(cfg, split, num_scenes, num_draws, routes) -> str:
-  here = os.path.dirname(os.path.abspath(__file__))
-  src = hashlib.sha1()
-  for name in _GENERATOR_FILES:
-    with open(os.path.join(here, name), 'rb') as f:
-      src.update(f.read())
   key = json.dumps({'split': split, 'scenes': num_scenes, 'draws': num_draws, 'routes': routes,
                     'features': repr(FeatureConfig.from_config(cfg.data)),
-                    'synthetic': dict(cfg.data.synthetic), 'source': src.hexdigest()},
+                    'synthetic': dict(cfg.data.synthetic), 'source': source_digest()},
                    sort_keys=True)
   return hashlib.sha1(key.encode()).hexdigest()[:10]
 

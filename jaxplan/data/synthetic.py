@@ -13,6 +13,7 @@ the scenes of a risk family instead (`jaxplan.data.risk`: a minority future, of 
 is dangerous), as DIR/<family>_p<P>_<seed>.npz.
 """
 import argparse
+import hashlib
 import multiprocessing as mp
 import os
 
@@ -24,6 +25,21 @@ from jaxplan.data.layouts import LAYOUTS
 from jaxplan.data.scene_io import save_scene
 from jaxplan.data.traffic import Network, Pedestrian, Simulator, Vehicle
 from jaxplan.scene import Scene
+
+# the modules whose code decides what a cached synthetic sample holds (source_digest)
+GENERATOR_FILES = ('synthetic.py', 'traffic.py', 'layouts.py', 'risk.py', 'features.py',
+                   'route.py', 'lane_graph.py')
+
+
+def source_digest() -> str:
+  """sha1 of GENERATOR_FILES' code: part of every synthetic cache key (training pools,
+  true re-draws), so a change to the generator or the features never reuses stale samples."""
+  here = os.path.dirname(os.path.abspath(__file__))
+  src = hashlib.sha1()
+  for name in GENERATOR_FILES:
+    with open(os.path.join(here, name), 'rb') as f:
+      src.update(f.read())
+  return src.hexdigest()
 
 DEFAULT_LAYOUT_WEIGHTS = {'junction4': 0.4, 'tjunction': 0.25, 'straight': 0.2, 'merge': 0.15}
 

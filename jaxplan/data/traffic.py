@@ -51,8 +51,8 @@ class Network:
     for ia, a in enumerate(ids):
       for b in ids[ia + 1:]:
         la, lb = lanes[a], lanes[b]
-        if (b in la.successors or a in la.successors or set(la.predecessors) & set(lb.predecessors)
-            or b in la.left + la.right):
+        if (b in la.successors or a in lb.successors or set(la.predecessors) & set(lb.predecessors)
+            or b in la.left + la.right or a in lb.left + lb.right):
           continue
         (lo_a, hi_a), (lo_b, hi_b) = boxes[a], boxes[b]
         if np.any(hi_a < lo_b) or np.any(hi_b < lo_a):

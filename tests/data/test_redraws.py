@@ -74,7 +74,14 @@ def test_validation_reports_the_true_distribution_metrics(tiny, red):
                  [('true_', fn, red), ('other_', fn, red._replace(future=red.future + 500.0))])
   for k in ('coverage', 'precision'):
     assert 0.0 <= val['true_' + k] <= 1.0
-  assert val['true_energy_score'] > 0 and math.isfinite(val['true_diversity_ratio'])
+  assert val['true_energy_score'] > 0
+  # the ratio of the split means, undefined (nan) where the true draws do not spread at all
+  div_s, div_t = val['true_diversity_samples'], val['true_diversity_true']
+  assert div_s > 0 and div_t >= 0
+  if div_t > 0:
+    assert math.isclose(val['true_diversity_ratio'], div_s / div_t, rel_tol=1e-6)
+  else:
+    assert math.isnan(val['true_diversity_ratio'])
   # an untrained model's samples are nowhere near the true futures
   assert val['true_energy_score'] > 1.0 and val['true_coverage'] < 0.5
   # each kind of draw is scored on its own, against the same samples: draws moved by (500, 500)

@@ -249,3 +249,19 @@ def test_hidden_agents_leave_the_simulation_at_now():
   np.testing.assert_array_equal(s.tracks[:, :20], log.tracks[:, :20])
   assert not s.valid[[3, 4], 20:].any() and s.valid[[3, 4], 19].all()
   np.testing.assert_array_equal(generate_scene(5, hidden=()).tracks, log.tracks)
+
+
+@pytest.mark.parametrize('name', ['junction4', 'tjunction', 'merge'])
+def test_no_conflict_zone_between_a_lane_and_its_successor(name):
+  """A lane flows into its successor, so a vehicle there follows (IDM) rather than yields. Until
+  2026-12-22 the check missed the pairs listed with the higher id first (connector -> exit lane),
+  and a vehicle on a connector could stop for its own follower."""
+  from jaxplan.data.layouts import LAYOUTS
+  from jaxplan.data.traffic import Network
+  lay = LAYOUTS[name](np.random.default_rng(1))
+  net = Network.create(lay)
+  succ = {(l.id, s) for l in lay.lanes for s in l.successors}
+  zones = {(a, c[0]) for a, cs in net.conflicts.items() for c in cs}
+  assert zones
+  assert not zones & (succ | {(b, a) for a, b in succ})
+  assert all((b, a) in zones for a, b in zones)                 # symmetric
