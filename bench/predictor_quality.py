@@ -85,6 +85,12 @@ LEVERS = {
                         '(predictor.encoder relative_occupancy: lanes carry their traffic), then '
                         'the config\'s joint stage', {'joint': True,
                                                      'predictor.encoder': 'relative_occupancy'}),
+    'joint_conflict': ('CONFLICT edges in the lane graph between nodes of lanes that cross or '
+                       'merge within 3 m (data.conflict_distance, predictor.lane_edge_types 6: '
+                       'where vehicles yield to each other, read from the map\'s geometry), then '
+                       'the config\'s joint stage',
+                       {'joint': True, 'data.conflict_distance': 3.0,
+                        'predictor.lane_edge_types': 6}),
     'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
                                'pre-training steps and half the joint stage, in about the same '
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '

@@ -75,6 +75,10 @@ def get_data_config() -> ml_collections.ConfigDict:
   d.local_length = 50.0       # m ahead of the agent
   d.speed_lookahead = 100.0   # m: the speed limit is the maximum over the route's lanes this far
   d.default_speed_limit = 11.176   # m/s (25 mph) where no lane on the route carries a limit
+  # m; > 0: CONFLICT edges in the lane graph between nodes of lanes that cross or merge this
+  # close (where one vehicle may yield to another; jaxplan/data/lane_graph.py). 0: the paper's
+  # graph. Needs predictor.lane_edge_types = 6
+  d.conflict_distance = 0.0
   d.synthetic = ml_collections.ConfigDict(dict(duration=9.1, current_index=19, warmup=2.0))
   return d
 
@@ -94,6 +98,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.dim = 64                   # embedding width
   p.heads = 4
   p.gat_layers = 2
+  # lane-graph edge types with the self loop: 5 (the paper's), 6 to read data.conflict_distance's
+  # CONFLICT edges
+  p.lane_edge_types = 5
   p.denoiser_layers = 2
   # 'joint' (the paper: one token per future step holding all agents) or 'factorized' (one
   # token per agent and step, time and agent attention alternating; needs agent_head False)

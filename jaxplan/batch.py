@@ -24,7 +24,7 @@ class Batch:
   future_valid: jnp.ndarray    # [B, A, T] bool
   lanes: jnp.ndarray           # [B, L, P, 5] (x, y, heading, speed_limit, lane_type)
   lanes_valid: jnp.ndarray     # [B, L] bool
-  lane_edges: jnp.ndarray      # [B, L, L] int (0 none, 1 succ, 2 pred, 3 left, 4 right)
+  lane_edges: jnp.ndarray      # [B, L, L] int (0 none, 1 succ, 2 pred, 3 left, 4 right, 5 conflict)
   crosswalks: jnp.ndarray      # [B, C, Pc, 2]
   crosswalks_valid: jnp.ndarray  # [B, C] bool
   route: jnp.ndarray           # [B, R, 3] (x, y, heading) reference line

@@ -15,6 +15,9 @@ from jaxplan.scene import (HEADING, LENGTH, TYPE, URBAN_SPEED_LIMIT, VEHICLE, VX
                            wrap_angle)
 
 
+OPTIONAL_ZERO = ('conflict_distance',)   # FeatureConfig fields where 0 switches a feature off
+
+
 @dataclasses.dataclass(frozen=True)
 class FeatureConfig:
   """Sizes of a Sample (see configs/default.py: data)."""
@@ -37,6 +40,7 @@ class FeatureConfig:
   local_length: float = 50.0
   speed_lookahead: float = 100.0          # m of route ahead whose lanes set the speed limit
   default_speed_limit: float = URBAN_SPEED_LIMIT   # m/s where no lane on the route has one
+  conflict_distance: float = 0.0          # m; > 0: CONFLICT lane edges (jaxplan/data/lane_graph.py)
 
   @classmethod
   def from_config(cls, data_cfg) -> 'FeatureConfig':
@@ -45,7 +49,10 @@ class FeatureConfig:
     out = cls(**values)
     for k in names:
       v = getattr(out, k)
-      if not v > 0:
+      if k in OPTIONAL_ZERO:
+        if not v >= 0:
+          raise ValueError(f'data config: {k} must be >= 0 (0: off), got {v}')
+      elif not v > 0:
         raise ValueError(f'data config: {k} must be > 0, got {v}')
     return out
 
@@ -81,7 +88,8 @@ class Prepared:
 
 
 def prepare(scene, cfg: FeatureConfig) -> Prepared:
-  graph = build_lane_graph(scene.lanes, cfg.segment_length, cfg.points_per_segment)
+  graph = build_lane_graph(scene.lanes, cfg.segment_length, cfg.points_per_segment,
+                           cfg.conflict_distance)
   cum = {l.id: np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(l.polyline, axis=0), axis=1))]
          for l in scene.lanes}
   return Prepared(graph, route_polyline(scene, ahead=cfg.route_spacing * cfg.route_points,

@@ -4,6 +4,9 @@ Nodes are segments (resampled to P points each); edges are typed
   1 successor   (the end of node i joins the start of node j),
   2 predecessor (the reverse of a successor edge),
   3 left, 4 right (node j lies beside node i on the left / right neighbour lane, same direction),
+  5 conflict (optional, `conflict_distance` > 0: node j's lane crosses or merges into node i's
+    within conflict_distance, lanes related by none of the edges above nor by a common
+    predecessor; the places where one vehicle may have to yield to another),
 and stored as a dense [L, L] int matrix for batching (0 = no edge).
 """
 import dataclasses
@@ -12,7 +15,8 @@ import numpy as np
 
 from jaxplan.data.layouts import resample
 
-NONE, SUCCESSOR, PREDECESSOR, LEFT, RIGHT = range(5)
+NONE, SUCCESSOR, PREDECESSOR, LEFT, RIGHT, CONFLICT = range(6)
+NUM_EDGE_TYPES = 6   # with the self loop as type 0 (jaxplan/nn/graph_attention.py)
 
 
 @dataclasses.dataclass
@@ -39,8 +43,13 @@ def _interp(poly, cum, s):
   return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], -1)
 
 
-def build_lane_graph(lanes, segment_length: float, points_per_segment: int) -> LaneGraph:
-  """Cuts every lane into ceil(length / segment_length) equal pieces (so no piece is a sliver)."""
+def build_lane_graph(lanes, segment_length: float, points_per_segment: int,
+                     conflict_distance: float = 0.0) -> LaneGraph:
+  """Cuts every lane into ceil(length / segment_length) equal pieces (so no piece is a sliver).
+
+  conflict_distance > 0 adds the CONFLICT edges (both ways) between the nodes of two lanes whose
+  resampled points come closer than it (jaxplan/data/traffic.py's conflict zones at node level).
+  """
   pts, head, lid, idx, s0s, s1s, lim, typ = [], [], [], [], [], [], [], []
   first, last, nodes_of = {}, {}, {}
   for lane in lanes:
@@ -91,6 +100,35 @@ def build_lane_graph(lanes, segment_length: float, points_per_segment: int) -> L
           mid = pts[i][points_per_segment // 2]
           j = nb_node_of_pt[np.argmin(np.linalg.norm(nb_poly - mid, axis=1))]
           put(i, j, t)
+  if conflict_distance > 0:
+    _put_conflicts(lanes, nodes_of, np.array(pts), conflict_distance, edges)
   return LaneGraph(np.array(pts).reshape(num, points_per_segment, 2),
                    np.array(head).reshape(num, points_per_segment), np.array(lid), np.array(idx),
                    s0s, s1s, np.array(lim, float), np.array(typ), edges)
+
+
+def _put_conflicts(lanes, nodes_of, pts, distance, edges):
+  """CONFLICT edges in place: nodes of unrelated lanes (not one lane, successor, left / right
+  neighbour or sharing a predecessor, in either direction) with points closer than distance.
+  pts [num, P, 2]; edges [num, num] (only NONE entries are written)."""
+  by_id = {l.id: l for l in lanes}
+  ids = [l.id for l in lanes if l.id in nodes_of]
+  lo = {i: pts[nodes_of[i]].reshape(-1, 2).min(0) - distance for i in ids}
+  hi = {i: pts[nodes_of[i]].reshape(-1, 2).max(0) + distance for i in ids}
+
+  def related(a, b):
+    la, lb = by_id[a], by_id[b]
+    return (b in la.successors or a in lb.successors or b in la.left + la.right
+            or a in lb.left + lb.right or bool(set(la.predecessors) & set(lb.predecessors)))
+
+  for ia, a in enumerate(ids):
+    for b in ids[ia + 1:]:
+      if np.any(hi[a] < lo[b]) or np.any(hi[b] < lo[a]) or related(a, b):
+        continue
+      na, nb = np.array(nodes_of[a]), np.array(nodes_of[b])
+      d = np.linalg.norm(pts[na][:, None, :, None] - pts[nb][None, :, None, :], axis=-1)
+      close = d.min(axis=(2, 3)) < distance                         # [len(na), len(nb)]
+      for i, j in zip(*np.nonzero(close)):
+        for u, v in ((na[i], nb[j]), (nb[j], na[i])):
+          if edges[u, v] == NONE:
+            edges[u, v] = CONFLICT

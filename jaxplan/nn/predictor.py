@@ -42,6 +42,10 @@ class PredictorConfig:
   dim: int = 64
   heads: int = 4
   gat_layers: int = 2
+  # edge types the lane-graph attention has projections for, the self loop included: 5 (the
+  # paper's successor / predecessor / left / right), or 6 to read the CONFLICT edges that
+  # data.conflict_distance > 0 adds (jaxplan/data/lane_graph.py; not in the paper)
+  lane_edge_types: int = 5
   denoiser_layers: int = 2
   # 'joint' (the paper: one token per step holding every agent) or 'factorized' (one token per
   # agent and step, time and agent attention alternating: denoiser.FactorizedDenoiser)
@@ -179,6 +183,9 @@ class PredictorConfig:
     if out.mean_head and not out.mean_head_weight > 0:
       raise ValueError(f'predictor config: mean_head_weight must be > 0, got '
                        f'{out.mean_head_weight}')
+    if out.lane_edge_types not in (5, 6):
+      raise ValueError(f'predictor config: lane_edge_types must be 5 or 6 (with conflict edges), '
+                       f'got {out.lane_edge_types!r}')
     if len(out.input_scale) != 2 or not all(float(x) > 0 for x in out.input_scale):
       raise ValueError(f'predictor config: input_scale needs 2 positive numbers (m, m/s), got '
                        f'{out.input_scale!r}')
@@ -223,6 +230,8 @@ class PredictorNet(nnx.Module):
     # input_scale only where it scales: encoders registered before it existed keep working
     scale = ({} if tuple(cfg.input_scale) == (1.0, 1.0)
              else {'input_scale': tuple(cfg.input_scale)})
+    if cfg.lane_edge_types != 5:
+      scale['edge_types'] = cfg.lane_edge_types
     self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs, **scale)
     args = (num_agents, horizon, history, cfg.dim, cfg.heads, cfg.denoiser_layers, cfg.ff_mult,
             cfg.memory_stride, cfg.steps_per_token)

@@ -30,6 +30,7 @@ from flax import nnx
 
 from jaxplan.geometry import rotate_into
 from jaxplan.nn.encoders import MLP, SceneEncoder
+from jaxplan.nn.graph_attention import NUM_EDGE_TYPES
 
 POSITION_SCALE = 20.0     # m: relative positions enter the MLPs divided by this
 SPEED_SCALE = 10.0        # m/s: relative velocities likewise
@@ -115,8 +116,10 @@ class RelativeSceneEncoder(SceneEncoder):
   """SceneEncoder with relative-pose agent-agent and agent-lane attention. Same interface:
   __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
 
-  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
-    super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale)
+  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0),
+               edge_types=NUM_EDGE_TYPES):
+    super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale,
+                     edge_types=edge_types)
     del self.a2a, self.a2l                # replaced by their relative versions below
     self.agent_rel = MLP([7, dim, dim], rngs=rngs)
     self.lane_rel = MLP([8, dim, dim], rngs=rngs)
@@ -160,8 +163,10 @@ class InteractionEncoder(RelativeSceneEncoder):
   'relative_occupancy'). Same interface: __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
   lane_occupancy = False
 
-  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0)):
-    super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale)
+  def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0),
+               edge_types=NUM_EDGE_TYPES):
+    super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale,
+                     edge_types=edge_types)
     self.map_ln = nnx.LayerNorm(dim, rngs=rngs)
     if self.lane_occupancy:
       self.occupancy_rel = MLP([8, dim, dim], rngs=rngs)

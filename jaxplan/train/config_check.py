@@ -116,6 +116,12 @@ def check_config(config, num_devices: int = None):
           f'= {modes} for a GameFormer', t.joint_samples)
     _need(t.ev_only is False, 'train.ev_only', 'is the diffusion vanilla-IL network, not a '
           'GameFormer option', t.ev_only)
+  conflict = config.data.get('conflict_distance', 0.0)
+  _need(conflict >= 0, 'data.conflict_distance', 'must be >= 0 (0: no conflict edges)', conflict)
+  if conflict > 0 and config.predictor.get('kind', 'diffusion') == 'diffusion':
+    _need(config.predictor.get('lane_edge_types', 5) >= 6, 'predictor.lane_edge_types',
+          'must be 6 to read the conflict edges that data.conflict_distance > 0 adds (else the '
+          'graph attention would drop them)', config.predictor.get('lane_edge_types', 5))
   for name, fn in (('predictor', lambda: predictor_config(config.predictor)),
                    ('planner', lambda: PlannerConfig.from_config(config.planner)),
                    ('planner.train', lambda: SolverSettings.from_config(config.planner.train)),

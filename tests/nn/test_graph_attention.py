@@ -1,14 +1,15 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxplan.nn.graph_attention import graph_attention, graph_attention_stack, init_gat_layer
 
 D, HEADS, L = 8, 2, 7
 
 
-def _layers(n=2, seed=0):
-  return [init_gat_layer(k, D, HEADS) for k in jax.random.split(jax.random.PRNGKey(seed), n)]
+def _layers(n=2, seed=0, types=5):
+  return [init_gat_layer(k, D, HEADS, types) for k in jax.random.split(jax.random.PRNGKey(seed), n)]
 
 
 def _chain():
@@ -87,14 +88,15 @@ def _reference_layer(p, h, e, mask):
   return out
 
 
-def test_layer_matches_a_node_by_node_reference_batched_or_not():
+@pytest.mark.parametrize('types', [5, 6])    # 6: with the lane graph's CONFLICT edges
+def test_layer_matches_a_node_by_node_reference_batched_or_not(types):
   rng = np.random.default_rng(3)
   b = 3
   h = rng.normal(size=(b, L, D)).astype(np.float32)
-  e = rng.integers(1, 5, size=(b, L, L)) * (rng.random((b, L, L)) < 0.3)
+  e = rng.integers(1, types, size=(b, L, L)) * (rng.random((b, L, L)) < 0.3)
   mask = rng.random((b, L)) < 0.8
   mask[:, 0] = True
-  (p,) = _layers(1, seed=4)
+  (p,) = _layers(1, seed=4, types=types)
   batched = np.asarray(jax.jit(graph_attention)(p, jnp.asarray(h), jnp.asarray(e),
                                                 jnp.asarray(mask)))
   for k in range(b):
@@ -105,3 +107,17 @@ def test_layer_matches_a_node_by_node_reference_batched_or_not():
     np.testing.assert_allclose(batched[k], ref, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(one, ref, rtol=1e-4, atol=1e-4)
     assert np.all(batched[k][~mask[k]] == 0)
+
+
+def test_an_edge_type_without_projections_is_dropped():
+  """5-type params given a CONFLICT edge (type 5) act as if it were absent."""
+  rng = np.random.default_rng(5)
+  h = rng.normal(size=(L, D)).astype(np.float32)
+  e, mask = _chain(), np.ones(L, bool)
+  layers = _layers(1)
+  with_conflict = e.copy()
+  with_conflict[0, 5] = with_conflict[5, 0] = 5
+  np.testing.assert_allclose(_run(layers, h, with_conflict, mask), _run(layers, h, e, mask),
+                             atol=1e-6)
+  six = _layers(1, types=6)
+  assert np.abs(_run(six, h, with_conflict, mask) - _run(six, h, e, mask))[[0, 5]].min() > 1e-3

@@ -171,7 +171,10 @@ def test_config_errors_name_the_key(tiny):
                           ('eval.true_draw_routes', ('kept', 'hidden'), 'true_draw_routes'),
                           ('train.ev_only', True, 'train.ev_only.*pretrain_steps'),
                           ('input.risk_share', 1.5, 'input.risk_share'),
-                          ('input.risk_families', ('crossing', 'u_turn'), 'input.risk_families')):
+                          ('input.risk_families', ('crossing', 'u_turn'), 'input.risk_families'),
+                          ('data.conflict_distance', 3.0, 'predictor.lane_edge_types'),
+                          ('data.conflict_distance', -1.0, 'data.conflict_distance'),
+                          ('predictor.lane_edge_types', 7, 'lane_edge_types')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
