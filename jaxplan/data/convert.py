@@ -86,7 +86,7 @@ def _read_record(path):
 
 
 def _write_json(path, obj):
-  tmp = path + '.partial'
+  tmp = f'{path}.{os.getpid()}.partial'          # per process: several may fill one cache
   with open(tmp, 'w') as f:
     json.dump(obj, f, indent=1)
   os.replace(tmp, path)

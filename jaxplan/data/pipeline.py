@@ -125,7 +125,7 @@ def _checked_lengths(directory, paths, shapes):
     changed = True
   if changed:
     try:
-      tmp = record_path + '.partial'
+      tmp = f'{record_path}.{os.getpid()}.partial'
       with open(tmp, 'w') as f:
         json.dump(record, f)
       os.replace(tmp, record_path)

@@ -106,7 +106,9 @@ def write_shard(path, samples):
   for f in FIELDS:
     a = np.stack([getattr(s, f) for s in samples])
     arrays[f] = a.astype(np.float32) if a.dtype == np.float64 else a
-  tmp = str(path) + PARTIAL          # an interrupted write leaves a name no reader matches
+  # an interrupted write leaves a name no reader matches; one per process, so two processes
+  # filling the same cache at once never write into one file
+  tmp = f'{path}.{os.getpid()}{PARTIAL}'
   with open(tmp, 'wb') as f:
     np.savez_compressed(f, **arrays)
   os.replace(tmp, path)
