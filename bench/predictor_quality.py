@@ -91,6 +91,11 @@ LEVERS = {
                        'the config\'s joint stage',
                        {'joint': True, 'data.conflict_distance': 3.0,
                         'predictor.lane_edge_types': 6}),
+    'joint_b16': ('configs/synthetic.py at batch 16 with twice the steps (8000 + 2000, warm-up '
+                  '200): the same windows seen, twice the optimiser updates (the fit is '
+                  'step-limited: does it want updates or samples?)',
+                  {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
+                   'train.num_steps': 10000, 'train.warmup_steps': 200}),
     'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
                                'pre-training steps and half the joint stage, in about the same '
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '

@@ -82,7 +82,8 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'predictor.state_scale': (6.0, 6.0, 0.5, 2.5, 2.5),
                    'predictor.state_scale_power': 1.0, 'predictor.residual_frame': 'ev',
                    'predictor.noise_draws': 1, 'predictor.input_scale': (1.0, 1.0),
-                   'predictor.mean_head': False, 'predictor.mean_head_weight': 1.0}
+                   'predictor.mean_head': False, 'predictor.mean_head_weight': 1.0,
+                   'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0}
 
 
 def _flat(d, prefix=''):
