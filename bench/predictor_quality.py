@@ -32,6 +32,7 @@ from bench.common import across_seeds, config_hash, fmt, header, table, write  #
 from bench.true_distribution import _rows, _scored  # noqa: E402
 from configs import default as default_config, synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
+from jaxplan.data.synthetic import source_digest  # noqa: E402
 from jaxplan.eval import baselines, metrics as M  # noqa: E402
 from jaxplan.eval.distribution import PREFIX  # noqa: E402
 from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
@@ -356,9 +357,11 @@ def run_hash(cfg) -> str:
   validation scores against and which iterate the test-setting planner returns change neither
   the training nor this bench's prediction metrics; a run made before the redrawn kind existed
   gets its true_redrawn_* metrics from its final checkpoint (`draw_metrics`). Keys of
-  ADDED_PREDICTOR_KEYS at their old value are left out too."""
+  ADDED_PREDICTOR_KEYS at their old value are left out too. The synthetic generator's code
+  (synthetic.source_digest) is in: a run on other scenes is never reused."""
   c = cfg.copy_and_resolve_references()
   with c.unlocked():
+    c.generator_source = source_digest()
     if 'true_draw_routes' in c.eval:
       del c.eval['true_draw_routes']
     if 'track_best' in c.planner.test:

@@ -28,3 +28,13 @@ def test_the_old_synthetic_config_is_a_lever():
   before = lever_config('full', 'joint_relative_af_long', 0)
   assert (before.predictor.encoder, before.predictor.residual_frame, before.train.pretrain_steps,
           before.train.num_steps) == ('graph_relative', 'agent', 3000, 4000)
+
+
+def test_a_run_on_another_generator_is_not_reused(monkeypatch):
+  """The run folder's hash covers the synthetic generator's code, not only the config."""
+  import bench.predictor_quality as pq
+  cfg = lever_config('full', 'joint', 0)
+  before = pq.run_hash(cfg)
+  assert pq.run_hash(cfg) == before
+  monkeypatch.setattr(pq, 'source_digest', lambda: 'another generator')
+  assert pq.run_hash(cfg) != before
