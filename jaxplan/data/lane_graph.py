@@ -16,7 +16,6 @@ import numpy as np
 from jaxplan.data.layouts import resample
 
 NONE, SUCCESSOR, PREDECESSOR, LEFT, RIGHT, CONFLICT = range(6)
-NUM_EDGE_TYPES = 6   # with the self loop as type 0 (jaxplan/nn/graph_attention.py)
 
 
 @dataclasses.dataclass
@@ -107,6 +106,14 @@ def build_lane_graph(lanes, segment_length: float, points_per_segment: int,
                    s0s, s1s, np.array(lim, float), np.array(typ), edges)
 
 
+def lanes_related(la, lb) -> bool:
+  """Lanes that flow into each other, lie side by side or leave one lane together: traffic on
+  them follows (IDM) or changes lanes, it never yields at a conflict zone. The one test shared by
+  the CONFLICT edges here and the simulator's zones (jaxplan/data/traffic.py)."""
+  return (lb.id in la.successors or la.id in lb.successors or lb.id in la.left + la.right
+          or la.id in lb.left + lb.right or bool(set(la.predecessors) & set(lb.predecessors)))
+
+
 def _put_conflicts(lanes, nodes_of, pts, distance, edges):
   """CONFLICT edges in place: nodes of unrelated lanes (not one lane, successor, left / right
   neighbour or sharing a predecessor, in either direction) with points closer than distance.
@@ -115,15 +122,9 @@ def _put_conflicts(lanes, nodes_of, pts, distance, edges):
   ids = [l.id for l in lanes if l.id in nodes_of]
   lo = {i: pts[nodes_of[i]].reshape(-1, 2).min(0) - distance for i in ids}
   hi = {i: pts[nodes_of[i]].reshape(-1, 2).max(0) + distance for i in ids}
-
-  def related(a, b):
-    la, lb = by_id[a], by_id[b]
-    return (b in la.successors or a in lb.successors or b in la.left + la.right
-            or a in lb.left + lb.right or bool(set(la.predecessors) & set(lb.predecessors)))
-
   for ia, a in enumerate(ids):
     for b in ids[ia + 1:]:
-      if np.any(hi[a] < lo[b]) or np.any(hi[b] < lo[a]) or related(a, b):
+      if np.any(hi[a] < lo[b]) or np.any(hi[b] < lo[a]) or lanes_related(by_id[a], by_id[b]):
         continue
       na, nb = np.array(nodes_of[a]), np.array(nodes_of[b])
       d = np.linalg.norm(pts[na][:, None, :, None] - pts[nb][None, :, None, :], axis=-1)

@@ -22,6 +22,7 @@ import dataclasses
 
 import numpy as np
 
+from jaxplan.data.lane_graph import lanes_related
 from jaxplan.scene import PEDESTRIAN, VEHICLE
 
 LOOKAHEAD = 50.0      # m of path scanned for leaders
@@ -51,8 +52,7 @@ class Network:
     for ia, a in enumerate(ids):
       for b in ids[ia + 1:]:
         la, lb = lanes[a], lanes[b]
-        if (b in la.successors or a in lb.successors or set(la.predecessors) & set(lb.predecessors)
-            or b in la.left + la.right or a in lb.left + lb.right):
+        if lanes_related(la, lb):
           continue
         (lo_a, hi_a), (lo_b, hi_b) = boxes[a], boxes[b]
         if np.any(hi_a < lo_b) or np.any(hi_b < lo_a):
