@@ -1,5 +1,6 @@
 """Shared benchmark helpers: timing jitted calls, machine facts, markdown output, worktrees of
 earlier commits for same-run comparisons."""
+import csv
 import datetime
 import hashlib
 import json
@@ -102,6 +103,27 @@ def code_version(root=None) -> str:
     diff = _git('diff', 'HEAD', '--', *CODE_PATHS, root=root) + changes
     return f'{commit[:12]}+dirty-{hashlib.sha1(diff.encode()).hexdigest()[:8]}'
   return commit[:12]
+
+
+def checkpoint_step(wd) -> int:
+  """The last step checkpointed in run folder `wd` (orbax names step folders by the step); 0
+  when there is none."""
+  d = os.path.join(wd, 'checkpoints')
+  steps = [int(n) for n in os.listdir(d) if n.isdigit()] if os.path.isdir(d) else []
+  return max(steps, default=0)
+
+
+def logged_minutes(wd, upto: int) -> float:
+  """Training minutes of steps 1..upto estimated from wd/metrics.csv: each logged steps_per_s
+  covers the steps since the previous logged one (validation and data loading left out)."""
+  if upto <= 0:
+    return 0.0
+  with open(os.path.join(wd, 'metrics.csv')) as f:
+    rows = sorted((int(r['step']), float(r['value'])) for r in csv.DictReader(f)
+                  if r['name'] == 'steps_per_s' and r['split'] == 'train'
+                  and 0 < int(r['step']) <= upto)
+  steps = [0] + [s for s, _ in rows]
+  return sum((b - a) / rate for a, b, (_, rate) in zip(steps, steps[1:], rows)) / 60
 
 
 def config_hash(config) -> str:

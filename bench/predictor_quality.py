@@ -28,7 +28,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.common import across_seeds, config_hash, fmt, header, table, write  # noqa: E402
+from bench.common import (across_seeds, checkpoint_step, config_hash, fmt, header,  # noqa: E402
+                          logged_minutes, table, write)
 from bench.true_distribution import _rows, _scored  # noqa: E402
 from configs import default as default_config, synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
@@ -384,10 +385,13 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
       with open(done, 'w') as f:
         json.dump(out, f, indent=1)
     return out
+  start = checkpoint_step(wd)            # an interrupted run resumes from its last checkpoint
   t0 = time.time()
   final, _ = train_and_evaluate(cfg, wd, progress=True)
-  out = {'metrics': final, 'minutes': (time.time() - t0) / 60,
+  out = {'metrics': final, 'minutes': (time.time() - t0) / 60 + logged_minutes(wd, start),
          'steps': (cfg.train.pretrain_steps, cfg.train.num_steps)}
+  if start:
+    out['resumed_at'] = start
   _add_draw_metrics(out['metrics'], cfg, wd)
   if cfg.train.num_steps > cfg.train.pretrain_steps:
     out['pretrain_metrics'] = validation_at(wd, cfg.train.pretrain_steps)

@@ -6,8 +6,9 @@ run the seed-0 model on the real WOMD / AV2 samples, and write bench/results/syn
   python bench/synthetic.py                     # 3 seeds, about 2 h on 2 cores (+ the baselines)
   python bench/synthetic.py --size smoke --seeds 0,1 --workdir /tmp/r --out /tmp/r/r.md  # tests
 
-Every number in the output file comes from this command (training resumes / is skipped when a
-seed's run is complete).
+Every number in the output file comes from this command. A run made by the same code and config
+is reused: a finished one is skipped, an interrupted one resumes from its last checkpoint, so the
+command can be run in pieces.
 """
 import argparse
 import csv
@@ -21,7 +22,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from bench.common import across_seeds, code_version, config_hash, fmt, header, write  # noqa: E402
+from bench.common import (across_seeds, checkpoint_step, code_version, config_hash, fmt,  # noqa: E402
+                          header, logged_minutes, write)
 from configs import gameformer, synthetic  # noqa: E402
 from jaxplan.eval import closed_loop as cl, open_loop as ol  # noqa: E402
 from jaxplan.eval.run import evaluate  # noqa: E402
@@ -150,20 +152,31 @@ def _load_json(path):
 def train_and_eval(cfg, wd, ablations, progress, closed_loop=True):
   """Trains one run and evaluates it, reusing a finished training or evaluation only when the
   same code version and config made it (`provenance`; recorded in wd/provenance.json and in the
-  evaluation's results.json). A run made by other code is deleted and redone. Returns (results,
-  training minutes)."""
+  evaluation's results.json). A training interrupted under the same key resumes from its last
+  checkpoint (the loop restores it exactly); a run made by other code is deleted and redone.
+  Returns (results, training minutes): for a resumed run, the wall minutes of its last piece plus
+  the logged-rate estimate of the steps before it (`bench.common.logged_minutes`)."""
   key = provenance(cfg)
   prov_path = os.path.join(wd, 'provenance.json')
   prov = _load_json(prov_path)
-  if os.path.exists(wd) and (prov is None or prov.get('train') != key
-                             or 'dirty' in key['code']):
-    print(f'{wd}: made by {prov and prov.get("train")}, not {key}: training again', flush=True)
+  made_by = prov and (prov.get('train') or prov.get('started'))
+  if os.path.exists(wd) and (made_by != key or 'dirty' in key['code']):
+    print(f'{wd}: made by {made_by}, not {key}: training again', flush=True)
     shutil.rmtree(wd)
     prov = None
-  if prov is None:
+  if prov is None or 'train' not in prov:
+    start = checkpoint_step(wd)
+    if start:
+      print(f'{wd}: interrupted at step {start} by the same code and config: resuming', flush=True)
+    os.makedirs(wd, exist_ok=True)
+    with open(prov_path, 'w') as f:
+      json.dump({'started': key}, f, indent=1)
     t0 = time.perf_counter()
     train_and_evaluate(cfg, wd, progress=progress)
     prov = {'train': key, 'train_min': (time.perf_counter() - t0) / 60}
+    if start:
+      prov['resumed_at'] = start
+      prov['train_min'] += logged_minutes(wd, start)
     with open(prov_path, 'w') as f:
       json.dump(prov, f, indent=1)
   res = _reuse(wd, ablations, key)

@@ -91,6 +91,56 @@ def test_cached_runs_are_reused_only_by_the_code_and_config_that_made_them(tmp_p
     assert json.load(f)['provenance'] == {'code': 'def', 'config': synthetic.config_hash(cfg)}
 
 
+def test_an_interrupted_training_resumes_and_counts_its_earlier_minutes(tmp_path, monkeypatch):
+  """bench/synthetic.py: a training killed under the same key keeps its folder and resumes (the
+  loop restores the checkpoint); its minutes add the logged rates of the steps before the
+  checkpoint. Another code version still deletes it."""
+  import json
+  from bench import synthetic
+  wd = tmp_path / 'run'
+  seen = []
+
+  def killed(cfg, wd_, progress=True):
+    os.makedirs(os.path.join(wd_, 'checkpoints', '100'))
+    os.makedirs(os.path.join(wd_, 'checkpoints', '200'))
+    # 100 steps at 2 step/s, 100 at 4, then 50 at 1 (past the checkpoint: lost, not counted)
+    with open(os.path.join(wd_, 'metrics.csv'), 'w') as f:
+      f.write('step,split,name,value\n100,train,steps_per_s,2.0\n100,val,steps_per_s,99\n'
+              '200,train,steps_per_s,4.0\n200,train,loss,1.0\n250,train,steps_per_s,1.0\n')
+    raise KeyboardInterrupt
+
+  def resumed(cfg, wd_, progress=True):
+    d = os.path.join(wd_, 'checkpoints')
+    seen.append(sorted(os.listdir(d)) if os.path.isdir(d) else [])
+
+  def fake_eval(cfg, wd_, ablations, closed_loop=True, progress=True):
+    os.makedirs(os.path.join(wd_, 'eval'), exist_ok=True)
+    res = {'open_loop': {a: {} for a in ablations}}
+    with open(os.path.join(wd_, 'eval', 'results.json'), 'w') as f:
+      json.dump(res, f)
+    return res
+
+  version = ['abc']
+  monkeypatch.setattr(synthetic, 'evaluate', fake_eval)
+  monkeypatch.setattr(synthetic, 'code_version', lambda: version[0])
+  cfg = synthetic.seed_config('smoke', 0)
+  monkeypatch.setattr(synthetic, 'train_and_evaluate', killed)
+  with pytest.raises(KeyboardInterrupt):
+    synthetic.train_and_eval(cfg, str(wd), ('ours',), False)
+  monkeypatch.setattr(synthetic, 'train_and_evaluate', resumed)
+  _, minutes = synthetic.train_and_eval(cfg, str(wd), ('ours',), False)
+  assert seen == [['100', '200']]                       # the folder was kept
+  earlier = (100 / 2.0 + 100 / 4.0) / 60                # this piece took ~0 s
+  assert earlier <= minutes < earlier + 0.05
+  assert json.loads((wd / 'provenance.json').read_text())['resumed_at'] == 200
+  # marked interrupted again, then the code changes: the partial run is deleted, not resumed
+  (wd / 'provenance.json').write_text(json.dumps({'started': synthetic.provenance(cfg)}))
+  version[0] = 'def'
+  monkeypatch.setattr(synthetic, 'train_and_evaluate', resumed)
+  synthetic.train_and_eval(cfg, str(wd), ('ours',), False)
+  assert seen[1:] == [[]]
+
+
 def test_ours_minus_gameformer_is_paired_per_window_over_seeds(tmp_path):
   """bench/synthetic.py's GameFormer table: ours minus the separately trained GameFormer run
   of the same seed, window by window, pooled over seeds (by hand on made-up CSVs)."""
