@@ -98,6 +98,12 @@ LEVERS = {
                   'step-limited: does it want updates or samples?)',
                   {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
                    'train.num_steps': 10000, 'train.warmup_steps': 200}),
+    'joint_b16_j32': ('joint_b16\'s pre-training (batch 16, 8000 steps, warm-up 200), then the '
+                      'config\'s joint stage at batch 32 (train.joint_batch_size: 1000 steps of '
+                      'two pipeline batches; joint_b16\'s 2000 steps at 16 lost its minFDE gain)',
+                      {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
+                       'train.num_steps': 9000, 'train.warmup_steps': 200,
+                       'train.joint_batch_size': 32}),
     'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
                                'pre-training steps and half the joint stage, in about the same '
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '

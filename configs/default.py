@@ -209,6 +209,11 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.warmup_steps = 50         # linear warm-up (paper: 2000), then cosine decay to end_lr_factor
   t.end_lr_factor = 0.05
   t.clip_norm = 5.0           # global-norm gradient clipping
+  # The global batch of a joint step (0: batch_size). A multiple of batch_size: each joint step
+  # takes that many consecutive batches of the pipeline (the data order is the same, so a run
+  # resumes exactly). A joint step costs more per window than a pre-training step, and the
+  # pre-training wants updates more than windows (bench/results/predictor_quality.md)
+  t.joint_batch_size = 0
   # Exponential moving average of the weights, used by validation and evaluation (0: none, the
   # paper; jaxplan.train.state.ema_update)
   t.ema_decay = 0.0

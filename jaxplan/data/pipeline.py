@@ -183,12 +183,41 @@ def train_iterator(source, cfg, process_index=None, process_count=None):
   return iter(ds.to_iter_dataset(read))
 
 
-def batch_files(source, cfg, step: int) -> list:
+def batches_per_step(cfg, stage: str) -> int:
+  """How many pipeline batches (`train_iterator`) one training step of `stage` ('pretrain' or
+  'joint') takes: 1, or train.joint_batch_size / batch_size for a joint step."""
+  jb = cfg.train.get('joint_batch_size', 0)
+  return jb // cfg.batch_size if stage == 'joint' and jb else 1
+
+
+def step_batches(cfg, step: int, pretrain_steps: int) -> range:
+  """The 1-based numbers of the pipeline batches training step `step` (1-based) takes."""
+  if step <= pretrain_steps:
+    return range(step, step + 1)
+  k = batches_per_step(cfg, 'joint')
+  first = pretrain_steps + (step - pretrain_steps - 1) * k + 1
+  return range(first, first + k)
+
+
+def next_batch(it, cfg, stage: str) -> dict:
+  """The next training batch of `stage` from `train_iterator` `it`: one pipeline batch, or the
+  concatenation of `batches_per_step` consecutive ones (dict of numpy [k * b, ...])."""
+  parts = [next(it) for _ in range(batches_per_step(cfg, stage))]
+  return parts[0] if len(parts) == 1 else jax.tree.map(lambda *x: np.concatenate(x), *parts)
+
+
+def batch_files(source, cfg, step: int, pretrain_steps: int = None) -> list:
   """The shard files (and sample positions in them) of the global batch of training step
   `step` (1-based) of `train_iterator` on `source`: the same shuffle, read as indices only.
+  pretrain_steps: the run's (resolved) number of pre-training steps, where joint steps take
+  several pipeline batches (`step_batches`; default: train.pretrain_steps).
   Returns sorted 'file: samples [i, ...]' strings (for error messages)."""
+  if pretrain_steps is None:
+    pretrain_steps = cfg.train.pretrain_steps
   order = grain.MapDataset.range(len(source)).shuffle(seed=cfg.input.shuffle_seed).repeat(None)
-  idx = np.asarray(order.batch(cfg.batch_size)[step - 1])
+  batches = order.batch(cfg.batch_size)
+  idx = np.concatenate([np.asarray(batches[i - 1])
+                        for i in step_batches(cfg, step, pretrain_steps)])
   where = {}
   for i in idx:
     s = int(np.searchsorted(source.offsets, i, side='right')) - 1

@@ -24,6 +24,10 @@ def check_config(config, num_devices: int = None):
   _need(isinstance(b, int) and b > 0, 'batch_size', 'must be a positive integer', b)
   _need(b % n_dev == 0, 'batch_size', f'must be divisible by the {n_dev} devices', b)
   t = config.train
+  jb = t.joint_batch_size
+  _need(isinstance(jb, int) and jb >= 0 and jb % b == 0, 'train.joint_batch_size',
+        f'must be 0 (batch_size) or a positive multiple of batch_size ({b}): each joint step '
+        'takes joint_batch_size / batch_size batches of the pipeline', jb)
   if t.num_steps == -1:
     _need(t.num_epochs > 0, 'train.num_epochs', 'must be > 0 when train.num_steps is -1',
           t.num_epochs)

@@ -163,7 +163,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   val_src = pipeline.make_source(config, 'val', progress=progress and lead)
   model, state, tx, num_steps, pretrain_steps = build(config, train_src)
   it = pipeline.train_iterator(train_src, config)
-  files_of = functools.partial(pipeline.batch_files, train_src, config)
+  files_of = functools.partial(pipeline.batch_files, train_src, config,
+                               pretrain_steps=pretrain_steps)
 
   ckpt_dir = os.path.join(workdir, 'checkpoints')
   final_path = os.path.join(workdir, 'final_metrics.json')
@@ -216,14 +217,17 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   joint_ahead = None           # the joint step compiling in a thread during pre-training
   while step < num_steps:
     stage = 'pretrain' if step < pretrain_steps else 'joint'
-    batch = sharding.shard_batch(next(it), mesh)
+    batch = sharding.shard_batch(pipeline.next_batch(it, config, stage), mesh)
     if stage == 'joint' and joint_ahead is not None:
       joint_ahead.result()      # compiled (or raises what compiling raised)
       joint_ahead = None
     state, metrics = steps[stage](state, batch)
     if (stage == 'pretrain' and joint_ahead is None and pretrain_steps < num_steps
         and (stop_after is None or stop_after > pretrain_steps)):   # this call reaches it
-      joint_ahead = compile_ahead(steps['joint'], state, batch)
+      k = pipeline.batches_per_step(config, 'joint')      # its batch: k pipeline batches
+      joint_ahead = compile_ahead(steps['joint'], state, batch if k == 1 else jax.tree.map(
+          lambda x: jax.ShapeDtypeStruct((k * x.shape[0],) + x.shape[1:], x.dtype,
+                                         sharding=x.sharding), batch))
     if pending is not None:   # the previous step's loss, read while this step runs (no stall)
       check_finite(*pending, batch_files=files_of)
     step += 1

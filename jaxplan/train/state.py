@@ -60,12 +60,16 @@ def step_key(state: TrainState):
 
 
 def resolve_steps(config, train_size: int):
-  """(num_steps, pretrain_steps), from steps or from epochs over `train_size` samples."""
+  """(num_steps, pretrain_steps), from steps or from epochs over `train_size` samples (a joint
+  step takes train.joint_batch_size samples)."""
   t = config.train
   if t.num_steps != -1:
     return int(t.num_steps), int(t.pretrain_steps)
   per_epoch = max(1, train_size // config.batch_size)
-  return int(round(t.num_epochs * per_epoch)), int(round(t.pretrain_epochs * per_epoch))
+  joint_per_epoch = max(1, train_size // (config.batch_size
+                                          * pipeline.batches_per_step(config, 'joint')))
+  pretrain = int(round(t.pretrain_epochs * per_epoch))
+  return pretrain + int(round((t.num_epochs - t.pretrain_epochs) * joint_per_epoch)), pretrain
 
 
 def build(config, source, abstract: bool = False):

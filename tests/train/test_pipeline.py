@@ -167,6 +167,37 @@ def test_batch_files_name_the_shards_of_each_steps_batch(tiny):
                                                     for p, v in sorted(want.items())]
 
 
+def test_joint_steps_take_consecutive_batches_and_name_their_files(tiny):
+  """train.joint_batch_size = 2 x batch_size: after the pre-training steps each step takes the
+  next two pipeline batches, concatenated in order; batch_files names the same samples."""
+  src = _Src(10)
+  src.paths, src.offsets = ['a.npz', 'b.npz'], np.array([0, 4, 10])
+  cfg = _cfg(tiny, 3, seed=1)
+  cfg.train.joint_batch_size = 6
+  plain = pipeline.train_iterator(src, cfg)
+  flat = [_ids(next(plain)) for _ in range(2 + 2 * 3)]          # 2 pre-training + 3 joint steps
+  it = pipeline.train_iterator(src, cfg)
+  for step in range(1, 6):
+    stage = 'pretrain' if step <= 2 else 'joint'
+    ids = _ids(pipeline.next_batch(it, cfg, stage))
+    want = flat[step - 1] if step <= 2 else flat[2 * step - 4] + flat[2 * step - 3]
+    assert ids == want, step
+    files = {}
+    for i in ids:
+      files.setdefault('a.npz' if i < 4 else 'b.npz', []).append(i if i < 4 else i - 4)
+    assert pipeline.batch_files(src, cfg, step, pretrain_steps=2) == [
+        f'{p}: samples {sorted(v)}' for p, v in sorted(files.items())]
+
+
+def test_epochs_count_joint_steps_of_the_joint_batch(tiny):
+  from jaxplan.train.state import resolve_steps
+  cfg = _cfg(tiny, 4)
+  cfg.train.num_steps, cfg.train.num_epochs, cfg.train.pretrain_epochs = -1, 3.0, 1.0
+  assert resolve_steps(cfg, 40) == (30, 10)               # 10 steps an epoch in both stages
+  cfg.train.joint_batch_size = 8
+  assert resolve_steps(cfg, 40) == (20, 10)               # then 5 joint steps an epoch
+
+
 def test_processes_read_disjoint_parts_of_the_same_global_batch(tiny):
   src = _Src(12)
   whole = pipeline.train_iterator(src, _cfg(tiny, 4), process_index=0, process_count=1)

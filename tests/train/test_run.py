@@ -95,6 +95,24 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
   assert any(p.name.startswith('events') for p in (full / 'tensorboard').iterdir())
 
 
+def test_joint_steps_of_a_doubled_batch_train_and_resume_on_the_same_data(tiny, tmp_path):
+  """train.joint_batch_size = 2 x batch_size: the run trains through both stages and resumes
+  in the joint stage; each joint step took two pipeline batches, so the checkpoints' data state
+  reads 6 + 2 x 2 batches at step 8 and 6 + 2 x 6 at step 12 (6 pre-training steps)."""
+  from jaxplan.train.loop import train_and_evaluate
+  cfg = tiny['cfg'].copy_and_resolve_references()
+  cfg.eval.true_draws = 0
+  cfg.train.joint_batch_size = 2 * cfg.batch_size
+  assert (cfg.train.pretrain_steps, cfg.train.num_steps) == (6, 12)
+  wd = tmp_path / 'run'
+  train_and_evaluate(cfg, str(wd), progress=False, stop_after=8)
+  assert not (wd / 'final_metrics.json').exists()
+  final, _ = train_and_evaluate(cfg, str(wd), progress=False)
+  assert final['step'] == 12 and np.isfinite(final['val_loss'])
+  data = lambda step: json.loads((wd / 'checkpoints' / str(step) / 'data' / 'metadata').read_text())
+  assert data(8) == {'next_index': 10} and data(12) == {'next_index': 18}
+
+
 @pytest.mark.slow
 def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
   r = subprocess.run([sys.executable, 'tests/train/multidevice_check.py', tiny_cache], cwd=ROOT,
@@ -174,7 +192,9 @@ def test_config_errors_name_the_key(tiny):
                           ('input.risk_families', ('crossing', 'u_turn'), 'input.risk_families'),
                           ('data.conflict_distance', 3.0, 'predictor.lane_edge_types'),
                           ('data.conflict_distance', -1.0, 'data.conflict_distance'),
-                          ('predictor.lane_edge_types', 7, 'lane_edge_types')):
+                          ('predictor.lane_edge_types', 7, 'lane_edge_types'),
+                          ('train.joint_batch_size', 24, 'train.joint_batch_size'),
+                          ('train.joint_batch_size', -16, 'train.joint_batch_size')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
