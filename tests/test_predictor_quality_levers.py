@@ -38,3 +38,17 @@ def test_a_run_on_another_generator_is_not_reused(monkeypatch):
   assert pq.run_hash(cfg) == before
   monkeypatch.setattr(pq, 'source_digest', lambda: 'another generator')
   assert pq.run_hash(cfg) != before
+
+
+def test_keys_added_since_runs_were_saved_leave_their_hash_alone():
+  """A key added later (train.joint_batch_size) at the value the saved runs trained with
+  hashes as if it were absent, so those runs are found again; another value is another run."""
+  import bench.predictor_quality as pq
+  cfg = lever_config('full', 'joint', 0)
+  before = pq.run_hash(cfg)
+  with cfg.unlocked():
+    del cfg.train['joint_batch_size']
+  assert pq.run_hash(cfg) == before
+  with cfg.unlocked():
+    cfg.train.joint_batch_size = 64
+  assert pq.run_hash(cfg) != before
