@@ -43,6 +43,9 @@ from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 # itself the relative-pose encoder, agent frame and 3000 + 1000 steps, so `joint` on --size
 # full is what joint_relative_af_long was before (the descriptions below say what each was
 # measured on), and the old configs/synthetic.py is the lever `joint_graph_ev`.
+# configs/synthetic.py's batch until 2026-12-22 (later): the levers that name a config of that
+# time keep it
+B32 = {'batch_size': 32, 'train.warmup_steps': 100}
 LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
     'agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), pre-training only',
@@ -67,18 +70,18 @@ LEVERS = {
                                'until the faster encoder), then the joint stage',
                                {'joint': True, 'predictor.encoder': 'graph_relative',
                                 'predictor.residual_frame': 'agent',
-                                'train.pretrain_steps': 3000, 'train.num_steps': 4000}),
+                                'train.pretrain_steps': 3000, 'train.num_steps': 4000, **B32}),
     'joint_graph_ev': ('configs/synthetic.py as it was until 2026-12-22: the graph encoder, x0 in '
                        'the EV frame, 2000 + 1000 steps',
                        {'joint': True, 'predictor.encoder': 'graph', 'predictor.residual_frame': 'ev',
-                        'train.pretrain_steps': 2000, 'train.num_steps': 3000}),
+                        'train.pretrain_steps': 2000, 'train.num_steps': 3000, **B32}),
     'joint_relative_af_long2x': ('the relative-pose encoder and x0 in each agent\'s own frame, '
-                                 '4000 + 1000 steps (2x the old config\'s 2000 pre-training '
-                                 'steps; configs/synthetic.py since 2026-12-22, later), then the '
-                                 'joint stage',
+                                 '4000 + 1000 steps at batch 32 (2x the old config\'s 2000 '
+                                 'pre-training steps; configs/synthetic.py from 2026-12-22, later, '
+                                 'until batch 16), then the joint stage',
                                  {'joint': True, 'predictor.encoder': 'graph_relative',
                                   'predictor.residual_frame': 'agent',
-                                  'train.pretrain_steps': 4000, 'train.num_steps': 5000}),
+                                  'train.pretrain_steps': 4000, 'train.num_steps': 5000, **B32}),
     'joint_map_first': ('the agent-lane attention before the agent-agent one (predictor.encoder '
                         'relative_map_first: agents meet each other map-aware), then the '
                         'config\'s joint stage', {'joint': True,
@@ -95,7 +98,8 @@ LEVERS = {
                         'predictor.lane_edge_types': 6}),
     'joint_b16': ('configs/synthetic.py at batch 16 with twice the steps (8000 + 2000, warm-up '
                   '200): the same windows seen, twice the optimiser updates (the fit is '
-                  'step-limited: does it want updates or samples?)',
+                  'step-limited: does it want updates or samples?); the config itself since '
+                  '2026-12-22, later',
                   {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
                    'train.num_steps': 10000, 'train.warmup_steps': 200}),
     'joint_b16_j32': ('joint_b16\'s pre-training (batch 16, 8000 steps, warm-up 200), then the '
@@ -109,12 +113,12 @@ LEVERS = {
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '
                                'steps left minADE where pre-training did): 5000 + 500',
                                {'joint': True, 'train.pretrain_steps': 5000,
-                                'train.num_steps': 5500}),
+                                'train.num_steps': 5500, **B32}),
     'joint_relative_af_long_lr2e-3': ('joint_relative_af_long at peak learning rate x2',
                                       {'joint': True, 'predictor.encoder': 'graph_relative',
                                        'predictor.residual_frame': 'agent',
                                        'train.pretrain_steps': 3000, 'train.num_steps': 4000,
-                                       'train.learning_rate': lambda v: 2 * v}),
+                                       'train.learning_rate': lambda v: 2 * v, **B32}),
     'joint_agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), then the '
                           'config\'s joint stage', {'joint': True,
                                                     'predictor.residual_frame': 'agent'}),

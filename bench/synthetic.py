@@ -63,9 +63,9 @@ RECIPES = {'default': {},
 # What the numbers of this command are still known to get wrong (the planner, predictor and CVaR
 # issues of this wave); each fix removes its line.
 KNOWN_DEFECTS = (
-    'the M samples are over-spread against the true future (diversity ratio 1.8, precision 0.45, '
-    'coverage 0.65 against re-drawn routes: bench/results/predictor_quality.md), the predictor is '
-    'at 0.65x of CTRV\'s minADE, not the predictor issue\'s 0.4x, and the closed loop has 12 '
+    'the predictor is at 0.52x CTRV\'s minADE (1.38 vs 2.64 m, bench/results/predictor_quality.md, '
+    '3 seeds), not the predictor issue\'s 0.4x, and its samples miss part of the true spread '
+    '(coverage 0.70, precision 0.49 against re-drawn routes, not 0.8); the closed loop has 12 '
     'scenes per seed (intervals of 10-25 pp).',
 )
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',

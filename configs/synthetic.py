@@ -1,5 +1,5 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
-seeds; about 30 minutes per seed on 2 cores):
+seeds; about 25-30 minutes per seed on 2 cores, alone):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
   python train.py --config configs/synthetic.py:smoke --workdir /tmp/s   # tiny, for the tests
@@ -45,7 +45,6 @@ def get_config(size: str = 'full'):
     return c
   if size != 'full':
     raise ValueError(f"configs/synthetic.py: size must be 'full' or 'smoke', got {size!r}")
-  c.batch_size = 32
   c.input.train_scenes = 500
   c.input.val_scenes = 40
   # The predictor (not the paper's; bench/results/predictor_quality.md, 3 seeds): the
@@ -54,15 +53,19 @@ def get_config(size: str = 'full'):
   # every seed), sampled in 5 DDIM steps (3 narrow its samples below the true spread of the
   # future given the past: bench/results/sampler_sweep.md). 4000 pre-training steps since the
   # encoder's step got 0.74x as long (bench/results/train_compare.md): minADE -0.05 m more,
-  # better in every seed, in the same training time (26 min alone on 2 cores)
+  # better in every seed, in the same training time (26 min alone on 2 cores). Since
+  # 2026-12-22 (later) batch 16 with twice the steps, 8000 + 2000: the same windows seen in the
+  # same time (the step's cost is linear in the batch), twice the updates; minADE -0.055 m after
+  # pre-training and -0.034 m after the joint stage, better in every seed (minFDE -0.10 / -0.01)
+  c.batch_size = 16
   c.predictor.encoder = 'graph_relative'
   c.predictor.residual_frame = 'agent'
   c.predictor.ddim_steps = 5
   c.eval.ddim_steps = 5
-  c.train.num_steps = 5000
-  c.train.pretrain_steps = 4000
+  c.train.num_steps = 10000
+  c.train.pretrain_steps = 8000
   c.train.learning_rate = 1e-3
-  c.train.warmup_steps = 100
+  c.train.warmup_steps = 200
   c.train.log_every = 50
   c.train.eval_every = 1000
   c.train.checkpoint_every = 500

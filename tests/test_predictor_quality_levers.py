@@ -16,18 +16,23 @@ def test_every_lever_builds_a_valid_config(size):
 
 def test_the_old_synthetic_config_is_a_lever():
   """configs/synthetic.py before 2026-12-22 (the results files' runs): the graph encoder in the
-  EV frame, 2000 + 1000 steps; then the relative-pose encoder in the agent frame, 3000 + 1000;
-  the config as it is now: 4000 + 1000 (the lever that measured it names the same config)."""
-  old = lever_config('full', 'joint_graph_ev', 0)
-  assert (old.predictor.encoder, old.predictor.residual_frame, old.train.pretrain_steps,
-          old.train.num_steps) == ('graph', 'ev', 2000, 3000)
+  EV frame, 2000 + 1000 steps; then the relative-pose encoder in the agent frame, 3000 + 1000,
+  then 4000 + 1000, all at batch 32; the config as it is now: batch 16, 8000 + 2000 (each
+  lever that measured one names the same config)."""
   now = lever_config('full', 'joint', 0)
-  assert (now.predictor.encoder, now.predictor.residual_frame, now.train.pretrain_steps,
-          now.train.num_steps, now.eval.ddim_steps) == ('graph_relative', 'agent', 4000, 5000, 5)
-  assert lever_config('full', 'joint_relative_af_long2x', 0).to_dict() == now.to_dict()
+  assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
+          now.train.pretrain_steps, now.train.num_steps, now.train.warmup_steps,
+          now.eval.ddim_steps) == ('graph_relative', 'agent', 16, 8000, 10000, 200, 5)
+  assert lever_config('full', 'joint_b16', 0).to_dict() == now.to_dict()
+  b32 = lever_config('full', 'joint_relative_af_long2x', 0)
+  assert (b32.batch_size, b32.train.pretrain_steps, b32.train.num_steps,
+          b32.train.warmup_steps) == (32, 4000, 5000, 100)
   before = lever_config('full', 'joint_relative_af_long', 0)
-  assert (before.predictor.encoder, before.predictor.residual_frame, before.train.pretrain_steps,
-          before.train.num_steps) == ('graph_relative', 'agent', 3000, 4000)
+  assert (before.predictor.encoder, before.predictor.residual_frame, before.batch_size,
+          before.train.pretrain_steps, before.train.num_steps) == ('graph_relative', 'agent', 32,
+                                                                   3000, 4000)
+  old = lever_config('full', 'joint_graph_ev', 0)
+  assert (old.predictor.encoder, old.batch_size, old.train.pretrain_steps) == ('graph', 32, 2000)
 
 
 def test_a_run_on_another_generator_is_not_reused(monkeypatch):
