@@ -106,11 +106,10 @@ def code_version(root=None) -> str:
 
 
 def checkpoint_step(wd) -> int:
-  """The last step checkpointed in run folder `wd` (orbax names step folders by the step); 0
-  when there is none."""
-  d = os.path.join(wd, 'checkpoints')
-  steps = [int(n) for n in os.listdir(d) if n.isdigit()] if os.path.isdir(d) else []
-  return max(steps, default=0)
+  """The last step checkpointed in run folder `wd` (`jaxplan.train.checkpoint.latest_step` of its
+  checkpoints/); 0 when there is none."""
+  from jaxplan.train.checkpoint import latest_step
+  return latest_step(os.path.join(wd, 'checkpoints'))
 
 
 def logged_minutes(wd, upto: int) -> float:

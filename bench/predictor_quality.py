@@ -356,13 +356,12 @@ def validation_at(workdir: str, step: int) -> dict:
   return out
 
 
-# predictor keys added after runs of this bench were saved: left out of the hash at the value
-# those runs trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
-ADDED_PREDICTOR_KEYS = ('loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection',
-                        'sample_space', 'state_scale', 'state_scale_power', 'residual_frame',
-                        'noise_draws', 'input_scale', 'mean_head', 'mean_head_weight')
-# other keys added since, at the value the saved runs trained with
-ADDED_KEYS = {'train.joint_batch_size': 0}
+# keys added after runs of this bench were saved: left out of the hash at the value those runs
+# trained with (jaxplan.train.loop.LEGACY_DEFAULTS), so the saved runs stay found
+ADDED_KEYS = tuple(f'predictor.{k}' for k in (
+    'loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection', 'sample_space', 'state_scale',
+    'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
+    'mean_head_weight')) + ('train.joint_batch_size',)
 
 
 def run_hash(cfg) -> str:
@@ -370,7 +369,7 @@ def run_hash(cfg) -> str:
   validation scores against and which iterate the test-setting planner returns change neither
   the training nor this bench's prediction metrics; a run made before the redrawn kind existed
   gets its true_redrawn_* metrics from its final checkpoint (`draw_metrics`). Keys of
-  ADDED_PREDICTOR_KEYS and ADDED_KEYS at their old value are left out too. The synthetic generator's code
+  ADDED_KEYS at their old value are left out too. The synthetic generator's code
   (synthetic.source_digest) is in: a run on other scenes is never reused."""
   c = cfg.copy_and_resolve_references()
   with c.unlocked():
@@ -379,12 +378,9 @@ def run_hash(cfg) -> str:
       del c.eval['true_draw_routes']
     if 'track_best' in c.planner.test:
       del c.planner.test['track_best']
-    for key in ADDED_PREDICTOR_KEYS:
-      if key in c.predictor and c.predictor[key] == LEGACY_DEFAULTS[f'predictor.{key}']:
-        del c.predictor[key]
-    for key, old in ADDED_KEYS.items():
+    for key in ADDED_KEYS:
       node, leaf = key.rsplit('.', 1)
-      if c[node].get(leaf) == old:
+      if leaf in c[node] and c[node][leaf] == LEGACY_DEFAULTS[key]:
         del c[node][leaf]
   return config_hash(c)
 

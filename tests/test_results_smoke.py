@@ -101,8 +101,14 @@ def test_an_interrupted_training_resumes_and_counts_its_earlier_minutes(tmp_path
   seen = []
 
   def killed(cfg, wd_, progress=True):
-    os.makedirs(os.path.join(wd_, 'checkpoints', '100'))
-    os.makedirs(os.path.join(wd_, 'checkpoints', '200'))
+    import jax.numpy as jnp
+    from jaxplan.train.checkpoint import Checkpoints
+    ckpt = Checkpoints(os.path.join(wd_, 'checkpoints'), keep=3, async_save=False)
+    for step in (100, 200):                             # real saves of a tiny state
+      ckpt.save(step, {'w': jnp.zeros(2)}, {'epoch': 0}, val_loss=1.0)
+    ckpt.manager.close()
+    # a save killed before orbax finalised it: not a checkpoint
+    os.makedirs(os.path.join(wd_, 'checkpoints', '250.orbax-checkpoint-tmp-1'))
     # 100 steps at 2 step/s, 100 at 4, then 50 at 1 (past the checkpoint: lost, not counted)
     with open(os.path.join(wd_, 'metrics.csv'), 'w') as f:
       f.write('step,split,name,value\n100,train,steps_per_s,2.0\n100,val,steps_per_s,99\n'
@@ -129,7 +135,7 @@ def test_an_interrupted_training_resumes_and_counts_its_earlier_minutes(tmp_path
     synthetic.train_and_eval(cfg, str(wd), ('ours',), False)
   monkeypatch.setattr(synthetic, 'train_and_evaluate', resumed)
   _, minutes = synthetic.train_and_eval(cfg, str(wd), ('ours',), False)
-  assert seen == [['100', '200']]                       # the folder was kept
+  assert seen == [['100', '200', '250.orbax-checkpoint-tmp-1']]   # the folder was kept
   earlier = (100 / 2.0 + 100 / 4.0) / 60                # this piece took ~0 s
   assert earlier <= minutes < earlier + 0.05
   assert json.loads((wd / 'provenance.json').read_text())['resumed_at'] == 200

@@ -14,6 +14,20 @@ class CheckpointError(RuntimeError):
   pass
 
 
+def latest_step(directory: str) -> int:
+  """The step of the newest finished checkpoint in `directory` (0 when it holds none or does not
+  exist), read without creating or changing anything: orbax's own listing, which leaves out
+  saves that never finished."""
+  if not os.path.isdir(directory):
+    return 0
+  manager = ocp.CheckpointManager(os.path.abspath(directory),
+                                  options=ocp.CheckpointManagerOptions(read_only=True))
+  try:
+    return manager.latest_step() or 0
+  finally:
+    manager.close()
+
+
 class Checkpoints:
   def __init__(self, directory: str, keep: int, async_save: bool = True):
     self.directory = os.path.abspath(directory)

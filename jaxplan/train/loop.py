@@ -83,7 +83,8 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'predictor.state_scale_power': 1.0, 'predictor.residual_frame': 'ev',
                    'predictor.noise_draws': 1, 'predictor.input_scale': (1.0, 1.0),
                    'predictor.mean_head': False, 'predictor.mean_head_weight': 1.0,
-                   'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0}
+                   'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0,
+                   'train.joint_batch_size': 0}
 
 
 def _flat(d, prefix=''):
