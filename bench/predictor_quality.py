@@ -108,6 +108,10 @@ LEVERS = {
                       {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
                        'train.num_steps': 9000, 'train.warmup_steps': 200,
                        'train.joint_batch_size': 32}),
+    'joint_ema': ('configs/synthetic.py (batch 16, 8000 + 2000) evaluated with a moving average '
+                  'of the weights (train.ema_decay 0.999: about the last 1000 steps); measured '
+                  'before only on configs/default.py\'s 600 steps, where it cannot average much',
+                  {'joint': True, 'train.ema_decay': 0.999}),
     'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
                                'pre-training steps and half the joint stage, in about the same '
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '
