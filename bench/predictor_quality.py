@@ -112,6 +112,10 @@ LEVERS = {
                   'of the weights (train.ema_decay 0.999: about the last 1000 steps); measured '
                   'before only on configs/default.py\'s 600 steps, where it cannot average much',
                   {'joint': True, 'train.ema_decay': 0.999}),
+    'joint_cfg': ('configs/synthetic.py trained for classifier-free guidance: 10 % of the '
+                  'scenes\' DDPM loss without the scene (predictor.cond_dropout 0.1); validated '
+                  'unguided, guided by bench/sampler_sweep.py (predictor.guidance)',
+                  {'joint': True, 'predictor.cond_dropout': 0.1}),
     'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
                                'pre-training steps and half the joint stage, in about the same '
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '
@@ -365,7 +369,7 @@ def validation_at(workdir: str, step: int) -> dict:
 ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection', 'sample_space', 'state_scale',
     'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
-    'mean_head_weight')) + ('train.joint_batch_size',)
+    'mean_head_weight', 'cond_dropout', 'guidance')) + ('train.joint_batch_size',)
 
 
 def run_hash(cfg) -> str:

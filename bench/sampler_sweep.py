@@ -3,8 +3,9 @@
   python bench/sampler_sweep.py --run DIR[,DIR...] [--config configs/synthetic.py | --lever L] \
       [--settings 20,0,1 50,0,1 20,1,1] [--out bench/results/sampler_sweep.md]
 
-A setting is `ddim_steps,eta,temperature` (predictor.eta: DDIM stochasticity; temperature: the
-initial-noise scale). No training: the run's final checkpoint, M = eval.num_samples samples.
+A setting is `ddim_steps,eta,temperature[,guidance]` (predictor.eta: DDIM stochasticity;
+temperature: the initial-noise scale; guidance: predictor.guidance, classifier-free guidance of a
+run trained with predictor.cond_dropout > 0, 0 when left out). No training: the run's final checkpoint, M = eval.num_samples samples.
 Columns: joint minADE / minFDE over every held-out window against the log, and coverage,
 precision, diversity ratio and energy score against both kinds of true draw
 (`jaxplan.data.redraws.ROUTES`) on the first window of eval.true_draw_scenes scenes; the same key
@@ -45,9 +46,11 @@ def _config(path: str, run: str):
   return c
 
 
-def evaluate_setting(cfg, run, src, reds, batches, steps: int, eta: float, temperature: float):
+def evaluate_setting(cfg, run, src, reds, batches, steps: int, eta: float, temperature: float,
+                     guidance: float = 0.0):
   """{'min_ade', 'min_fde', (routes, key): value} of one sampling setting."""
   cfg.predictor.eta, cfg.predictor.temperature = eta, temperature
+  cfg.predictor.guidance = guidance
   model, params, _ = load_trained(cfg, run, src)
   m = cfg.eval.num_samples
 
@@ -74,6 +77,15 @@ def evaluate_setting(cfg, run, src, reds, batches, steps: int, eta: float, tempe
     mean['ratio'] = D.diversity_ratio(mean)
     out.update({(routes, k): mean[k] for k in KEYS})
   return out
+
+
+def parse_setting(text: str):
+  """'steps,eta,temperature[,guidance]' -> (steps, eta, temperature, guidance)."""
+  parts = text.split(',')
+  if len(parts) not in (3, 4):
+    raise ValueError(f'sampler setting {text!r}: want ddim_steps,eta,temperature[,guidance]')
+  return (int(parts[0]),) + tuple(float(x) for x in parts[1:]) + ((0.0,) if len(parts) == 3
+                                                                   else ())
 
 
 def main(argv=None):
@@ -105,25 +117,25 @@ def main(argv=None):
     batches = [pipeline.to_batch(a) for a, _ in pipeline.eval_batches(src, e.batch_size, -1)]
     out = {}
     for s in args.settings:
-      steps, eta, temp = s.split(',')
-      out[s] = evaluate_setting(cfg, run, src, reds, batches, int(steps), float(eta), float(temp))
+      steps, eta, temp, guidance = parse_setting(s)
+      out[s] = evaluate_setting(cfg, run, src, reds, batches, steps, eta, temp, guidance)
       print(run, s, out[s], flush=True)
     per_run.append(out)
   rows = []
   names = ['min_ade', 'min_fde'] + [(routes, k) for routes in reds for k in KEYS]
   for s in args.settings:
     cell = lambda n: fmt(*across_seeds([r[s][n] for r in per_run])[:2])
-    rows.append(s.split(',') + [cell(n) for n in names])
+    rows.append([f'{v:g}' for v in parse_setting(s)] + [cell(n) for n in names])
   what = (f'lever `{args.lever}` of {CONFIG_NAME[args.size]}' if args.lever
           else f'config `{args.config}`')
-  text = header('Sampling a trained model: DDIM steps, eta, temperature')
+  text = header('Sampling a trained model: DDIM steps, eta, temperature, guidance')
   text += (f'Runs {", ".join(f"`{r}`" for r in runs)} ({what}; mean ± t-interval over them '
            f'where more than one), M = {e.num_samples}; minADE / minFDE over {len(src)} held-out '
            f'windows, the distribution columns on the first window of {len(reds["kept"].index)} '
            f'scenes against {e.true_draws} true draws of each kind (jaxplan.data.redraws.ROUTES: '
            'kept junction choices, redrawn ones, and redrawn ones with every driver\'s hidden '
            'parameters drawn again).\n\n')
-  text += table(('DDIM steps', 'eta', 'temperature', 'minADE m', 'minFDE m')
+  text += table(('DDIM steps', 'eta', 'temperature', 'guidance', 'minADE m', 'minFDE m')
                 + tuple(f'{k} ({routes})' for routes in reds for k in KEYS), rows)
   write(args.out, text)
   return per_run

@@ -117,6 +117,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.ddim_steps = 3
   p.eta = 0.0                  # DDIM stochasticity
   p.temperature = 1.0          # DDIM's initial-noise scale (1: DDIM; < 1: narrower samples)
+  # classifier-free guidance (not in the paper; PredictorConfig): the share of scenes trained
+  # without the scene, and the guidance weight of the DDIM samples (0: none)
+  p.cond_dropout = 0.0
+  p.guidance = 0.0
   p.num_samples = 10           # M joint futures
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step

@@ -57,3 +57,11 @@ def test_keys_added_since_runs_were_saved_leave_their_hash_alone():
   with cfg.unlocked():
     cfg.train.joint_batch_size = 64
   assert pq.run_hash(cfg) != before
+
+
+def test_sampler_sweep_settings_parse_with_or_without_guidance():
+  from bench.sampler_sweep import parse_setting
+  assert parse_setting('5,0,1') == (5, 0.0, 1.0, 0.0)
+  assert parse_setting('3,0.5,0.8,1.5') == (3, 0.5, 0.8, 1.5)
+  with pytest.raises(ValueError, match="sampler setting '5,0'"):
+    parse_setting('5,0')

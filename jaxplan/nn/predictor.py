@@ -117,6 +117,14 @@ class PredictorConfig:
   # near-identity at low noise is structural (bench/results/denoiser_fit.md); not in the paper
   skip_connection: bool = False
   temperature: float = 1.0        # DDIM's initial-noise scale at test (diffusion.ddim_sample)
+  # Classifier-free guidance (Ho & Salimans 2022; not in the paper). cond_dropout: the share of
+  # scenes whose DDPM loss sees the denoiser without the scene (no cross-attention memory, no
+  # per-agent encoding: `without_scene`), so one network learns both x0(x_k | scene) and
+  # x0(x_k | anchor only). guidance w: the DDIM samples use x0_c + w (x0_c - x0_u), pushing them
+  # towards what the scene makes likely (w = 0: plain sampling; w > 0 needs cond_dropout > 0 in
+  # training). The joint stage's single-step sample is never guided.
+  cond_dropout: float = 0.0
+  guidance: float = 0.0
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
   # they trade off against each other but cannot all collapse to 0 under the cost loss.
@@ -194,6 +202,14 @@ class PredictorConfig:
                        f'{out.noise_draws!r}')
     if not out.temperature >= 0:
       raise ValueError(f'predictor config: temperature must be >= 0, got {out.temperature}')
+    if not 0 <= out.cond_dropout < 1:
+      raise ValueError(f'predictor config: cond_dropout must be in [0, 1), got {out.cond_dropout}')
+    if not out.guidance >= 0:
+      raise ValueError(f'predictor config: guidance must be >= 0, got {out.guidance}')
+    if out.guidance > 0 and out.cond_dropout == 0:
+      raise ValueError('predictor config: guidance > 0 needs the unconditional denoiser, which '
+                       'only a model trained with cond_dropout > 0 has; set predictor.cond_dropout '
+                       '(e.g. 0.1) for training, or guidance 0')
     if out.precondition and out.skip_connection:
       raise ValueError('predictor config: precondition already has the skip connection (c_skip); '
                        'set at most one of precondition and skip_connection')
@@ -397,6 +413,10 @@ class Predictor(PlanningHeads):
     weights = (diffusion.min_snr_weights(self.schedule, self.cfg.snr_gamma)
                if self.cfg.loss_weighting == 'min_snr' else None)
     metrics = {}
+    if self.cfg.cond_dropout > 0:   # classifier-free guidance: some scenes train x0(x_k | anchor)
+      key, drop_key = jax.random.split(key)
+      drop = jax.random.bernoulli(drop_key, self.cfg.cond_dropout, (x0.shape[0],))
+      enc = without_scene(enc, drop)
     if enc.x0_mean is not None:     # the mean head's regression, then x0's residual to it
       fit = diffusion.masked_square_error(enc.x0_mean - x0, mask[..., None], axis)
       metrics['mean_head_loss'] = fit
@@ -424,10 +444,15 @@ class Predictor(PlanningHeads):
     b, a = enc.agent_mask.shape
     shape = (b, a, self.horizon, 5)
     den = lambda x, k: self.denoise(params, enc, x, k)
+    single = den
+    w = self.cfg.guidance
+    if w > 0:                       # classifier-free guidance (the DDIM path only)
+      bare = without_scene(enc, jnp.ones((b,), bool))
+      den = lambda x, k: (1 + w) * single(x, k) - w * self.denoise(params, bare, x, k)
 
     def one(k):
       if single_step:
-        return diffusion.single_step_sample(den, self.schedule, shape, k, clip=self.cfg.clip)
+        return diffusion.single_step_sample(single, self.schedule, shape, k, clip=self.cfg.clip)
       if self.sampler is not None:
         return self.sampler(den, self.schedule, shape, k)
       return diffusion.ddim_sample(den, self.schedule, shape, k,
@@ -439,6 +464,16 @@ class Predictor(PlanningHeads):
       x = x + enc.x0_mean[:, None]
     return self.to_actions(enc, x)
 
+
+
+def without_scene(enc: Encoding, drop) -> Encoding:
+  """`enc` with the scene removed where drop [B] is True: no cross-attention memory (a query with
+  no valid key gets a zero output) and a zero per-agent encoding. Which agents exist, their
+  current states and the anchor stay, so x0 = 0 still means the anchor (CTRV, or standing
+  still) and padding is unchanged. The unconditional half of classifier-free guidance."""
+  memory_mask = enc.memory_mask & ~drop[:, None]
+  agent_feat = jnp.where(drop[:, None, None], 0.0, enc.agent_feat)
+  return enc._replace(memory_mask=memory_mask, agent_feat=agent_feat)
 
 
 def to_agent_frame(x, heading, inverse: bool = False):

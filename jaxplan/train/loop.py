@@ -71,8 +71,8 @@ def true_draws(config, model, source, progress: bool = False) -> list:
 SHAPE_KEYS = ('predictor', 'data', 'planner.terms', 'planner.key_times', 'train.learn_weights',
               'train.ev_only', 'seed')
 # predictor keys that only change how a trained model is sampled: free to change between runs
-SAMPLING_KEYS = ('predictor.temperature', 'predictor.eta', 'predictor.ddim_steps',
-                 'predictor.num_samples', 'predictor.clip')
+SAMPLING_KEYS = ('predictor.temperature', 'predictor.guidance', 'predictor.eta',
+                 'predictor.ddim_steps', 'predictor.num_samples', 'predictor.clip')
 # keys added after runs were saved without them: the value that reproduces such a run
 LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
                    'predictor.precondition': False, 'predictor.sigma_data': 0.5,
@@ -84,7 +84,8 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'predictor.noise_draws': 1, 'predictor.input_scale': (1.0, 1.0),
                    'predictor.mean_head': False, 'predictor.mean_head_weight': 1.0,
                    'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0,
-                   'train.joint_batch_size': 0}
+                   'train.joint_batch_size': 0, 'predictor.cond_dropout': 0.0,
+                   'predictor.guidance': 0.0}
 
 
 def _flat(d, prefix=''):

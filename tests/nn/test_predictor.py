@@ -400,3 +400,73 @@ def test_encoders_are_equivariant_to_the_order_of_the_agents(batch, nets, enc):
   # eps per layer at |O| ~ 1 after the LayerNorms; 2e-5 is about 100 eps at |O| = 2
   np.testing.assert_allclose(np.asarray(o2), np.asarray(o1)[:, perm], atol=2e-5)
   assert np.abs(np.asarray(o1)[:, 1:-1] - np.asarray(o1)[:, perm[1:-1]]).max() > 1e-2
+
+
+def test_without_scene_leaves_the_denoiser_blind_to_the_scene(batch, nets, jitted):
+  """Classifier-free guidance's unconditional denoiser: with the scene dropped its output does
+  not change when the scene's memory and per-agent encoding are replaced by anything; with it
+  kept, it does."""
+  from jaxplan.nn.predictor import without_scene
+  net, params = nets['graph']
+  enc = jitted['graph']['encode'](params, batch)
+  b = enc.agent_mask.shape[0]
+  x = jax.random.normal(jax.random.key(4), (b,) + enc.anchor.shape[1:])
+  k = jnp.full((b,), 40, jnp.int32)
+  other = enc._replace(memory=jax.tree.map(lambda m: m + 3.0, enc.memory),
+                       agent_feat=enc.agent_feat + 3.0)
+  den = jitted['graph']['denoise']
+  drop = jnp.array([True, False] + [False] * (b - 2))
+  a = np.asarray(den(params, without_scene(enc, drop), x, k))
+  c = np.asarray(den(params, without_scene(other, drop), x, k))
+  np.testing.assert_allclose(a[0], c[0], atol=1e-5)          # dropped: the scene is not read
+  assert np.max(np.abs(a[1] - c[1])) > 1e-2                  # kept: it is
+
+
+def test_guided_samples_extrapolate_from_the_unconditional_ones(batch, nets):
+  """guidance w: with one DDIM step (x0 = the guided denoiser's output at pure noise, the same
+  noise for the same key) the sample is (1 + w) x the conditional sample - w x the sample of
+  the scene-less encoding, in physical actions too (to_actions is affine in x0)."""
+  from jaxplan.nn.predictor import without_scene
+  net, params = nets['graph']
+  enc = jax.jit(net.encode)(params, batch)
+  w = 1.5
+  guided = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, cond_dropout=0.1,
+                                                            guidance=w, clip=None))
+  plain = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, clip=None))
+  key = jax.random.key(5)
+  sample = lambda n, e: np.asarray(jax.jit(lambda p, e: n.sample(p, e, key, num_steps=1))(
+      params, e))
+  bare = without_scene(enc, jnp.ones(enc.agent_mask.shape[:1], bool))
+  s_c, s_u, s_w = sample(plain, enc), sample(plain, bare), sample(guided, enc)
+  assert np.max(np.abs(s_c - s_u)) > 1e-3                    # the scene matters
+  # float32, one network pass each; values of order 1
+  np.testing.assert_allclose(s_w, (1 + w) * s_c - w * s_u, atol=1e-4)
+
+
+def test_cond_dropout_trains_the_dropped_scenes_without_their_scene(batch, nets, jitted):
+  """predictor.cond_dropout p: the scenes drawn (Bernoulli(p) from the loss key's second half)
+  score the DDPM loss of the scene-less encoding; a config guiding an unconditional-less model
+  is refused."""
+  from jaxplan.nn.predictor import without_scene
+  net, params = nets['graph']
+  enc = jitted['graph']['encode'](params, batch)
+  b = enc.agent_mask.shape[0]
+  drop_net = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, cond_dropout=0.5))
+  for seed in range(20):                     # a key that drops some scenes and keeps others
+    key, drop_key = jax.random.split(jax.random.key(seed))
+    drop = jax.random.bernoulli(drop_key, 0.5, (b,))
+    if 0 < int(drop.sum()) < b:
+      break
+  got = float(jax.jit(drop_net.predictor_loss)(params, enc, batch, jax.random.key(seed))[0])
+  want = float(jax.jit(net.predictor_loss)(params, without_scene(enc, drop), batch, key)[0])
+  kept = float(jax.jit(net.predictor_loss)(params, enc, batch, key)[0])
+  np.testing.assert_allclose(got, want, rtol=1e-5)
+  assert abs(got - kept) > 1e-3 * kept
+  from configs import default
+  p = default.get_predictor_config()
+  p.guidance = 1.0
+  with pytest.raises(ValueError, match='guidance > 0 needs the unconditional denoiser'):
+    PredictorConfig.from_config(p)
+  p.cond_dropout = 1.0
+  with pytest.raises(ValueError, match=r'cond_dropout must be in \[0, 1\)'):
+    PredictorConfig.from_config(p)
