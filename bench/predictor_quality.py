@@ -232,6 +232,9 @@ LEVERS = {
               {'joint': True}),
     'joint_data4x': ('4x training scenes, then the config\'s joint stage',
                      {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
+    'joint_data8x': ('8x training scenes (4000), then the config\'s joint stage: does the '
+                     'gain of 4x (seed 0, 2026-12-23) go on?',
+                     {'joint': True, 'input.train_scenes': lambda v: 8 * v}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_margin2': ('the circles term at 2 m of clearance beyond contact instead of 1 '
