@@ -120,9 +120,10 @@ class PredictorConfig:
   # Classifier-free guidance (Ho & Salimans 2022; not in the paper). cond_dropout: the share of
   # scenes whose DDPM loss sees the denoiser without the scene (no cross-attention memory, no
   # per-agent encoding: `without_scene`), so one network learns both x0(x_k | scene) and
-  # x0(x_k | anchor only). guidance w: the DDIM samples use x0_c + w (x0_c - x0_u), pushing them
-  # towards what the scene makes likely (w = 0: plain sampling; w > 0 needs cond_dropout > 0 in
-  # training). The joint stage's single-step sample is never guided.
+  # x0(x_k | anchor only). guidance w: the DDIM samples use x0_c + w (x0_c - x0_u) (w = 0: plain
+  # sampling; w > 0 needs cond_dropout > 0 in training). The joint stage's single-step sample is
+  # never guided. Measured on configs/synthetic.py: guidance widens the samples and loses
+  # accuracy at every w tried (bench/results/predictor_quality.md), so both are off.
   cond_dropout: float = 0.0
   guidance: float = 0.0
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
@@ -470,7 +471,9 @@ def without_scene(enc: Encoding, drop) -> Encoding:
   """`enc` with the scene removed where drop [B] is True: no cross-attention memory (a query with
   no valid key gets a zero output) and a zero per-agent encoding. Which agents exist, their
   current states and the anchor stay, so x0 = 0 still means the anchor (CTRV, or standing
-  still) and padding is unchanged. The unconditional half of classifier-free guidance."""
+  still) and padding is unchanged. The unconditional half of classifier-free guidance. (With
+  predictor.mean_head its x0_mean, an output of the scene, stays too: guidance then acts on the
+  residual to it.)"""
   memory_mask = enc.memory_mask & ~drop[:, None]
   agent_feat = jnp.where(drop[:, None, None], 0.0, enc.agent_feat)
   return enc._replace(memory_mask=memory_mask, agent_feat=agent_feat)
