@@ -5,7 +5,8 @@
 
 A setting is `ddim_steps,eta,temperature[,guidance]` (predictor.eta: DDIM stochasticity;
 temperature: the initial-noise scale; guidance: predictor.guidance, classifier-free guidance of a
-run trained with predictor.cond_dropout > 0, 0 when left out). No training: the run's final checkpoint, M = eval.num_samples samples.
+run trained with predictor.cond_dropout > 0, 0 when left out). No training: the run's final
+checkpoint, M = eval.num_samples samples.
 Columns: joint minADE / minFDE over every held-out window against the log, and coverage,
 precision, diversity ratio and energy score against both kinds of true draw
 (`jaxplan.data.redraws.ROUTES`) on the first window of eval.true_draw_scenes scenes; the same key
