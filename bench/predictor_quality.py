@@ -232,6 +232,11 @@ LEVERS = {
               {'joint': True}),
     'joint_data4x': ('4x training scenes, then the config\'s joint stage',
                      {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
+    'joint_data4x_ema': ('4x training scenes and the weights\' moving average (train.ema_decay '
+                         '0.999), then the config\'s joint stage: the two levers of seed 0 '
+                         '(2026-12-23) together',
+                         {'joint': True, 'input.train_scenes': lambda v: 4 * v,
+                          'train.ema_decay': 0.999}),
     'joint_data8x': ('8x training scenes (4000), then the config\'s joint stage: does the '
                      'gain of 4x (seed 0, 2026-12-23) go on?',
                      {'joint': True, 'input.train_scenes': lambda v: 8 * v}),
