@@ -46,6 +46,8 @@ from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 # configs/synthetic.py's batch until 2026-12-22 (later): the levers that name a config of that
 # time keep it
 B32 = {'batch_size': 32, 'train.warmup_steps': 100}
+# its training pool until 2026-12-23: the batch-16 levers measured on it keep it
+S500 = {'input.train_scenes': 500}
 LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
     'agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), pre-training only',
@@ -101,21 +103,21 @@ LEVERS = {
                   'step-limited: does it want updates or samples?); the config itself since '
                   '2026-12-22, later',
                   {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
-                   'train.num_steps': 10000, 'train.warmup_steps': 200}),
+                   'train.num_steps': 10000, 'train.warmup_steps': 200, **S500}),
     'joint_b16_j32': ('joint_b16\'s pre-training (batch 16, 8000 steps, warm-up 200), then the '
                       'config\'s joint stage at batch 32 (train.joint_batch_size: 1000 steps of '
                       'two pipeline batches; joint_b16\'s 2000 steps at 16 lost its minFDE gain)',
                       {'joint': True, 'batch_size': 16, 'train.pretrain_steps': 8000,
                        'train.num_steps': 9000, 'train.warmup_steps': 200,
-                       'train.joint_batch_size': 32}),
+                       'train.joint_batch_size': 32, **S500}),
     'joint_ema': ('configs/synthetic.py (batch 16, 8000 + 2000) evaluated with a moving average '
                   'of the weights (train.ema_decay 0.999: about the last 1000 steps); measured '
                   'before only on configs/default.py\'s 600 steps, where it cannot average much',
-                  {'joint': True, 'train.ema_decay': 0.999}),
+                  {'joint': True, 'train.ema_decay': 0.999, **S500}),
     'joint_cfg': ('configs/synthetic.py trained for classifier-free guidance: 10 % of the '
                   'scenes\' DDPM loss without the scene (predictor.cond_dropout 0.1); validated '
                   'unguided, guided by bench/sampler_sweep.py (predictor.guidance)',
-                  {'joint': True, 'predictor.cond_dropout': 0.1}),
+                  {'joint': True, 'predictor.cond_dropout': 0.1, **S500}),
     'joint_pre5000_joint500': ('configs/synthetic.py (from 2026-12-22, later) with 1000 more '
                                'pre-training steps and half the joint stage, in about the same '
                                'time (a joint step costs 1.2x a pre-training one, and its 1000 '
@@ -230,16 +232,21 @@ LEVERS = {
     'joint': ('pre-training, then the config\'s joint stage (the paper\'s L_pred, the DDPM '
               'term kept: train.loss_weights.denoise)',
               {'joint': True}),
-    'joint_data4x': ('4x training scenes, then the config\'s joint stage',
-                     {'joint': True, 'input.train_scenes': lambda v: 4 * v}),
+    'joint_data4x': ('4x training scenes (2000 instead of 500), then the config\'s joint '
+                     'stage; configs/synthetic.py itself since 2026-12-23',
+                     {'joint': True, 'input.train_scenes': 2000}),
     'joint_data4x_ema': ('4x training scenes and the weights\' moving average (train.ema_decay '
                          '0.999), then the config\'s joint stage: the two levers of seed 0 '
                          '(2026-12-23) together',
-                         {'joint': True, 'input.train_scenes': lambda v: 4 * v,
+                         {'joint': True, 'input.train_scenes': 2000,
                           'train.ema_decay': 0.999}),
     'joint_data8x': ('8x training scenes (4000), then the config\'s joint stage: does the '
                      'gain of 4x (seed 0, 2026-12-23) go on?',
-                     {'joint': True, 'input.train_scenes': lambda v: 8 * v}),
+                     {'joint': True, 'input.train_scenes': 4000}),
+    'joint_pre10k': ('2000 more pre-training steps (10000 + 2000): with 2000 training scenes '
+                     'the model no longer memorises its windows, does it now want updates? '
+                     '(about 1.2x the training time, within the 30 minutes)',
+                     {'joint': True, 'train.pretrain_steps': 10000, 'train.num_steps': 12000}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_margin2': ('the circles term at 2 m of clearance beyond contact instead of 1 '
