@@ -63,9 +63,9 @@ RECIPES = {'default': {},
 # What the numbers of this command are still known to get wrong (the planner, predictor and CVaR
 # issues of this wave); each fix removes its line.
 KNOWN_DEFECTS = (
-    'the predictor is at 0.52x CTRV\'s minADE (1.38 vs 2.64 m, bench/results/predictor_quality.md, '
+    'the predictor is at 0.50x CTRV\'s minADE (1.31 vs 2.64 m, bench/results/predictor_quality.md, '
     '3 seeds), not the predictor issue\'s 0.4x, and its samples miss part of the true spread '
-    '(coverage 0.70, precision 0.49 against re-drawn routes, not 0.8); the closed loop has 12 '
+    '(coverage 0.71, precision 0.49 against re-drawn routes, not 0.8); the closed loop has 12 '
     'scenes per seed (intervals of 10-25 pp).',
 )
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '..',

@@ -1,5 +1,6 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
-seeds; about 25-30 minutes per seed on 2 cores, alone):
+seeds; about 25-30 minutes per seed on 2 cores, alone, after generating its 2000-scene pool
+once, about 8 min, cached under input.cache_dir):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
   python train.py --config configs/synthetic.py:smoke --workdir /tmp/s   # tiny, for the tests
