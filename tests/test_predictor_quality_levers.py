@@ -17,13 +17,19 @@ def test_every_lever_builds_a_valid_config(size):
 def test_the_old_synthetic_config_is_a_lever():
   """configs/synthetic.py before 2026-12-22 (the results files' runs): the graph encoder in the
   EV frame, 2000 + 1000 steps; then the relative-pose encoder in the agent frame, 3000 + 1000,
-  then 4000 + 1000, all at batch 32; the config as it is now: batch 16, 8000 + 2000 (each
-  lever that measured one names the same config)."""
+  then 4000 + 1000, all at batch 32; then batch 16, 8000 + 2000, on 500 scenes; the config as
+  it is now: the same on 2000 scenes (each lever that measured one names the same config)."""
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
           now.train.pretrain_steps, now.train.num_steps, now.train.warmup_steps,
-          now.eval.ddim_steps) == ('graph_relative', 'agent', 16, 8000, 10000, 200, 5)
-  assert lever_config('full', 'joint_b16', 0).to_dict() == now.to_dict()
+          now.eval.ddim_steps, now.input.train_scenes) == ('graph_relative', 'agent', 16, 8000,
+                                                           10000, 200, 5, 2000)
+  assert lever_config('full', 'joint_data4x', 0).to_dict() == now.to_dict()
+  b16 = lever_config('full', 'joint_b16', 0)
+  assert b16.input.train_scenes == 500
+  with b16.unlocked():
+    b16.input.train_scenes = 2000
+  assert b16.to_dict() == now.to_dict()
   b32 = lever_config('full', 'joint_relative_af_long2x', 0)
   assert (b32.batch_size, b32.train.pretrain_steps, b32.train.num_steps,
           b32.train.warmup_steps) == (32, 4000, 5000, 100)
