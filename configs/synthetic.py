@@ -48,10 +48,10 @@ def get_config(size: str = 'full'):
     raise ValueError(f"configs/synthetic.py: size must be 'full' or 'smoke', got {size!r}")
   # 2000 training scenes since 2026-12-23 (500 before): with 10000 steps of batch 16 the 500
   # scenes' 1500 windows were seen about 107 times each and the model had begun to memorise
-  # them (minADE 0.20 m better on training windows than held-out ones, 0.06 m with 2000);
-  # 3 seeds: minADE / minFDE 1.31 / 3.20 vs 1.38 / 3.38 m at the end, better in every seed
-  # (bench/results/predictor_quality.md). The pool takes about 8 min to generate, once per
-  # machine (input.cache_dir); the training time does not change
+  # them (seed 0: minADE 0.20 m better on training windows than held-out ones, 0.06 m with
+  # 2000). On 3 seeds minADE / minFDE 1.31 / 3.20 vs 1.38 / 3.38 m at the end, better in
+  # every seed (bench/results/predictor_quality.md). The pool takes about 8 min to generate,
+  # once per machine (input.cache_dir); the training time does not change
   c.input.train_scenes = 2000
   c.input.val_scenes = 40
   # The predictor (not the paper's; bench/results/predictor_quality.md, 3 seeds): the
