@@ -253,10 +253,6 @@ LEVERS = {
                     'config\'s joint stage: capacity where it is cheap (the denoiser is a small '
                     'part of a step: 1.0x pre-training, 1.1x joint; 2026-12-23)',
                     {'joint': True, 'predictor.denoiser_layers': 4}),
-    'joint_dim96': ('width 96 instead of 64 (predictor.dim; 4 heads of 24) on the 2000-scene '
-                    'config, then its joint stage: the capacity lever again, now that the model '
-                    'no longer memorises its windows (about 1.2x a step; 2026-12-23)',
-                    {'joint': True, 'predictor.dim': 96}),
     'joint_margin2': ('the circles term at 2 m of clearance beyond contact instead of 1 '
                       '(planner.circle_margin), then the config\'s joint stage: a run for '
                       'planner_safety.py --circle_margin 2.0', {'joint': True,
