@@ -253,6 +253,10 @@ LEVERS = {
                     'config\'s joint stage: capacity where it is cheap (the denoiser is a small '
                     'part of a step: 1.0x pre-training, 1.1x joint; 2026-12-23)',
                     {'joint': True, 'predictor.denoiser_layers': 4}),
+    'joint_mem1': ('the denoiser\'s memory at every history step instead of every 4th '
+                   '(predictor.memory_stride 1, the paper\'s), then the config\'s joint stage: '
+                   'finer timing of the past for starting and stopping agents (2026-12-23)',
+                   {'joint': True, 'predictor.memory_stride': 1}),
     'joint_margin2': ('the circles term at 2 m of clearance beyond contact instead of 1 '
                       '(planner.circle_margin), then the config\'s joint stage: a run for '
                       'planner_safety.py --circle_margin 2.0', {'joint': True,
