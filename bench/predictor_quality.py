@@ -310,6 +310,12 @@ LEVERS = {
     'joint_factorized': ('the factorized denoiser (predictor.denoiser), then the config\'s '
                          'joint stage', {'joint': True, 'predictor.denoiser': 'factorized',
                                          'predictor.agent_head': False}),
+    'joint_factorized_g5': ('the factorized denoiser with 5 steps per token (one token per agent '
+                            'and 5 steps, time and agent attention alternating), then the '
+                            'config\'s joint stage: on configs/default.py it calibrated the '
+                            'spread (2026-12-18); on the 2000-scene config? (2026-12-23)',
+                            {'joint': True, 'predictor.denoiser': 'factorized',
+                             'predictor.agent_head': False, 'predictor.steps_per_token': 5}),
     'joint_half': ('pre-training 3/4 as long, the joint stage filling the same total steps '
                    '(configs/synthetic.py: 1500 + 1500 instead of 2000 + 1000)',
                    {'joint': True, 'train.pretrain_steps': lambda v: v * 3 // 4}),
