@@ -247,6 +247,10 @@ LEVERS = {
                      'the model no longer memorises its windows, does it now want updates? '
                      '(about 1.2x the training time, within the 30 minutes)',
                      {'joint': True, 'train.pretrain_steps': 10000, 'train.num_steps': 12000}),
+    'joint_2x': ('twice the steps (16000 + 4000), then the config\'s joint stage: not a '
+                 'candidate (about 2x the 30 minutes), a scaling point: what do updates buy '
+                 'beyond the cap? (2026-12-23)',
+                 {'joint': True, 'train.pretrain_steps': 16000, 'train.num_steps': 20000}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
