@@ -251,6 +251,11 @@ LEVERS = {
                  'candidate (about 2x the 30 minutes), a scaling point: what do updates buy '
                  'beyond the cap? (2026-12-23)',
                  {'joint': True, 'train.pretrain_steps': 16000, 'train.num_steps': 20000}),
+    'joint_b8': ('configs/synthetic.py at batch 8 with twice the steps (16000 + 4000, warm-up '
+                 '400): the step\'s cost is linear in the batch, so the same windows in the same '
+                 'time with twice the updates, the lever batch 32 -> 16 was (2026-12-23)',
+                 {'joint': True, 'batch_size': 8, 'train.pretrain_steps': 16000,
+                  'train.num_steps': 20000, 'train.warmup_steps': 400}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '

@@ -78,22 +78,36 @@ class RelativeAttention(nnx.Module):
 
   def __call__(self, x, kv, rel_hidden, rel_out: nnx.Linear, mask):
     """rel_hidden [B, Q, K, E]: the relative-pose MLP's last hidden layer, rel_out its output
-    layer (E -> D), so that r_ij = rel_out(rel_hidden_ij). The keys are W_k (kv_j + r_ij) =
-    W_k kv_j + rel_hidden_ij (rel_out.W W_k) + (rel_out.b W_k + b_k), values likewise: one
-    [E, 2D] product over the Q x K pairs where r_ij, W_k r_ij and W_v r_ij took three [., D]
-    ones (the same function and parameters; the pairs are the encoder's largest tensor)."""
+    layer (E -> D), so that r_ij = rel_out(rel_hidden_ij) = rel_hidden_ij W_r + b_r.
+
+    The key of j for query i is W_k (kv_j + r_ij) = k_j + rel_hidden_ij A_k + c_k with
+    A_k = W_r W_k [E, D], c_k = b_r W_k; values likewise. Per head h the pair terms are moved
+    to the query side, so no [B, Q, K, D] key or value is ever formed:
+      q_ih . key_ijh = q_ih . k_jh + (A_kh q_ih) . rel_hidden_ij + q_ih . c_kh
+      sum_j w_ijh value_ijh = sum_j w_ijh v_jh + (sum_j w_ijh rel_hidden_ij) A_vh + c_vh sum_j w_ijh
+    (q_ih . c_kh is the same for every j: the softmax does not see it). The same function and
+    parameters as adding r_ij before W_k and W_v, with [B, Q, H, K] x E products over the pairs
+    instead of [B, Q, K] x E x 2D ones (the pairs are the encoder's largest tensor)."""
     b, q_len, d = x.shape
     h = self.heads
+    dh = d // h
     w_out, b_out = rel_out.kernel[...], rel_out.bias[...]
-    w_kv = jnp.concatenate([self.k.kernel[...], self.v.kernel[...]], 1)              # [D, 2D]
-    rel_kv = rel_hidden @ (w_out @ w_kv) + b_out @ w_kv                            # [B, Q, K, 2D]
-    k = (self.k(kv)[:, None] + rel_kv[..., :d]).reshape(b, q_len, -1, h, d // h)
-    v = (self.v(kv)[:, None] + rel_kv[..., d:]).reshape(b, q_len, -1, h, d // h)
-    q = self.q(x).reshape(b, q_len, h, d // h)
-    logits = jnp.einsum('bqhe,bqkhe->bqhk', q, k) / jnp.sqrt(d / h)
+    e = w_out.shape[0]
+    a_k = (w_out @ self.k.kernel[...]).reshape(e, h, dh)                       # [E, H, D/H]
+    a_v = (w_out @ self.v.kernel[...]).reshape(e, h, dh)
+    c_v = (b_out @ self.v.kernel[...]).reshape(h, dh)
+    q = self.q(x).reshape(b, q_len, h, dh)
+    k = self.k(kv).reshape(b, -1, h, dh)                                     # [B, K, H, D/H]
+    v = self.v(kv).reshape(b, -1, h, dh)
+    u = jnp.einsum('bqhe,fhe->bqhf', q, a_k)                                  # [B, Q, H, E]
+    logits = (jnp.einsum('bqhe,bkhe->bqhk', q, k)
+              + jnp.einsum('bqhf,bqkf->bqhk', u, rel_hidden)) / jnp.sqrt(d / h)
     logits = jnp.where(mask[:, :, None], logits, -1e30)
-    w = jax.nn.softmax(logits, -1) * mask[:, :, None]
-    out = self.o(jnp.einsum('bqhk,bqkhe->bqhe', w, v).reshape(b, q_len, d))
+    w = jax.nn.softmax(logits, -1) * mask[:, :, None]                         # [B, Q, H, K]
+    pooled = jnp.einsum('bqhk,bqkf->bqhf', w, rel_hidden)                     # [B, Q, H, E]
+    out = (jnp.einsum('bqhk,bkhe->bqhe', w, v) + jnp.einsum('bqhf,fhe->bqhe', pooled, a_v)
+           + jnp.sum(w, -1)[..., None] * c_v)
+    out = self.o(out.reshape(b, q_len, d))
     return jnp.where(jnp.any(mask, -1)[..., None], out, 0.0)
 
 
