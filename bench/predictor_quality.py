@@ -256,6 +256,10 @@ LEVERS = {
                  'time with twice the updates, the lever batch 32 -> 16 was (2026-12-23)',
                  {'joint': True, 'batch_size': 8, 'train.pretrain_steps': 16000,
                   'train.num_steps': 20000, 'train.warmup_steps': 400}),
+    'joint_pre12k': ('4000 more pre-training steps (12000 + 2000): what the faster relative '
+                     'attention (f8f3d45, the same function) lets the 30 minutes hold '
+                     '(2026-12-23)',
+                     {'joint': True, 'train.pretrain_steps': 12000, 'train.num_steps': 14000}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
