@@ -1,6 +1,7 @@
 """Training-step speed of configs/synthetic.py against earlier commits, on this machine, in one
-run: the jitted pre-training and joint steps (forward, backward, optax update) at its batch
-size (32), with the graph encoder and the relative-pose encoder.
+run: the jitted pre-training and joint steps (forward, backward, optax update) at one batch
+size (--batch, 16: configs/synthetic.py's since 2026-12-22, later), with the graph encoder and
+the relative-pose encoder.
 
 Timings on these shared 2-core VMs move by 20-30 % between calls and by 2-4x between machines,
 so a change is read as a ratio to the earlier commit re-measured now (as bench/planner_compare.py
@@ -23,7 +24,7 @@ from bench.common import (ROOT, RevisionTrees, header, run_in_tree, table,  # no
                           write)  # (applies jaxplan.xla_env)
 
 # Timed in the revision's own tree (its configs/synthetic.py, model and train step); argv:
-# encoder, cache folder, repeats.
+# encoder, cache folder, repeats, batch size.
 CHILD = r'''
 import json, os, sys
 sys.path.insert(0, os.getcwd())
@@ -38,6 +39,7 @@ from jaxplan.train.step import make_train_step
 def main():
   encoder, cache, repeats = sys.argv[1], sys.argv[2], int(sys.argv[3])
   cfg = synthetic.get_config('full')
+  cfg.batch_size = int(sys.argv[4])
   cfg.predictor.encoder = encoder
   cfg.input.cache_dir, cfg.input.train_scenes, cfg.input.workers = cache, 12, 1
   src = pipeline.make_source(cfg, 'train')
@@ -67,7 +69,7 @@ def _rounds(trees, args, cache):
   for r in range(args.rounds):
     for enc in ENCODERS:
       for label, tree in runs:
-        res = run_in_tree(tree, CHILD, enc, cache, str(args.repeats))
+        res = run_in_tree(tree, CHILD, enc, cache, str(args.repeats), str(args.batch))
         for s in STAGES:
           times[label, enc, s].append(res[s][0])
         print(f'round {r + 1}: {label}, {enc}: '
@@ -81,6 +83,7 @@ def main():
                   help='earlier commits to compare with (default: before the GAT rewrite)')
   ap.add_argument('--rounds', type=int, default=2)
   ap.add_argument('--repeats', type=int, default=20)
+  ap.add_argument('--batch', type=int, default=16, help='batch size of every revision')
   ap.add_argument('--out', default='bench/results/train_compare.md')
   args = ap.parse_args()
   cache = tempfile.mkdtemp(prefix='train_compare_cache_')
@@ -94,8 +97,8 @@ def main():
       rows.append([enc, label] + [f'{med[label, enc, s]:.0f} ({med[label, enc, s] / med[base, enc, s]:.2f}x)'
                                   for s in STAGES])
   text = header('Training-step speed against earlier commits (same machine, same run)')
-  text += (f'configs/synthetic.py (64 wide, batch 32, M = 1 in the joint step), each revision in '
-           f'its own process and worktree on the same windows; median over {args.rounds} '
+  text += (f'configs/synthetic.py (64 wide, batch {args.batch}, M = 1 in the joint step), each '
+           f'revision in its own process and worktree on the same windows; median over {args.rounds} '
            f'alternating rounds of the median of >= {args.repeats} calls. ms per step, and the '
            f'ratio to `{base}`.\n\n')
   text += table(['encoder', 'revision'] + [f'{s} ms / step' for s in STAGES], rows)
