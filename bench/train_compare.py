@@ -98,9 +98,9 @@ def main():
                                   for s in STAGES])
   text = header('Training-step speed against earlier commits (same machine, same run)')
   text += (f'configs/synthetic.py (64 wide, batch {args.batch}, M = 1 in the joint step), each '
-           f'revision in its own process and worktree on the same windows; median over {args.rounds} '
-           f'alternating rounds of the median of >= {args.repeats} calls. ms per step, and the '
-           f'ratio to `{base}`.\n\n')
+           f'revision in its own process and worktree on the same windows; median over '
+           f'{args.rounds} alternating rounds of the median of >= {args.repeats} calls. ms per '
+           f'step, and the ratio to `{base}`.\n\n')
   text += table(['encoder', 'revision'] + [f'{s} ms / step' for s in STAGES], rows)
   write(args.out, text)
 
