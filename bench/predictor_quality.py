@@ -260,6 +260,10 @@ LEVERS = {
                      'attention (f8f3d45, the same function) lets the 30 minutes hold '
                      '(2026-12-23)',
                      {'joint': True, 'train.pretrain_steps': 12000, 'train.num_steps': 14000}),
+    'joint_pre11k': ('3000 more pre-training steps (11000 + 2000), the config\'s joint stage: '
+                     'what fits the 30 minutes at the faster step; the shared pre-training of '
+                     'the joint-stage levers below (2026-12-24)',
+                     {'joint': True, 'train.pretrain_steps': 11000, 'train.num_steps': 13000}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
@@ -391,7 +395,9 @@ def lever_config(size: str, lever: str, seed: int):
     c.train.num_steps = c.train.pretrain_steps
   # joint levers validate at the end of pre-training too: that row is the shared pre-training's
   c.train.eval_every = c.train.pretrain_steps if joint else c.train.num_steps
-  c.train.checkpoint_every = c.train.num_steps
+  # joint levers keep the end of their pre-training too: levers that differ only in their joint
+  # stage start from it (`pretrain_of`)
+  c.train.checkpoint_every = c.train.pretrain_steps if joint else c.train.num_steps
   return c
 
 
@@ -428,6 +434,9 @@ def run_hash(cfg) -> str:
       del c.eval['true_draw_routes']
     if 'track_best' in c.planner.test:
       del c.planner.test['track_best']
+    # where a run keeps checkpoints changes nothing it trains (a resume is exact): hashed at the
+    # value the saved runs had, so they stay found
+    c.train.checkpoint_every = c.train.num_steps
     for key in ADDED_KEYS:
       node, leaf = key.rsplit('.', 1)
       if leaf in c[node] and c[node][leaf] == LEGACY_DEFAULTS[key]:
