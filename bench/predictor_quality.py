@@ -48,6 +48,10 @@ from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
 B32 = {'batch_size': 32, 'train.warmup_steps': 100}
 # its training pool until 2026-12-23: the batch-16 levers measured on it keep it
 S500 = {'input.train_scenes': 500}
+# the joint-stage levers on joint_pre11k's pre-training (`pretrain_of`: they start from its
+# checkpoint at step 11000)
+PRE11K = {'joint': True, 'pretrain_of': 'joint_pre11k', 'train.pretrain_steps': 11000,
+          'train.num_steps': 13000}
 LEVERS = {
     'base': ('the config as is (pre-training only)', {}),
     'agent_frame': ('x0 in each agent\'s own frame (predictor.residual_frame), pre-training only',
@@ -264,6 +268,17 @@ LEVERS = {
                      'what fits the 30 minutes at the faster step; the shared pre-training of '
                      'the joint-stage levers below (2026-12-24)',
                      {'joint': True, 'train.pretrain_steps': 11000, 'train.num_steps': 13000}),
+    'joint_pre11k_nopred': ('joint_pre11k\'s joint stage without L_pred (loss_weights.prediction '
+                            '0; the planner\'s losses still reach the predictor through the EV): '
+                            'is the paper\'s single-step regression what takes a better '
+                            'pre-training back? (2026-12-24)',
+                            {**PRE11K, 'train.loss_weights.prediction': 0.0}),
+    'joint_pre11k_jlr3e-4': ('joint_pre11k with the joint stage on its own schedule: warm-up over '
+                             '100 steps to 3e-4, then a cosine to 5 % (train.joint_learning_rate; '
+                             'the one cosine has it at 1.1e-4 -> 5e-5): is it too low for the '
+                             'DDPM term to go on learning? (2026-12-24)',
+                             {**PRE11K, 'train.joint_learning_rate': 3e-4,
+                              'train.joint_warmup_steps': 100}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
@@ -387,6 +402,8 @@ def lever_config(size: str, lever: str, seed: int):
     if key == 'joint':
       joint = value
       continue
+    if key == 'pretrain_of':
+      continue
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
       node = node[k]
@@ -417,7 +434,8 @@ def validation_at(workdir: str, step: int) -> dict:
 ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection', 'sample_space', 'state_scale',
     'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
-    'mean_head_weight', 'cond_dropout', 'guidance')) + ('train.joint_batch_size',)
+    'mean_head_weight', 'cond_dropout', 'guidance')) + (
+        'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps')
 
 
 def run_hash(cfg) -> str:
@@ -456,6 +474,9 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
       with open(done, 'w') as f:
         json.dump(out, f, indent=1)
     return out
+  source = LEVERS[lever][1].get('pretrain_of')
+  if source and not checkpoint_step(wd):
+    start_from_pretraining(size, source, seed, workroot, cfg, wd)
   start = checkpoint_step(wd)            # an interrupted run resumes from its last checkpoint
   t0 = time.time()
   final, _ = train_and_evaluate(cfg, wd, progress=True)
@@ -463,12 +484,63 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
          'steps': (cfg.train.pretrain_steps, cfg.train.num_steps)}
   if start:
     out['resumed_at'] = start
+  if source:
+    out['pretrain_of'] = source
   _add_draw_metrics(out['metrics'], cfg, wd)
   if cfg.train.num_steps > cfg.train.pretrain_steps:
     out['pretrain_metrics'] = validation_at(wd, cfg.train.pretrain_steps)
   with open(done, 'w') as f:
     json.dump(out, f, indent=1)
   return out
+
+
+# keys that act in the joint stage only (jaxplan.train.step.joint_loss, the joint schedule) and
+# in evaluation: two runs that differ only in these have the same pre-training
+JOINT_ONLY_KEYS = ('train.loss_weights', 'train.joint_samples', 'train.prediction_score',
+                   'train.joint_sample_steps', 'train.cost_scale', 'train.include_ev',
+                   'train.include_agents', 'train.planner_grad_to_agents',
+                   'train.planner_grad_to_ev', 'train.learn_weights', 'train.joint_batch_size',
+                   'train.joint_learning_rate', 'train.joint_warmup_steps')
+
+
+def same_pretraining(cfg, source_cfg) -> bool:
+  """Whether `cfg` pre-trains exactly as `source_cfg` does: equal once the joint-only keys
+  (JOINT_ONLY_KEYS) are set to the source's values."""
+  c = cfg.copy_and_resolve_references()
+  with c.unlocked():
+    for key in JOINT_ONLY_KEYS:
+      node, leaf = key.rsplit('.', 1)
+      c[node][leaf] = source_cfg[node][leaf]
+  return run_hash(c) == run_hash(source_cfg)
+
+
+def start_from_pretraining(size: str, source: str, seed: int, workroot: str, cfg, wd: str):
+  """Starts run folder `wd` (lever config `cfg`) from lever `source`'s checkpoint at the end of
+  its pre-training, running `source` first if it has not run: its checkpoint and the metrics it
+  logged up to there are copied, so `wd` resumes there (bit for bit what its own pre-training
+  would have given) and its training minutes include the shared pre-training's."""
+  import csv
+  import shutil
+  src_cfg = lever_config(size, source, seed)
+  if not same_pretraining(cfg, src_cfg):
+    raise ValueError(f'{wd}: pretrain_of {source!r}, but the two configs differ outside the '
+                     f'joint stage (JOINT_ONLY_KEYS): they do not share a pre-training')
+  pre = cfg.train.pretrain_steps
+  src = os.path.join(workroot, size, f'{source}-s{seed}-{run_hash(src_cfg)}')
+  if not os.path.isdir(os.path.join(src, 'checkpoints', str(pre))):
+    run_lever(size, source, seed, workroot)
+  step_dir = os.path.join(src, 'checkpoints', str(pre))
+  if not os.path.isdir(step_dir):
+    raise FileNotFoundError(f'{step_dir}: {source!r} kept no checkpoint at the end of its '
+                            f'pre-training (step {pre}); delete {src} to run it again')
+  os.makedirs(os.path.join(wd, 'checkpoints'), exist_ok=True)
+  shutil.copytree(step_dir, os.path.join(wd, 'checkpoints', str(pre)))
+  with open(os.path.join(src, 'metrics.csv')) as f_in:
+    rows = list(csv.DictReader(f_in))
+  with open(os.path.join(wd, 'metrics.csv'), 'w', newline='') as f_out:
+    w = csv.DictWriter(f_out, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(r for r in rows if int(r['step']) <= pre)
 
 
 def _add_draw_metrics(metrics: dict, cfg, workdir: str) -> bool:

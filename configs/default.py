@@ -212,6 +212,11 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.learning_rate = 2e-3      # peak (paper: 5e-4 at batch 512)
   t.warmup_steps = 50         # linear warm-up (paper: 2000), then cosine decay to end_lr_factor
   t.end_lr_factor = 0.05
+  # The joint stage's own schedule: > 0 warms up again over joint_warmup_steps to this peak and
+  # decays by a cosine of its own to end_lr_factor * it; 0 (the paper) goes on down the one
+  # cosine over num_steps (jaxplan.train.state.learning_rate_schedule)
+  t.joint_learning_rate = 0.0
+  t.joint_warmup_steps = 0
   t.clip_norm = 5.0           # global-norm gradient clipping
   # The global batch of a joint step (0: batch_size). A multiple of batch_size: each joint step
   # takes that many consecutive batches of the pipeline (the data order is the same, so a run

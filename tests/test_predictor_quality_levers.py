@@ -65,6 +65,60 @@ def test_keys_added_since_runs_were_saved_leave_their_hash_alone():
   assert pq.run_hash(cfg) != before
 
 
+def test_where_a_run_keeps_checkpoints_leaves_its_hash_alone():
+  """Joint levers now also keep the end of their pre-training (checkpoint_every); a resume is
+  exact, so the saved runs (which kept only the end) are found again."""
+  import bench.predictor_quality as pq
+  cfg = lever_config('full', 'joint', 0)
+  assert cfg.train.checkpoint_every == cfg.train.pretrain_steps
+  before = pq.run_hash(cfg)
+  with cfg.unlocked():
+    cfg.train.checkpoint_every = cfg.train.num_steps
+  assert pq.run_hash(cfg) == before
+
+
+def test_only_joint_stage_levers_share_a_pretraining():
+  import bench.predictor_quality as pq
+  source = lever_config('full', 'joint_pre11k', 0)
+  for lever, (_, values) in LEVERS.items():
+    if values.get('pretrain_of'):
+      assert pq.same_pretraining(lever_config('full', lever, 0), lever_config(
+          'full', values['pretrain_of'], 0)), lever
+  for key, value in (('train.learning_rate', 2e-3), ('train.num_steps', 14000),
+                     ('input.train_scenes', 4000), ('predictor.dim', 96)):
+    other = lever_config('full', 'joint_pre11k_nopred', 0)
+    node, leaf = key.rsplit('.', 1)
+    other[node][leaf] = value
+    assert not pq.same_pretraining(other, source), key
+  other = lever_config('full', 'joint_pre11k', 1)            # another seed
+  assert not pq.same_pretraining(other, source)
+
+
+def test_a_joint_stage_lever_starts_from_the_shared_pretraining(tmp_path):
+  """The source's checkpoint at the end of its pre-training and the metrics logged up to there
+  are copied into the lever's run folder (where the training loop resumes from them); a lever
+  whose pre-training differs is refused."""
+  import bench.predictor_quality as pq
+  cfg = lever_config('full', 'joint_pre11k_nopred', 0)
+  src = tmp_path / 'full' / f"joint_pre11k-s0-{pq.run_hash(lever_config('full', 'joint_pre11k', 0))}"
+  (src / 'checkpoints' / '11000' / 'state').mkdir(parents=True)
+  (src / 'checkpoints' / '11000' / 'state' / 'blob').write_text('x')
+  (src / 'checkpoints' / '13000').mkdir()
+  (src / 'metrics.csv').write_text('step,split,name,value\n0,val,min_ade,3.0\n'
+                                   '11000,val,min_ade,1.3\n11050,train,loss,0.4\n')
+  wd = tmp_path / 'full' / 'lever'
+  pq.start_from_pretraining('full', 'joint_pre11k', 0, str(tmp_path), cfg, str(wd))
+  assert (wd / 'checkpoints' / '11000' / 'state' / 'blob').read_text() == 'x'
+  assert not (wd / 'checkpoints' / '13000').exists()
+  assert (wd / 'metrics.csv').read_text().splitlines() == [
+      'step,split,name,value', '0,val,min_ade,3.0', '11000,val,min_ade,1.3']
+  other = lever_config('full', 'joint_pre11k_nopred', 0)
+  other.train.learning_rate = 2e-3
+  with pytest.raises(ValueError, match='do not share a pre-training'):
+    pq.start_from_pretraining('full', 'joint_pre11k', 0, str(tmp_path), other,
+                              str(tmp_path / 'full' / 'other'))
+
+
 def test_sampler_sweep_settings_parse_with_or_without_guidance():
   from bench.sampler_sweep import parse_setting
   assert parse_setting('5,0,1') == (5, 0.0, 1.0, 0.0)

@@ -57,6 +57,10 @@ def check_config(config, num_devices: int = None):
   _need(t.learning_rate > 0, 'train.learning_rate', 'must be > 0', t.learning_rate)
   _need(0 <= t.end_lr_factor <= 1, 'train.end_lr_factor', 'must be in [0, 1]', t.end_lr_factor)
   _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)
+  _need(t.joint_learning_rate >= 0, 'train.joint_learning_rate',
+        'must be >= 0 (0: the joint stage goes on down the one schedule)', t.joint_learning_rate)
+  _need(t.joint_warmup_steps >= 0, 'train.joint_warmup_steps', 'must be >= 0',
+        t.joint_warmup_steps)
   _need(t.cost_scale > 0, 'train.cost_scale', 'must be > 0', t.cost_scale)
   _need(t.clip_norm > 0, 'train.clip_norm', 'must be > 0', t.clip_norm)
   _need(0 <= t.ema_decay < 1, 'train.ema_decay', 'must be in [0, 1) (0: no moving average)',

@@ -85,7 +85,8 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'predictor.mean_head': False, 'predictor.mean_head_weight': 1.0,
                    'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0,
                    'train.joint_batch_size': 0, 'predictor.cond_dropout': 0.0,
-                   'predictor.guidance': 0.0}
+                   'predictor.guidance': 0.0, 'train.joint_learning_rate': 0.0,
+                   'train.joint_warmup_steps': 0}
 
 
 def _flat(d, prefix=''):

@@ -30,22 +30,39 @@ def ema_update(ema, params, step, decay: float):
   return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
 
 
-def learning_rate_schedule(cfg, num_steps: int):
-  """Linear warm-up to cfg.learning_rate, then cosine decay to end_lr_factor * peak."""
+def learning_rate_schedule(cfg, num_steps: int, pretrain_steps: int = None):
+  """Linear warm-up to cfg.learning_rate, then cosine decay to end_lr_factor * peak over all
+  `num_steps`. With cfg.joint_learning_rate > 0 and a joint stage (pretrain_steps < num_steps)
+  the joint stage runs on its own schedule instead: from step pretrain_steps, a linear warm-up
+  over cfg.joint_warmup_steps to joint_learning_rate, then cosine decay to end_lr_factor * that
+  peak at num_steps. The pre-training's schedule is the same either way (a joint-stage lever
+  can start from another run's pre-training)."""
   warm = max(int(cfg.warmup_steps), 0)
-  return optax.warmup_cosine_decay_schedule(
+  one = optax.warmup_cosine_decay_schedule(
       init_value=0.0, peak_value=cfg.learning_rate, warmup_steps=warm,
       decay_steps=max(num_steps, warm + 1), end_value=cfg.learning_rate * cfg.end_lr_factor)
+  peak = float(cfg.joint_learning_rate)
+  if peak <= 0 or pretrain_steps is None or pretrain_steps >= num_steps:
+    return one
+  joint_warm = max(int(cfg.joint_warmup_steps), 0)
+  joint = optax.warmup_cosine_decay_schedule(
+      init_value=0.0 if joint_warm else peak, peak_value=peak, warmup_steps=joint_warm,
+      decay_steps=max(num_steps - pretrain_steps, joint_warm + 1),
+      end_value=peak * cfg.end_lr_factor)
+  return optax.join_schedules([one, joint], [pretrain_steps])
 
 
-def make_optimizer(cfg, num_steps: int) -> optax.GradientTransformation:
-  """Clip by global norm, then Adam on the warm-up + cosine schedule (paper: clip 5, lr 5e-4).
+def make_optimizer(cfg, num_steps: int, pretrain_steps: int = None
+                   ) -> optax.GradientTransformation:
+  """Clip by global norm, then Adam on the warm-up + cosine schedule (paper: clip 5, lr 5e-4;
+  `learning_rate_schedule`).
 
   On the parameters raveled into one vector (optax.flatten): the same update, but one fused
   elementwise program instead of ~10 operations per parameter array (a third of the joint
   step's operations were the optimiser's; tracing and compiling it took ~10 % longer)."""
-  return optax.flatten(optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
-                                   optax.adam(learning_rate_schedule(cfg, num_steps))))
+  return optax.flatten(optax.chain(
+      optax.clip_by_global_norm(cfg.clip_norm),
+      optax.adam(learning_rate_schedule(cfg, num_steps, pretrain_steps))))
 
 
 def create(params, tx: optax.GradientTransformation, seed: int, ema: bool = False) -> TrainState:
@@ -80,7 +97,7 @@ def build(config, source, abstract: bool = False):
   example = pipeline.to_batch(pipeline.stack([source[0]]))
   model, params = PlanningModel.create(config, example, jax.random.key(config.seed),
                                        abstract=abstract)
-  tx = make_optimizer(config.train, num_steps)
+  tx = make_optimizer(config.train, num_steps, pretrain_steps)
   fresh = lambda p: create(p, tx, config.seed, ema=config.train.ema_decay > 0)
   state = jax.eval_shape(fresh, params) if abstract else fresh(params)
   return model, state, tx, num_steps, pretrain_steps

@@ -194,7 +194,9 @@ def test_config_errors_name_the_key(tiny):
                           ('data.conflict_distance', -1.0, 'data.conflict_distance'),
                           ('predictor.lane_edge_types', 7, 'lane_edge_types'),
                           ('train.joint_batch_size', 24, 'train.joint_batch_size'),
-                          ('train.joint_batch_size', -16, 'train.joint_batch_size')):
+                          ('train.joint_batch_size', -16, 'train.joint_batch_size'),
+                          ('train.joint_learning_rate', -1e-4, 'train.joint_learning_rate'),
+                          ('train.joint_warmup_steps', -1, 'train.joint_warmup_steps')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:

@@ -81,6 +81,48 @@ def test_learning_rate_schedule_warmup_and_cosine(tiny):
   np.testing.assert_allclose(float(f(int(mid))), peak * (1 + cfg.end_lr_factor) / 2, rtol=2e-2)
 
 
+def _schedule_cfg(tiny, joint_lr):
+  cfg = tiny['cfg'].copy_and_resolve_references().train
+  cfg.learning_rate, cfg.warmup_steps, cfg.end_lr_factor = 1e-3, 10, 0.05
+  cfg.joint_learning_rate, cfg.joint_warmup_steps = joint_lr, 5
+  return cfg
+
+
+def test_the_joint_stage_can_run_on_its_own_schedule(tiny):
+  one = state_lib.learning_rate_schedule(_schedule_cfg(tiny, 0.0), 100)
+  # 0: the joint stage goes on down the one cosine, whatever pretrain_steps is
+  same = state_lib.learning_rate_schedule(_schedule_cfg(tiny, 0.0), 100, 60)
+  own = state_lib.learning_rate_schedule(_schedule_cfg(tiny, 4e-4), 100, 60)
+  for k in range(101):
+    np.testing.assert_allclose(float(same(k)), float(one(k)), rtol=1e-6, atol=1e-12)
+  for k in range(60):        # the pre-training's schedule is unchanged
+    np.testing.assert_allclose(float(own(k)), float(one(k)), rtol=1e-6, atol=1e-12)
+  # the joint stage (steps 60..100): warm-up 60 -> 65 from 0 to 4e-4, then a cosine to 5 % of it
+  np.testing.assert_allclose(float(own(60)), 0.0, atol=1e-12)
+  np.testing.assert_allclose(float(own(62)), 4e-4 * 2 / 5, rtol=1e-5)
+  np.testing.assert_allclose(float(own(65)), 4e-4, rtol=1e-5)
+  mid = 4e-4 * (1 + 0.05) / 2                       # half-way down: cos(pi / 2) = 0
+  np.testing.assert_allclose(float(own(65 + 35 / 2)), mid, rtol=1e-5)
+  np.testing.assert_allclose(float(own(100)), 4e-4 * 0.05, rtol=1e-5)
+  # no joint stage: nothing to restart
+  none = state_lib.learning_rate_schedule(_schedule_cfg(tiny, 4e-4), 100, 100)
+  np.testing.assert_allclose(float(none(80)), float(one(80)), rtol=1e-6)
+
+
+def test_the_optimizer_applies_the_joint_schedule(tiny):
+  """Adam on a constant gradient of 1 moves a parameter by -lr_t * (1 / (1 + eps)) at every
+  step (both bias-corrected moments are 1): the updates read the schedule back."""
+  cfg = _schedule_cfg(tiny, 4e-4)
+  tx = state_lib.make_optimizer(cfg, 100, 60)
+  params = {'w': jnp.zeros(3)}
+  opt = tx.init(params)
+  f = state_lib.learning_rate_schedule(cfg, 100, 60)
+  for k in range(70):
+    upd, opt = tx.update({'w': jnp.ones(3)}, opt, params)
+    np.testing.assert_allclose(np.asarray(upd['w']), -float(f(k)) / (1 + 1e-8), rtol=1e-4,
+                               atol=1e-12)
+
+
 def test_step_key_depends_on_step_only():
   s = state_lib.TrainState(step=jnp.int32(5), params={}, opt_state=(), key=jax.random.key_data(
       jax.random.key(1)))
