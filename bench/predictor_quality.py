@@ -279,6 +279,12 @@ LEVERS = {
                              'DDPM term to go on learning? (2026-12-24)',
                              {**PRE11K, 'train.joint_learning_rate': 3e-4,
                               'train.joint_warmup_steps': 100}),
+    'joint_pre11k_noplangrad': ('joint_pre11k\'s joint stage with no planner gradient into the '
+                                'predictor (train.planner_grad_to_ev False; the planner\'s '
+                                'losses train the control MLP and the cost weights only): the '
+                                'joint losses\' gradient is 40-200 against the pre-training\'s '
+                                '0.9, clipped to 5 (2026-12-24)',
+                                {**PRE11K, 'train.planner_grad_to_ev': False}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
