@@ -285,6 +285,12 @@ LEVERS = {
                                 'joint losses\' gradient is 40-200 against the pre-training\'s '
                                 '0.9, clipped to 5 (2026-12-24)',
                                 {**PRE11K, 'train.planner_grad_to_ev': False}),
+    'joint_pre11k_jlr3e-4_noplangrad': ('joint_pre11k_jlr3e-4 and joint_pre11k_noplangrad together: '
+                                        'the joint stage on its own schedule (3e-4) with no '
+                                        'planner gradient into the predictor (2026-12-24)',
+                                        {**PRE11K, 'train.joint_learning_rate': 3e-4,
+                                         'train.joint_warmup_steps': 100,
+                                         'train.planner_grad_to_ev': False}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
