@@ -447,7 +447,8 @@ ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection', 'sample_space', 'state_scale',
     'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
     'mean_head_weight', 'cond_dropout', 'guidance')) + (
-        'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps')
+        'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps',
+        'train.planner_grad_scale')
 
 
 def run_hash(cfg) -> str:
@@ -512,7 +513,8 @@ JOINT_ONLY_KEYS = ('train.loss_weights', 'train.joint_samples', 'train.predictio
                    'train.joint_sample_steps', 'train.cost_scale', 'train.include_ev',
                    'train.include_agents', 'train.planner_grad_to_agents',
                    'train.planner_grad_to_ev', 'train.learn_weights', 'train.joint_batch_size',
-                   'train.joint_learning_rate', 'train.joint_warmup_steps')
+                   'train.joint_learning_rate', 'train.joint_warmup_steps',
+                   'train.planner_grad_scale')
 
 
 def same_pretraining(cfg, source_cfg) -> bool:

@@ -251,6 +251,9 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.planner_grad_to_agents = False
   # Planner losses reach the predictor through the EV's predicted actions (paper: yes).
   t.planner_grad_to_ev = True
+  # The factor on the planner's gradient where it reaches the predictor (on the paths the two
+  # flags above leave open; 1: the paper). The control MLP and cost weights get it in full.
+  t.planner_grad_scale = 1.0
   # Learn the planner's cost weights (the paper). False trains with constant weights
   # (planner.default_weights and fixed_weights): the Table V "no learnable cost function" model.
   t.learn_weights = True

@@ -32,7 +32,8 @@ def joint_options(config) -> dict:
               planner_grad_to_agents=bool(t.planner_grad_to_agents),
               planner_grad_to_ev=bool(t.planner_grad_to_ev), ev_only=bool(t.ev_only),
               joint_samples=int(t.joint_samples), prediction_score=str(t.prediction_score),
-              joint_sample_steps=int(t.joint_sample_steps))
+              joint_sample_steps=int(t.joint_sample_steps),
+              planner_grad_scale=float(t.planner_grad_scale))
 
 
 def validate(eval_fn, params, source, config, key, truth=()):
@@ -86,7 +87,7 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0,
                    'train.joint_batch_size': 0, 'predictor.cond_dropout': 0.0,
                    'predictor.guidance': 0.0, 'train.joint_learning_rate': 0.0,
-                   'train.joint_warmup_steps': 0}
+                   'train.joint_warmup_steps': 0, 'train.planner_grad_scale': 1.0}
 
 
 def _flat(d, prefix=''):

@@ -38,7 +38,7 @@ def pretrain_loss(model: PlanningModel, params, batch, key, loss_weights=None, e
 def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scale=1.0,
                include_ev=True, include_agents=True, planner_grad_to_agents=True,
                planner_grad_to_ev=True, joint_samples=1, prediction_score='l1',
-               joint_sample_steps=0, **unused):
+               joint_sample_steps=0, planner_grad_scale=1.0, **unused):
   """Returns (total, metrics) for one batch.
 
   loss_weights: mapping with prediction, cost, planning, denoise; L_cost = cost_scale * mean
@@ -59,6 +59,9 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   joint_sample_steps: 0 draws the samples by one denoising step from pure noise (the paper); K > 0
   by the test-time sampler (DDIM) in K steps, differentiated through the chain, so L_pred scores
   the distribution the planner sees at test time.
+  planner_grad_scale: the factor on the planner's gradient where it reaches the predictor (on the
+  paths the two flags above leave open; 1: the paper). The forward pass is unchanged; the control
+  MLP and the cost weights get the planner's gradient in full.
   """
   if prediction_score not in ('l1', 'energy'):      # before any work: fail fast, by name
     raise ValueError(f"prediction_score must be 'l1' or 'energy', got {prediction_score!r}")
@@ -70,7 +73,7 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
                          num_steps=joint_sample_steps)                           # [B,M,A,T,5]
   else:
     actions = net.sample(params, enc, k_sample, num_samples=joint_samples, single_step=True)
-  plan_actions = actions
+  plan_actions = scale_gradient(actions, planner_grad_scale)
   if not planner_grad_to_agents:
     plan_actions = plan_actions.at[:, :, 1:].set(jax.lax.stop_gradient(actions[:, :, 1:]))
   if not planner_grad_to_ev:
@@ -93,6 +96,14 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
     terms['denoise'], _ = net.predictor_loss(params, enc, batch, k_denoise)
   total = losses.total_loss(terms, loss_weights)
   return total, {'loss': total, **{f'{k}_loss': v for k, v in terms.items()}}
+
+
+def scale_gradient(x, scale: float):
+  """x in the forward pass (exactly); `scale` times the incoming gradient in the backward."""
+  if scale == 1.0:
+    return x
+  frozen = jax.lax.stop_gradient(x)
+  return frozen + scale * (x - frozen)
 
 
 LOSSES = {'pretrain': pretrain_loss, 'joint': joint_loss}

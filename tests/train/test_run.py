@@ -196,7 +196,8 @@ def test_config_errors_name_the_key(tiny):
                           ('train.joint_batch_size', 24, 'train.joint_batch_size'),
                           ('train.joint_batch_size', -16, 'train.joint_batch_size'),
                           ('train.joint_learning_rate', -1e-4, 'train.joint_learning_rate'),
-                          ('train.joint_warmup_steps', -1, 'train.joint_warmup_steps')):
+                          ('train.joint_warmup_steps', -1, 'train.joint_warmup_steps'),
+                          ('train.planner_grad_scale', 1.5, 'train.planner_grad_scale')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:

@@ -158,6 +158,28 @@ def test_planner_gradients_reach_every_group_and_can_be_cut_from_the_predictor(t
   assert all(np.isfinite(v) and v > 0 for v in through.values()), through   # EV's actions
 
 
+def test_the_planner_gradient_into_the_predictor_can_be_scaled(tiny):
+  """planner_grad_scale s multiplies the planner's gradient on the predictor's groups by s
+  (one linear factor on the backward pass; rtol 1e-4: float32 rounding of two compiled programs
+  through the tiny planner's few iterations) and leaves the control MLP's,
+  the cost weights' and the loss itself alone."""
+  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+  planner_only = {'prediction': 0.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 0.0}
+
+  def run(scale):
+    return jax.jit(jax.value_and_grad(lambda p: joint_loss(
+        m, p, b, jax.random.key(1), planner_only, 1e-3, planner_grad_to_agents=False,
+        planner_grad_scale=scale)[0]))(p)
+  (v1, g1), (v4, g4) = run(1.0), run(0.25)
+  # the forward is unchanged (two compiled programs: equal up to float32 rounding)
+  np.testing.assert_allclose(np.asarray(v1), np.asarray(v4), rtol=1e-5)
+  full, quarter = _group_norms(g1), _group_norms(g4)
+  for group in ('encoder', 'denoiser'):
+    np.testing.assert_allclose(quarter[group], 0.25 * full[group], rtol=1e-4)
+  for group in ('controls', 'weights'):
+    np.testing.assert_allclose(quarter[group], full[group], rtol=1e-4)
+
+
 def test_future_at_invalid_steps_reaches_neither_the_loss_nor_the_denoiser(tiny, pretrain_value):
   """Agents appear and vanish in real logs: whatever the padded future holds at invalid steps
   must not change the DDPM targets x0, the noisy tokens built from them, or either loss."""
