@@ -141,18 +141,21 @@ def test_the_fixed_weights_come_from_the_planner_config(tiny):
   assert float(tiny['model'].weights(tiny['params'])['safety']) == 10.0
 
 
-def test_planner_gradients_reach_every_group_and_can_be_cut_from_the_predictor(tiny):
-  """Through the planner's losses alone (prediction and denoising weights 0) every parameter
-  group gets a gradient (the predictor via the EV's actions); with those cut, the predictor gets
-  none from the planner."""
-  m, p, b = tiny['model'], tiny['params'], tiny['batch']
+def _planner_only(tiny, **options):
+  """(loss, grads) of the joint loss with the planner's losses alone (prediction and denoising
+  weights 0) and no planner gradient into the predicted agents."""
+  m, b = tiny['model'], tiny['batch']
   planner_only = {'prediction': 0.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 0.0}
+  return jax.jit(jax.value_and_grad(lambda p: joint_loss(
+      m, p, b, jax.random.key(1), planner_only, 1e-3, planner_grad_to_agents=False,
+      **options)[0]))(tiny['params'])
 
-  def grads(to_ev):
-    return jax.jit(jax.grad(lambda p: joint_loss(
-        m, p, b, jax.random.key(1), planner_only, 1e-3, planner_grad_to_agents=False,
-        planner_grad_to_ev=to_ev)[0]))(p)
-  cut, through = _group_norms(grads(False)), _group_norms(grads(True))
+
+def test_planner_gradients_reach_every_group_and_can_be_cut_from_the_predictor(tiny):
+  """Through the planner's losses alone every parameter group gets a gradient (the predictor
+  via the EV's actions); with those cut, the predictor gets none from the planner."""
+  cut = _group_norms(_planner_only(tiny, planner_grad_to_ev=False)[1])
+  through = _group_norms(_planner_only(tiny, planner_grad_to_ev=True)[1])
   assert cut['encoder'] == 0 and cut['denoiser'] == 0              # planner losses stop there
   assert cut['controls'] > 0 and cut['weights'] > 0                # ... but still train these
   assert all(np.isfinite(v) and v > 0 for v in through.values()), through   # EV's actions
@@ -161,16 +164,9 @@ def test_planner_gradients_reach_every_group_and_can_be_cut_from_the_predictor(t
 def test_the_planner_gradient_into_the_predictor_can_be_scaled(tiny):
   """planner_grad_scale s multiplies the planner's gradient on the predictor's groups by s
   (one linear factor on the backward pass; rtol 1e-4: float32 rounding of two compiled programs
-  through the tiny planner's few iterations) and leaves the control MLP's,
-  the cost weights' and the loss itself alone."""
-  m, p, b = tiny['model'], tiny['params'], tiny['batch']
-  planner_only = {'prediction': 0.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 0.0}
-
-  def run(scale):
-    return jax.jit(jax.value_and_grad(lambda p: joint_loss(
-        m, p, b, jax.random.key(1), planner_only, 1e-3, planner_grad_to_agents=False,
-        planner_grad_scale=scale)[0]))(p)
-  (v1, g1), (v4, g4) = run(1.0), run(0.25)
+  through the tiny planner's few iterations) and leaves the control MLP's, the cost weights'
+  and the loss itself alone."""
+  (v1, g1), (v4, g4) = _planner_only(tiny), _planner_only(tiny, planner_grad_scale=0.25)
   # the forward is unchanged (two compiled programs: equal up to float32 rounding)
   np.testing.assert_allclose(np.asarray(v1), np.asarray(v4), rtol=1e-5)
   full, quarter = _group_norms(g1), _group_norms(g4)
