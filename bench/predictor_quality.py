@@ -291,6 +291,13 @@ LEVERS = {
                                         {**PRE11K, 'train.joint_learning_rate': 3e-4,
                                          'train.joint_warmup_steps': 100,
                                          'train.planner_grad_to_ev': False}),
+    'joint_pre11k_jlr3e-4_pg0.1': ('joint_pre11k_jlr3e-4 with the planner\'s gradient into the '
+                                   'predictor at a tenth (train.planner_grad_scale 0.1): the '
+                                   'plan\'s imitation from that gradient at less cost to the '
+                                   'predictor? (2026-12-24)',
+                                   {**PRE11K, 'train.joint_learning_rate': 3e-4,
+                                    'train.joint_warmup_steps': 100,
+                                    'train.planner_grad_scale': 0.1}),
     'joint_wide': ('predictor width 96 instead of 64 (dim; 4 heads of 24), then the config\'s '
                    'joint stage: the capacity lever', {'joint': True, 'predictor.dim': 96}),
     'joint_deep4': ('4 denoiser layers instead of 2 (predictor.denoiser_layers), then the '
