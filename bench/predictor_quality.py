@@ -386,6 +386,15 @@ LEVERS = {
                       'predictor', {'joint': True, 'train.loss_weights.prediction': 0.0,
                                     'train.planner_grad_to_ev': False}),
 }
+# configs/synthetic.py as it was until 2026-12-24 (8000 + 2000 steps, the one cosine through the
+# joint stage, the planner's gradient into the predictor in full): every lever above ran on it,
+# and keeps it (applied before the lever's own values, at size 'full'), so its runs stay its own
+SYNTHETIC_UNTIL_1224 = {'train.pretrain_steps': 8000, 'train.num_steps': 10000,
+                        'train.joint_learning_rate': 0.0, 'train.joint_warmup_steps': 0,
+                        'train.planner_grad_scale': 1.0}
+PINNED = {lever: SYNTHETIC_UNTIL_1224 for lever in LEVERS}
+# levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
+# 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
@@ -417,7 +426,8 @@ def lever_config(size: str, lever: str, seed: int):
   c.seed = seed
   c.input.shuffle_seed = seed
   joint = False
-  for key, value in LEVERS[lever][1].items():
+  pins = PINNED.get(lever, {}) if size == 'full' else {}
+  for key, value in list(pins.items()) + list(LEVERS[lever][1].items()):
     if key == 'joint':
       joint = value
       continue

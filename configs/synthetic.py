@@ -1,5 +1,5 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
-seeds; about 25-30 minutes per seed on 2 cores, alone, after generating its 2000-scene pool
+seeds; about 27-28 minutes per seed on 2 cores, alone, after generating its 2000-scene pool
 once, about 8 min, cached under input.cache_dir):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
@@ -30,6 +30,7 @@ def get_config(size: str = 'full'):
     c.train.num_steps = 12
     c.train.pretrain_steps = 6
     c.train.warmup_steps = 2
+    c.train.joint_warmup_steps = 2
     c.train.log_every = 3
     c.train.eval_every = 100
     c.train.checkpoint_every = 100
@@ -69,10 +70,22 @@ def get_config(size: str = 'full'):
   c.predictor.residual_frame = 'agent'
   c.predictor.ddim_steps = 5
   c.eval.ddim_steps = 5
-  c.train.num_steps = 10000
-  c.train.pretrain_steps = 8000
+  # Since 2026-12-24: 11000 + 2000 steps (the relative attention's step got 0.8x as long,
+  # bench/results/train_compare.md), and a joint stage that keeps what the longer pre-training
+  # gained (bench/results/predictor_quality.md, first section): on the one cosine (1.1e-4 ->
+  # 5e-5) with the planner's gradient into the predictor in full, it gave the gain back
+  # (minADE 1.28 -> 1.31 m on seed 0). That gradient is 40-200 times the DDPM term's (global
+  # norm, clipped at 5), so it, not the predictor's own losses, set the predictor's updates:
+  # at a tenth (train.planner_grad_scale; not the paper's) the predictor keeps its accuracy,
+  # and a warm-up + cosine of its own at 3e-4 (train.joint_learning_rate) trains the control
+  # MLP and the cost weights further (plan L2 at 5 s 5.51 -> 4.88 m on seed 0)
+  c.train.num_steps = 13000
+  c.train.pretrain_steps = 11000
   c.train.learning_rate = 1e-3
   c.train.warmup_steps = 200
+  c.train.joint_learning_rate = 3e-4
+  c.train.joint_warmup_steps = 100
+  c.train.planner_grad_scale = 0.1
   c.train.log_every = 50
   c.train.eval_every = 1000
   c.train.checkpoint_every = 500

@@ -14,16 +14,21 @@ def test_every_lever_builds_a_valid_config(size):
     assert (c.train.num_steps > c.train.pretrain_steps) == joint, lever
 
 
-def test_the_old_synthetic_config_is_a_lever():
+def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   """configs/synthetic.py before 2026-12-22 (the results files' runs): the graph encoder in the
   EV frame, 2000 + 1000 steps; then the relative-pose encoder in the agent frame, 3000 + 1000,
-  then 4000 + 1000, all at batch 32; then batch 16, 8000 + 2000, on 500 scenes; the config as
-  it is now: the same on 2000 scenes (each lever that measured one names the same config)."""
+  then 4000 + 1000, all at batch 32; then batch 16, 8000 + 2000, on 500 scenes, then on 2000
+  (each lever that measured one names the same config; every lever defined until 2026-12-24 is
+  pinned to that one, SYNTHETIC_UNTIL_1224); the config as it is now: 11000 + 2000, the joint
+  stage on its own schedule and a tenth of the planner's gradient into the predictor, which is
+  joint_pre11k_jlr3e-4_pg0.1's config."""
+  import bench.predictor_quality as pq
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
           now.train.pretrain_steps, now.train.num_steps, now.train.warmup_steps,
-          now.eval.ddim_steps, now.input.train_scenes) == ('graph_relative', 'agent', 16, 8000,
-                                                           10000, 200, 5, 2000)
+          now.eval.ddim_steps, now.input.train_scenes, now.train.joint_learning_rate,
+          now.train.planner_grad_scale) == ('graph_relative', 'agent', 16, 8000, 10000, 200, 5,
+                                            2000, 0.0, 1.0)
   assert lever_config('full', 'joint_data4x', 0).to_dict() == now.to_dict()
   b16 = lever_config('full', 'joint_b16', 0)
   assert b16.input.train_scenes == 500
@@ -39,6 +44,12 @@ def test_the_old_synthetic_config_is_a_lever():
                                                                    3000, 4000)
   old = lever_config('full', 'joint_graph_ev', 0)
   assert (old.predictor.encoder, old.batch_size, old.train.pretrain_steps) == ('graph', 32, 2000)
+  monkeypatch.setattr(pq, 'PINNED', {})                     # the config as it is now
+  current = lever_config('full', 'joint', 0)
+  assert (current.train.pretrain_steps, current.train.num_steps,
+          current.train.joint_learning_rate, current.train.joint_warmup_steps,
+          current.train.planner_grad_scale) == (11000, 13000, 3e-4, 100, 0.1)
+  assert lever_config('full', 'joint_pre11k_jlr3e-4_pg0.1', 0).to_dict() == current.to_dict()
 
 
 def test_a_run_on_another_generator_is_not_reused(monkeypatch):
