@@ -402,12 +402,13 @@ PINNED = {lever: SYNTHETIC_UNTIL_1224 for lever in LEVERS}
 COLUMNS = ('minADE m', 'minFDE m', 'coverage', 'precision', 'diversity ratio',
            'energy score m', 'sample diversity m', 'coverage (r)', 'precision (r)', 'ratio (r)',
            'energy score (r) m', 'coverage (d)', 'precision (d)', 'ratio (d)',
-           'energy score (d) m')
+           'energy score (d) m', 'plan L2 at 5 s m', 'collision')
 _LATER = ('coverage', 'precision', 'diversity_ratio', 'energy_score')
 REDRAWN = tuple('true_redrawn_' + k for k in _LATER)
 DRIVERS = tuple('true_drivers_' + k for k in _LATER)
 KEYS = ('min_ade', 'min_fde', 'true_coverage', 'true_precision', 'true_diversity_ratio',
-        'true_energy_score', 'diversity') + REDRAWN + DRIVERS
+        'true_energy_score', 'diversity') + REDRAWN + DRIVERS + (
+            'plan_l2_5s', 'collision')  # the planner on the samples (ours, validation)
 
 
 # the config file each --size stands for
@@ -720,7 +721,10 @@ def main():
            '(CTRV: the same windows); coverage, precision (2 m endpoint radius), diversity '
            f'ratio and energy score on the first window of {n_true} held-out scenes against '
            f'{cfg.eval.true_draws} true re-draws of the future. The true-draw floors score '
-           'draws of the future against the logged one on those windows.\n\n')
+           'draws of the future against the logged one on those windows. The last two '
+           'columns are the planner\'s (ours, planning against the M samples on the held-out '
+           'windows): the L2 distance of its plan to the logged EV at 5 s, and the share of '
+           'windows whose plan collides.\n\n')
   text += ('Columns marked (r) score the same samples against draws whose hidden junction '
            'choices (drawn 20 m before a junction, before "now", not yet acted on) are drawn '
            'again (`jaxplan.data.redraws`): the unmarked ones condition on choices the past '
