@@ -74,11 +74,13 @@ def get_config(size: str = 'full'):
   # bench/results/train_compare.md), and a joint stage that keeps what the longer pre-training
   # gained (bench/results/predictor_quality.md, first section): on the one cosine (1.1e-4 ->
   # 5e-5) with the planner's gradient into the predictor in full, it gave the gain back
-  # (minADE 1.28 -> 1.31 m on seed 0). That gradient is 40-200 times the DDPM term's (global
-  # norm, clipped at 5), so it, not the predictor's own losses, set the predictor's updates:
-  # at a tenth (train.planner_grad_scale; not the paper's) the predictor keeps its accuracy,
-  # and a warm-up + cosine of its own at 3e-4 (train.joint_learning_rate) trains the control
-  # MLP and the cost weights further (plan L2 at 5 s 5.51 -> 4.88 m on seed 0)
+  # (minADE 1.28 -> 1.31 m on seed 0). The joint losses' gradient norm is 40-200 against the
+  # pre-training's 0.9 (clipped at 5), so the DDPM term has little say in the joint updates;
+  # with the planner's gradient cut from the predictor it kept its accuracy (1.28 m), without
+  # L_pred it lost more (1.33 m): the planner's gradient is what costs it. At a tenth
+  # (train.planner_grad_scale; not the paper's) the predictor keeps its accuracy, and a
+  # warm-up + cosine of its own at 3e-4 (train.joint_learning_rate) trains the control MLP and
+  # the cost weights further (plan L2 at 5 s 5.51 -> 4.88 m on seed 0)
   c.train.num_steps = 13000
   c.train.pretrain_steps = 11000
   c.train.learning_rate = 1e-3
