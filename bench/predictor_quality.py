@@ -698,12 +698,15 @@ def main():
   seeds = [int(s) for s in args.seeds.split(',')]
   refs, n_val, n_true, typical = references(args.size)
   rows = []
+  shown = set()              # pre-trainings with a row (levers that share one show it once)
   for lv in levers:
     runs = [run_lever(args.size, lv, s, args.workdir) for s in seeds]
     pre, total = runs[0]['steps']
-    if all(r.get('pretrain_metrics') for r in runs):
-      rows.append([f'{lv} (step {pre})', 'its pre-training, before the joint stage',
-                   f'{pre} + 0', '–']
+    source = LEVERS[lv][1].get('pretrain_of', lv)
+    if all(r.get('pretrain_metrics') for r in runs) and source not in shown:
+      shown.add(source)
+      rows.append([f'{source} (step {pre})', 'its pre-training, before the joint stage'
+                   + ('' if source == lv else ' (shared)'), f'{pre} + 0', '–']
                   + [_cell([r['pretrain_metrics'].get(k, float('nan')) for r in runs])
                      for k in KEYS])
     rows.append([lv, LEVERS[lv][0], f'{pre} + {total - pre}',
