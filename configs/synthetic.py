@@ -1,5 +1,5 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
-seeds; about 27-28 minutes per seed on 2 cores, alone, after generating its 2000-scene pool
+seeds; about 28-30 minutes per seed on 2 cores, alone, after generating its 2000-scene pool
 once, about 8 min, cached under input.cache_dir):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
@@ -80,7 +80,10 @@ def get_config(size: str = 'full'):
   # L_pred it lost more (1.33 m): the planner's gradient is what costs it. At a tenth
   # (train.planner_grad_scale; not the paper's) the predictor keeps its accuracy, and a
   # warm-up + cosine of its own at 3e-4 (train.joint_learning_rate) trains the control MLP and
-  # the cost weights further (plan L2 at 5 s 5.51 -> 4.88 m on seed 0)
+  # the cost weights further (plan L2 at 5 s 5.51 -> 4.88 m on seed 0). On 3 seeds: minADE /
+  # minFDE 1.20 +- 0.14 / 2.95 +- 0.36 m (0.46x / 0.40x CTRV), -0.05 / -0.11 m against the old
+  # joint stage from the same pre-training and -0.11 / -0.25 m against the old config, better
+  # in every seed; diversity ratio 1.23 (r) / 0.78 (d)
   c.train.num_steps = 13000
   c.train.pretrain_steps = 11000
   c.train.learning_rate = 1e-3
