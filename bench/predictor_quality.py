@@ -16,8 +16,10 @@ rows: CTRV, one true re-draw and the best of M true re-draws as predictions of t
 future (the floor no predictor can beat).
 """
 import argparse
+import csv
 import json
 import os
+import shutil
 import sys
 import time
 
@@ -450,7 +452,6 @@ def lever_config(size: str, lever: str, seed: int):
 
 def validation_at(workdir: str, step: int) -> dict:
   """The validation metrics logged at `step` (metrics.csv), or {} if none were."""
-  import csv
   out = {}
   with open(os.path.join(workdir, 'metrics.csv')) as f:
     for row in csv.DictReader(f):
@@ -551,8 +552,6 @@ def start_from_pretraining(size: str, source: str, seed: int, workroot: str, cfg
   its pre-training, running `source` first if it has not run: its checkpoint and the metrics it
   logged up to there are copied, so `wd` resumes there (bit for bit what its own pre-training
   would have given) and its training minutes include the shared pre-training's."""
-  import csv
-  import shutil
   src_cfg = lever_config(size, source, seed)
   if not same_pretraining(cfg, src_cfg):
     raise ValueError(f'{wd}: pretrain_of {source!r}, but the two configs differ outside the '
