@@ -395,6 +395,49 @@ SYNTHETIC_UNTIL_1224 = {'train.pretrain_steps': 8000, 'train.num_steps': 10000,
                         'train.joint_learning_rate': 0.0, 'train.joint_warmup_steps': 0,
                         'train.planner_grad_scale': 1.0}
 PINNED = {lever: SYNTHETIC_UNTIL_1224 for lever in LEVERS}
+# configs/default.py's joint stage (1000 + 300 steps; at 2e-3 peak the one cosine is at
+# 3.6e-4 -> 1e-4 through it) against configs/synthetic.py's since 2026-12-24: --size default,
+# from `joint`'s pre-training at step 1000
+DEFAULT_PRE = {'joint': True, 'pretrain_of': 'joint'}
+LEVERS.update({
+    'joint_pg0.1': ('configs/default.py\'s joint stage with a tenth of the planner\'s gradient '
+                    'into the predictor (train.planner_grad_scale 0.1; --size default)',
+                    {**DEFAULT_PRE, 'train.planner_grad_scale': 0.1}),
+    'joint_jlr6e-4_pg0.1': ('the joint stage on its own warm-up (30 steps) + cosine at 6e-4, a '
+                            'tenth of the planner\'s gradient into the predictor (--size default)',
+                            {**DEFAULT_PRE, 'train.joint_learning_rate': 6e-4,
+                             'train.joint_warmup_steps': 30, 'train.planner_grad_scale': 0.1}),
+    'joint_jlr1e-3_pg0.1': ('the joint stage on its own warm-up (30 steps) + cosine at 1e-3, a '
+                            'tenth of the planner\'s gradient into the predictor (--size default)',
+                            {**DEFAULT_PRE, 'train.joint_learning_rate': 1e-3,
+                             'train.joint_warmup_steps': 30, 'train.planner_grad_scale': 0.1}),
+    'joint_jlr2e-3_pg0.1': ('the joint stage on its own warm-up (30 steps) + cosine at 2e-3 (the '
+                            'pre-training\'s peak), a tenth of the planner\'s gradient into the '
+                            'predictor (--size default)',
+                            {**DEFAULT_PRE, 'train.joint_learning_rate': 2e-3,
+                             'train.joint_warmup_steps': 30, 'train.planner_grad_scale': 0.1}),
+})
+# configs/default.py as it was until 2026-12-24 (the paper's joint stage: the one cosine, the
+# planner's gradient into the predictor in full): every lever above ran on it and keeps it at
+# size 'default'; since then configs/default.py is joint_jlr1e-3_pg0.1's config
+DEFAULT_UNTIL_1224 = {'train.joint_learning_rate': 0.0, 'train.joint_warmup_steps': 0,
+                      'train.planner_grad_scale': 1.0}
+PINNED_DEFAULT = {lever: DEFAULT_UNTIL_1224 for lever in LEVERS}
+# configs/synthetic.py as it is (11000 + 2000, the joint stage of 2026-12-24): the peak learning
+# rate x2 was 0.13 m ahead after a 3000-step pre-training and gave it back in the old joint stage
+LEVERS.update({
+    'joint_lr2e-3': ('peak learning rate 2e-3 instead of 1e-3 in the pre-training, then the '
+                     'config\'s joint stage (its own schedule at 3e-4)',
+                     {'joint': True, 'train.learning_rate': 2e-3}),
+    # the joint stage's own peak above 3e-4, from joint_pre11k's pre-training (configs/default.py's
+    # joint stage gained from 3.6e-4 -> 1e-3)
+    'joint_pre11k_jlr6e-4_pg0.1': ('joint_pre11k_jlr3e-4_pg0.1 (the config) with the joint '
+                                   'stage\'s peak at 6e-4',
+                                   {**PRE11K, 'train.joint_learning_rate': 6e-4}),
+    'joint_pre11k_jlr1e-3_pg0.1': ('joint_pre11k_jlr3e-4_pg0.1 (the config) with the joint '
+                                   'stage\'s peak at 1e-3',
+                                   {**PRE11K, 'train.joint_learning_rate': 1e-3}),
+})
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
@@ -429,7 +472,7 @@ def lever_config(size: str, lever: str, seed: int):
   c.seed = seed
   c.input.shuffle_seed = seed
   joint = False
-  pins = PINNED.get(lever, {}) if size == 'full' else {}
+  pins = {'full': PINNED, 'default': PINNED_DEFAULT}.get(size, {}).get(lever, {})
   for key, value in list(pins.items()) + list(LEVERS[lever][1].items()):
     if key == 'joint':
       joint = value

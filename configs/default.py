@@ -214,9 +214,14 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.end_lr_factor = 0.05
   # The joint stage's own schedule: > 0 warms up again over joint_warmup_steps to this peak and
   # decays by a cosine of its own to end_lr_factor * it; 0 (the paper) goes on down the one
-  # cosine over num_steps (jaxplan.train.state.learning_rate_schedule)
-  t.joint_learning_rate = 0.0
-  t.joint_warmup_steps = 0
+  # cosine over num_steps (jaxplan.train.state.learning_rate_schedule). Since 2026-12-24: 1e-3
+  # over 30 steps (the one cosine had the joint stage at 3.6e-4 -> 1e-4) with planner_grad_scale
+  # 0.1 below, configs/synthetic.py's joint stage scaled to this run: on 6 seeds minADE / minFDE
+  # -0.09 / -0.20 m against the paper's stage from the same pre-training (better in 5 of 6),
+  # the energy score better in every seed (bench/results/predictor_quality.md); 6e-4 and 2e-3
+  # did worse on seed 0 (and 2e-3 on 3 seeds)
+  t.joint_learning_rate = 1e-3
+  t.joint_warmup_steps = 30
   t.clip_norm = 5.0           # global-norm gradient clipping
   # The global batch of a joint step (0: batch_size). A multiple of batch_size: each joint step
   # takes that many consecutive batches of the pipeline (the data order is the same, so a run
@@ -252,8 +257,10 @@ def get_train_config() -> ml_collections.ConfigDict:
   # Planner losses reach the predictor through the EV's predicted actions (paper: yes).
   t.planner_grad_to_ev = True
   # The factor on the planner's gradient where it reaches the predictor (on the paths the two
-  # flags above leave open; 1: the paper). The control MLP and cost weights get it in full.
-  t.planner_grad_scale = 1.0
+  # flags above leave open; 1: the paper). The control MLP and cost weights get it in full. A
+  # tenth since 2026-12-24: the joint losses' gradient is 40-200x the pre-training's (clipped
+  # at 5), and in full it takes back what the pre-training gained (configs/synthetic.py)
+  t.planner_grad_scale = 0.1
   # Learn the planner's cost weights (the paper). False trains with constant weights
   # (planner.default_weights and fixed_weights): the Table V "no learnable cost function" model.
   t.learn_weights = True

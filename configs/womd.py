@@ -16,7 +16,8 @@ this list):
 The CPU-scale choices of configs/default.py (per-agent denoiser head, the EV scored in L_pred,
 no planner gradient into the predicted agents, a DDPM term in the joint stage, coarser
 denoiser tokens and memory, the circle-clearance safety term, samples as residuals to CTRV
-scored on the integrated states) are all reset here to the paper's.
+scored on the integrated states, the joint stage on a schedule of its own with a tenth of the
+planner's gradient into the predictor) are all reset here to the paper's.
 """
 from configs import default
 
@@ -86,6 +87,8 @@ def paper_training(c):
   t.learning_rate = 5e-4
   t.warmup_steps = 2000
   t.end_lr_factor = 0.0
+  t.joint_learning_rate = 0.0   # one warm-up + cosine through both stages
+  t.joint_warmup_steps = 0
   t.clip_norm = 5.0
   t.loss_weights.prediction = 1.0
   t.loss_weights.cost = 1.0
@@ -95,6 +98,7 @@ def paper_training(c):
   t.include_agents = True
   t.planner_grad_to_agents = True
   t.planner_grad_to_ev = True
+  t.planner_grad_scale = 1.0    # the planner's gradient into the predictor in full
   t.joint_samples = 1           # one single-step sample regressed onto the log (Sec. III)
   t.prediction_score = 'l1'
   t.joint_sample_steps = 0

@@ -52,6 +52,25 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   assert lever_config('full', 'joint_pre11k_jlr3e-4_pg0.1', 0).to_dict() == current.to_dict()
 
 
+def test_the_old_default_joint_stage_is_pinned_at_size_default(monkeypatch):
+  """configs/default.py until 2026-12-24 ran the paper's joint stage (the one cosine, the
+  planner's gradient in full): the levers measured on it keep it at size 'default'
+  (DEFAULT_UNTIL_1224); the config as it is now is joint_jlr1e-3_pg0.1's, and the lever that
+  changes only the gradient scale keeps the old schedule."""
+  import bench.predictor_quality as pq
+  old = lever_config('default', 'joint', 0)
+  assert (old.train.joint_learning_rate, old.train.joint_warmup_steps,
+          old.train.planner_grad_scale) == (0.0, 0, 1.0)
+  pg = lever_config('default', 'joint_pg0.1', 0)
+  assert (pg.train.joint_learning_rate, pg.train.planner_grad_scale) == (0.0, 0.1)
+  assert lever_config('full', 'joint', 0).train.joint_learning_rate == 0.0  # its own pins
+  monkeypatch.setattr(pq, 'PINNED_DEFAULT', {})
+  now = lever_config('default', 'joint', 0)
+  assert (now.train.joint_learning_rate, now.train.joint_warmup_steps,
+          now.train.planner_grad_scale) == (1e-3, 30, 0.1)
+  assert lever_config('default', 'joint_jlr1e-3_pg0.1', 0).to_dict() == now.to_dict()
+
+
 def test_a_run_on_another_generator_is_not_reused(monkeypatch):
   """The run folder's hash covers the synthetic generator's code, not only the config."""
   import bench.predictor_quality as pq
@@ -93,8 +112,10 @@ def test_only_joint_stage_levers_share_a_pretraining():
   source = lever_config('full', 'joint_pre11k', 0)
   for lever, (_, values) in LEVERS.items():
     if values.get('pretrain_of'):
-      assert pq.same_pretraining(lever_config('full', lever, 0), lever_config(
-          'full', values['pretrain_of'], 0)), lever
+      # the levers on configs/default.py's joint stage start from `joint` at size 'default'
+      size = 'default' if values['pretrain_of'] == pq.DEFAULT_PRE['pretrain_of'] else 'full'
+      assert pq.same_pretraining(lever_config(size, lever, 0), lever_config(
+          size, values['pretrain_of'], 0)), lever
   for key, value in (('train.learning_rate', 2e-3), ('train.num_steps', 14000),
                      ('input.train_scenes', 4000), ('predictor.dim', 96)):
     other = lever_config('full', 'joint_pre11k_nopred', 0)

@@ -37,6 +37,10 @@ def test_paper_configs_carry_the_paper_settings_and_need_data_dirs(tmp_path):
     assert (c.batch_size, c.predictor.dim, c.train.num_epochs, c.train.pretrain_epochs) == \
         (512, 256, 100.0, 80.0)
     assert (c.train.learning_rate, c.train.warmup_steps, c.train.clip_norm) == (5e-4, 2000, 5.0)
+    # one schedule through both stages and the planner's gradient in full (configs/default.py
+    # gives the joint stage its own and a tenth of that gradient)
+    assert (c.train.joint_learning_rate, c.train.joint_warmup_steps,
+            c.train.planner_grad_scale) == (0.0, 0, 1.0)
     assert (c.planner.train.iterations, c.planner.train.step_size) == (2, 0.4)
     check_config(c, num_devices=8)                        # 512 splits over 8 devices
     c.input.train_dir = ''
