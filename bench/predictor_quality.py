@@ -437,6 +437,12 @@ LEVERS.update({
     'joint_pre11k_jlr1e-3_pg0.1': ('joint_pre11k_jlr3e-4_pg0.1 (the config) with the joint '
                                    'stage\'s peak at 1e-3',
                                    {**PRE11K, 'train.joint_learning_rate': 1e-3}),
+    # the planner's parts at 1e-3 (the best plan L2 above), the predictor at 3e-4 (its best)
+    'joint_pre11k_jlr1e-3_pred0.3': ('joint_pre11k_jlr1e-3_pg0.1 with the predictor\'s joint '
+                                     'rate at 0.3x (train.joint_predictor_lr_scale): the control '
+                                     'MLP and the cost weights at 1e-3, the predictor at 3e-4',
+                                     {**PRE11K, 'train.joint_learning_rate': 1e-3,
+                                      'train.joint_predictor_lr_scale': 0.3}),
 })
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
@@ -510,7 +516,7 @@ ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
     'mean_head_weight', 'cond_dropout', 'guidance')) + (
         'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps',
-        'train.planner_grad_scale')
+        'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
 
 
 def run_hash(cfg) -> str:
@@ -576,7 +582,7 @@ JOINT_ONLY_KEYS = ('train.loss_weights', 'train.joint_samples', 'train.predictio
                    'train.include_agents', 'train.planner_grad_to_agents',
                    'train.planner_grad_to_ev', 'train.learn_weights', 'train.joint_batch_size',
                    'train.joint_learning_rate', 'train.joint_warmup_steps',
-                   'train.planner_grad_scale')
+                   'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
 
 
 def same_pretraining(cfg, source_cfg) -> bool:

@@ -217,11 +217,16 @@ def get_train_config() -> ml_collections.ConfigDict:
   # cosine over num_steps (jaxplan.train.state.learning_rate_schedule). Since 2026-12-24: 1e-3
   # over 30 steps (the one cosine had the joint stage at 3.6e-4 -> 1e-4) with planner_grad_scale
   # 0.1 below, configs/synthetic.py's joint stage scaled to this run: on 6 seeds minADE / minFDE
-  # -0.09 / -0.20 m against the paper's stage from the same pre-training (better in 5 of 6),
-  # the energy score better in every seed (bench/results/predictor_quality.md); 6e-4 and 2e-3
-  # did worse on seed 0 (and 2e-3 on 3 seeds)
+  # -0.08 +- 0.08 / -0.20 +- 0.16 m against the paper's stage from the same pre-training
+  # (better in 5 of 6), the energy score better in every seed, the planner's L2 and collisions
+  # unchanged within the seeds' spread (bench/results/predictor_quality.md); 6e-4 and 2e-3 did
+  # worse on seed 0, 2e-3 on 3 seeds
   t.joint_learning_rate = 1e-3
   t.joint_warmup_steps = 30
+  # The predictor's learning rate in the joint stage as a fraction of the schedule's (its
+  # updates times it, jaxplan.train.step.scale_predictor_updates); the control MLP and the
+  # cost weights learn at the full rate (1: one rate for all, the paper)
+  t.joint_predictor_lr_scale = 1.0
   t.clip_norm = 5.0           # global-norm gradient clipping
   # The global batch of a joint step (0: batch_size). A multiple of batch_size: each joint step
   # takes that many consecutive batches of the pipeline (the data order is the same, so a run

@@ -59,6 +59,8 @@ def check_config(config, num_devices: int = None):
   _need(t.warmup_steps >= 0, 'train.warmup_steps', 'must be >= 0', t.warmup_steps)
   _need(t.joint_learning_rate >= 0, 'train.joint_learning_rate',
         'must be >= 0 (0: the joint stage goes on down the one schedule)', t.joint_learning_rate)
+  _need(0 <= t.joint_predictor_lr_scale <= 1, 'train.joint_predictor_lr_scale',
+        'must be in [0, 1] (1: one rate for the whole model)', t.joint_predictor_lr_scale)
   _need(0 <= t.planner_grad_scale <= 1, 'train.planner_grad_scale',
         'must be in [0, 1] (1: the paper)', t.planner_grad_scale)
   _need(t.joint_warmup_steps >= 0, 'train.joint_warmup_steps', 'must be >= 0',

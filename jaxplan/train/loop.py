@@ -87,7 +87,8 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'predictor.lane_edge_types': 5, 'data.conflict_distance': 0.0,
                    'train.joint_batch_size': 0, 'predictor.cond_dropout': 0.0,
                    'predictor.guidance': 0.0, 'train.joint_learning_rate': 0.0,
-                   'train.joint_warmup_steps': 0, 'train.planner_grad_scale': 1.0}
+                   'train.joint_warmup_steps': 0, 'train.planner_grad_scale': 1.0,
+                   'train.joint_predictor_lr_scale': 1.0}
 
 
 def _flat(d, prefix=''):
@@ -201,6 +202,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
 
   steps = {s: jax.jit(make_train_step(model, tx, s, dict(config.train.loss_weights),
                                       config.train.cost_scale, config.train.ema_decay,
+                                      float(config.train.joint_predictor_lr_scale),
                                       **joint_options(config)),
                       donate_argnums=0) for s in ('pretrain', 'joint')}
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps,

@@ -109,11 +109,36 @@ def scale_gradient(x, scale: float):
 LOSSES = {'pretrain': pretrain_loss, 'joint': joint_loss}
 
 
+# the parameter groups of the planner's own parts (the control MLP and the cost-weight MLP);
+# every other group is the predictor's
+PLANNER_GROUPS = ('controls', 'weights')
+
+
+def scale_predictor_updates(updates, factor: float):
+  """The updates of every top-level group outside PLANNER_GROUPS (the predictor's) times
+  factor: with Adam, that group's learning rate times factor. factor 1 returns them as they are."""
+  if factor == 1.0:
+    return updates
+
+  def top(path):
+    return getattr(path[0], 'key', getattr(path[0], 'name', None))
+
+  names = {top(path) for path, _ in jax.tree_util.tree_flatten_with_path(updates)[0]}
+  if not names & set(PLANNER_GROUPS):
+    raise ValueError(f'scale_predictor_updates: no planner group {PLANNER_GROUPS} among the '
+                     f'parameters\' top-level groups {sorted(map(str, names))}')
+  return jax.tree_util.tree_map_with_path(
+      lambda path, u: u if top(path) in PLANNER_GROUPS else u * factor, updates)
+
+
 def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stage: str,
                     loss_weights=None, cost_scale: float = 1.0, ema_decay: float = 0.0,
-                    **joint_options) -> Callable:
+                    predictor_lr_scale: float = 1.0, **joint_options) -> Callable:
   """Returns train_step(state, batch) -> (state, metrics): pure, jit it (sharding-agnostic).
-  A state with an `ema` gets it updated with `ema_decay` (`state.ema_update`).
+  A state with an `ema` gets it updated with `ema_decay` (`state.ema_update`). In the joint
+  stage the predictor's updates are scaled by predictor_lr_scale (`scale_predictor_updates`;
+  train.joint_predictor_lr_scale): the planner's parts learn at the schedule's rate, the
+  predictor at that fraction of it. The optimiser's state is the same either way.
 
   The step's key is fold_in(state.key, state.step), so the same (state, batch) always gives the
   same result and a resumed run continues bit for bit.
@@ -129,6 +154,8 @@ def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stag
                                  has_aux=True)
     (_, metrics), grads = grad_fn(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    if stage == 'joint':
+      updates = scale_predictor_updates(updates, predictor_lr_scale)
     params = optax.apply_updates(state.params, updates)
     metrics = {**metrics, 'grad_norm': optax.tree.norm(grads)}
     ema = state.ema

@@ -197,7 +197,9 @@ def test_config_errors_name_the_key(tiny):
                           ('train.joint_batch_size', -16, 'train.joint_batch_size'),
                           ('train.joint_learning_rate', -1e-4, 'train.joint_learning_rate'),
                           ('train.joint_warmup_steps', -1, 'train.joint_warmup_steps'),
-                          ('train.planner_grad_scale', 1.5, 'train.planner_grad_scale')):
+                          ('train.planner_grad_scale', 1.5, 'train.planner_grad_scale'),
+                          ('train.joint_predictor_lr_scale', -0.1,
+                           'train.joint_predictor_lr_scale')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:

@@ -5,7 +5,8 @@ import optax
 import pytest
 
 from jaxplan.train import state as state_lib
-from jaxplan.train.step import joint_loss, make_train_step, pretrain_loss
+from jaxplan.train.step import (PLANNER_GROUPS, joint_loss, make_train_step, pretrain_loss,
+                               scale_predictor_updates)
 
 GROUPS = ('encoder', 'denoiser', 'controls', 'weights')
 LW = {'prediction': 1.0, 'cost': 1.0, 'planning': 1.0, 'denoise': 1.0}
@@ -174,6 +175,45 @@ def test_the_planner_gradient_into_the_predictor_can_be_scaled(tiny):
     np.testing.assert_allclose(quarter[group], 0.25 * full[group], rtol=1e-4)
   for group in ('controls', 'weights'):
     np.testing.assert_allclose(quarter[group], full[group], rtol=1e-4)
+
+
+def test_the_predictor_updates_are_scaled_and_the_planners_are_not(tiny):
+  """scale_predictor_updates on the model's own parameter tree: every predictor group times
+  the factor, the control MLP and the cost weights as they were; a tree without the planner's
+  groups is refused (it would scale everything)."""
+  p = tiny['params']
+  out = scale_predictor_updates(p, 0.25)
+  assert jax.tree.structure(out) == jax.tree.structure(p)
+  for g in GROUPS:
+    for a, b in zip(jax.tree.leaves(p[g]), jax.tree.leaves(out[g])):
+      np.testing.assert_array_equal(np.asarray(b), np.asarray(a) * (
+          1.0 if g in PLANNER_GROUPS else np.float32(0.25)))
+  assert scale_predictor_updates(p, 1.0) is p
+  with pytest.raises(ValueError, match='planner group'):
+    scale_predictor_updates({'encoder': jnp.ones(2)}, 0.5)
+
+
+def test_the_joint_step_scales_the_predictors_learning_rate(tiny, joint_step):
+  """One joint step with predictor_lr_scale 0.25 from the same state: the predictor's groups
+  move a quarter as far as at 1, the planner's parts as far (the same gradients and Adam
+  moments in both programs; rtol 1e-4 for two compiled programs), and the optimiser's state
+  is the same."""
+  # from the state after one step: the warm-up's rate at the optimiser's count 0 is 0
+  s0, _ = joint_step(state_lib.create(tiny['params'], tiny['tx'], seed=3), tiny['batch'])
+  quarter_step = jax.jit(make_train_step(tiny['model'], tiny['tx'], 'joint', LW, 1e-3,
+                                         predictor_lr_scale=0.25))
+  full, _ = joint_step(s0, tiny['batch'])
+  quarter, _ = quarter_step(s0, tiny['batch'])
+  for g in GROUPS:
+    f = 1.0 if g in PLANNER_GROUPS else 0.25
+    d1 = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), full.params[g], s0.params[g])
+    dq = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), quarter.params[g],
+                      s0.params[g])
+    n1, nq = optax.tree.norm(d1), optax.tree.norm(dq)
+    assert float(n1) > 0, g
+    np.testing.assert_allclose(float(nq), f * float(n1), rtol=1e-4, err_msg=g)
+  for a, b in zip(jax.tree.leaves(full.opt_state), jax.tree.leaves(quarter.opt_state)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-12)
 
 
 def test_future_at_invalid_steps_reaches_neither_the_loss_nor_the_denoiser(tiny, pretrain_value):
