@@ -263,8 +263,9 @@ def get_train_config() -> ml_collections.ConfigDict:
   t.planner_grad_to_ev = True
   # The factor on the planner's gradient where it reaches the predictor (on the paths the two
   # flags above leave open; 1: the paper). The control MLP and cost weights get it in full. A
-  # tenth since 2026-12-24: the joint losses' gradient is 40-200x the pre-training's (clipped
-  # at 5), and in full it takes back what the pre-training gained (configs/synthetic.py)
+  # tenth since 2026-12-24: the joint losses' gradient norm is 40-200 against the
+  # pre-training's 0.9 (clipped at 5), and in full it takes back what the pre-training gained
+  # (configs/synthetic.py)
   t.planner_grad_scale = 0.1
   # Learn the planner's cost weights (the paper). False trains with constant weights
   # (planner.default_weights and fixed_weights): the Table V "no learnable cost function" model.
