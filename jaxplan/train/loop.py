@@ -202,7 +202,8 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
 
   steps = {s: jax.jit(make_train_step(model, tx, s, dict(config.train.loss_weights),
                                       config.train.cost_scale, config.train.ema_decay,
-                                      float(config.train.joint_predictor_lr_scale),
+                                      predictor_lr_scale=float(
+                                          config.train.joint_predictor_lr_scale),
                                       **joint_options(config)),
                       donate_argnums=0) for s in ('pretrain', 'joint')}
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps,
