@@ -444,6 +444,17 @@ LEVERS.update({
                                      {**PRE11K, 'train.joint_learning_rate': 1e-3,
                                       'train.joint_predictor_lr_scale': 0.3}),
 })
+# the diffusion steps the denoiser trains at: of the K = 100 only ddim_steps (3 in
+# configs/default.py, 5 in configs/synthetic.py) are ever queried by the samples, and the joint
+# stage's single step is the first of them (2026-12-24, later)
+LEVERS.update({
+    'joint_sss1': ('every training sample\'s diffusion step drawn from the DDIM sampler\'s '
+                   '(predictor.sampler_step_share 1), then the config\'s joint stage',
+                   {'joint': True, 'predictor.sampler_step_share': 1.0}),
+    'joint_sss0.5': ('half the training samples\' diffusion steps drawn from the DDIM sampler\'s, '
+                     'the rest uniform (predictor.sampler_step_share 0.5), then the config\'s '
+                     'joint stage', {'joint': True, 'predictor.sampler_step_share': 0.5}),
+})
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
@@ -514,7 +525,7 @@ def validation_at(workdir: str, step: int) -> dict:
 ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection', 'sample_space', 'state_scale',
     'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
-    'mean_head_weight', 'cond_dropout', 'guidance')) + (
+    'mean_head_weight', 'cond_dropout', 'guidance', 'sampler_step_share')) + (
         'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps',
         'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
 

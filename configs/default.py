@@ -146,6 +146,10 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # noise draws (diffusion step and noise) per encoded scene in the DDPM loss, averaged: n
   # denoiser passes and one encoder pass per scene (1: the paper)
   p.noise_draws = 1
+  # the share of training samples whose diffusion step is one of the DDIM sampler's (ddim_steps
+  # of the diffusion_steps) rather than uniform over all (0: the paper); eval.ddim_steps must
+  # then equal ddim_steps
+  p.sampler_step_share = 0.0
   # (m, m/s) the encoder's input positions and velocities are divided by ((1, 1): raw, the
   # paper)
   p.input_scale = (1.0, 1.0)

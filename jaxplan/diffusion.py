@@ -77,8 +77,22 @@ def min_snr_weights(schedule: Schedule, gamma: float = 5.0):
   return w / jnp.mean(w)
 
 
+def draw_steps(key, n: int, num_steps: int, focus_steps=None, focus_share: float = 0.0):
+  """The diffusion steps k [n] int32 of n training samples: uniform over 0..num_steps-1 (the
+  paper), except that with probability focus_share a sample's k is drawn uniformly from
+  focus_steps (static ints, e.g. `ddim_timesteps`: the steps a sampler queries) instead. At
+  focus_share 0 (or focus_steps None) it is exactly the uniform draw of `key`."""
+  k = jax.random.randint(key, (n,), 0, num_steps)
+  if focus_steps is None or not focus_share > 0:
+    return k
+  focus = jnp.asarray(np.asarray(focus_steps), jnp.int32)
+  pick_key, which_key = jax.random.split(jax.random.fold_in(key, 1))
+  pick = jax.random.bernoulli(pick_key, focus_share, (n,))
+  return jnp.where(pick, focus[jax.random.randint(which_key, (n,), 0, focus.shape[0])], k)
+
+
 def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulative_axis=None,
-              step_weights=None):
+              step_weights=None, focus_steps=None, focus_share: float = 0.0):
   """x0-parameterised denoising loss: mean over valid entries of w_k (denoise(x_k, k) - x0)^2.
 
   denoise_fn(x_k [B, ...], k [B]) -> x0_hat [B, ...]; mask broadcastable to x0 (1 = counts).
@@ -90,10 +104,11 @@ def ddpm_loss(denoise_fn: Callable, schedule: Schedule, x0, mask, key, cumulativ
   loss, as it does in the integrated trajectory. The minimiser (the conditional mean of x0) is
   the same; what changes is which errors a finite network and training budget reduce first.
   step_weights: None (w_k = 1) or [K] weights per diffusion step (e.g. `min_snr_weights`).
+  focus_steps, focus_share: where the diffusion steps are drawn (`draw_steps`; default: uniform).
   Returns (loss, x0_hat).
   """
   k_key, n_key = jax.random.split(key)
-  k = jax.random.randint(k_key, (x0.shape[0],), 0, schedule.num_steps)
+  k = draw_steps(k_key, x0.shape[0], schedule.num_steps, focus_steps, focus_share)
   noise = jax.random.normal(n_key, x0.shape, x0.dtype)
   x0_hat = denoise_fn(q_sample(schedule, x0, k, noise), k)
   weights = (None if step_weights is None

@@ -95,6 +95,13 @@ class PredictorConfig:
   # and one encoder pass, and the gradient's variance over the diffusion step drops; 1: the
   # paper (as MAR's diffusion batch multiplier, Li et al. 2024; not in the paper)
   noise_draws: int = 1
+  # The share of training samples whose diffusion step is drawn from the steps the DDIM sampler
+  # queries (diffusion.ddim_timesteps(diffusion_steps, ddim_steps): 99, 79, 59, 39, 19 at 100
+  # and 5) instead of uniformly from all of them (0: the paper). With ddim_steps of them used at
+  # test, the uniform draw spends (K - n) / K of the denoiser's training on steps no sample
+  # visits; validation and evaluation must then sample at the same ddim_steps (config_check).
+  # Not in the paper
+  sampler_step_share: float = 0.0
   # (m, m/s) the encoder divides positions and velocities by (agents' histories, lane and
   # crosswalk points, speed limits) before its first layers; (1, 1): raw metres and m/s, the
   # paper. Raw EV-frame positions reach 50-100 m, so the motion LSTM's gates start saturated;
@@ -201,6 +208,9 @@ class PredictorConfig:
     if not (isinstance(out.noise_draws, int) and out.noise_draws >= 1):
       raise ValueError(f'predictor config: noise_draws must be an integer >= 1, got '
                        f'{out.noise_draws!r}')
+    if not 0 <= out.sampler_step_share <= 1:
+      raise ValueError(f'predictor config: sampler_step_share must be in [0, 1], got '
+                       f'{out.sampler_step_share}')
     if not out.temperature >= 0:
       raise ValueError(f'predictor config: temperature must be >= 0, got {out.temperature}')
     if not 0 <= out.cond_dropout < 1:
@@ -422,9 +432,13 @@ class Predictor(PlanningHeads):
       fit = diffusion.masked_square_error(enc.x0_mean - x0, mask[..., None], axis)
       metrics['mean_head_loss'] = fit
       x0 = (x0 - jax.lax.stop_gradient(enc.x0_mean)) * mask[..., None]
+    focus = (diffusion.ddim_timesteps(self.cfg.diffusion_steps, self.cfg.ddim_steps)
+             if self.cfg.sampler_step_share > 0 else None)
     one = lambda kk: diffusion.ddpm_loss(lambda x, k: self.denoise(params, enc, x, k),
                                          self.schedule, x0, mask[..., None], kk,
-                                         cumulative_axis=axis, step_weights=weights)[0]
+                                         cumulative_axis=axis, step_weights=weights,
+                                         focus_steps=focus,
+                                         focus_share=self.cfg.sampler_step_share)[0]
     if self.cfg.noise_draws == 1:
       loss = one(key)
     else:                    # n draws of (k, noise) against one encoding: their mean

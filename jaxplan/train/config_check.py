@@ -113,6 +113,11 @@ def check_config(config, num_devices: int = None):
   _need(cl.get('gifs', 0) >= 0, 'eval.closed_loop.gifs', 'must be >= 0', cl.get('gifs'))
   _need(e.num_samples >= 1, 'eval.num_samples', 'must be >= 1', e.num_samples)
   _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
+  share = config.predictor.get('sampler_step_share', 0.0)
+  _need(not share > 0 or e.ddim_steps == config.predictor.ddim_steps, 'eval.ddim_steps',
+        f'must equal predictor.ddim_steps ({config.predictor.ddim_steps}) with '
+        f'predictor.sampler_step_share {share}: training favours those DDIM steps',
+        e.ddim_steps)
   _need(e.get('true_draws', 0) == 0 or e.true_draws >= 2, 'eval.true_draws',
         'must be 0 (off) or >= 2', e.get('true_draws', 0))
   from jaxplan.data.redraws import ROUTES

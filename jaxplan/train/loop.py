@@ -88,7 +88,7 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'train.joint_batch_size': 0, 'predictor.cond_dropout': 0.0,
                    'predictor.guidance': 0.0, 'train.joint_learning_rate': 0.0,
                    'train.joint_warmup_steps': 0, 'train.planner_grad_scale': 1.0,
-                   'train.joint_predictor_lr_scale': 1.0}
+                   'train.joint_predictor_lr_scale': 1.0, 'predictor.sampler_step_share': 0.0}
 
 
 def _flat(d, prefix=''):
@@ -113,8 +113,10 @@ def check_workdir_config(config, workdir: str):
   with open(path) as f:
     old = {**legacy, **_flat(json.load(f))}
   new = {**legacy, **_flat(json.loads(config.to_json()))}
+  # with predictor.sampler_step_share > 0 the training favours predictor.ddim_steps' steps
+  trains = set() if not new.get('predictor.sampler_step_share', 0) else {'predictor.ddim_steps'}
   relevant = lambda k: (any(k == p or k.startswith(p + '.') for p in SHAPE_KEYS)
-                        and k not in SAMPLING_KEYS)
+                        and (k not in SAMPLING_KEYS or k in trains))
   diff = sorted(k for k in set(old) | set(new) if relevant(k) and old.get(k) != new.get(k))
   if diff:
     raise ConfigError(f'{workdir} holds a run with another config: '
