@@ -165,3 +165,42 @@ def test_min_snr_weights_cap_the_snr_and_weigh_the_loss_per_step():
   p.loss_weighting = 'snr'
   with pytest.raises(ValueError, match="loss_weighting must be one of .* got 'snr'"):
     PredictorConfig.from_config(p)
+
+
+def test_draw_steps_favours_the_samplers_steps_by_its_share():
+  """share 0 is the uniform draw itself (same key, same steps); share 1 draws only the DDIM
+  sampler's steps, each about equally often; share 0.5 lands on them with probability
+  0.5 + 0.5 n / K. Bounds: 6 binomial standard deviations of N draws."""
+  n_train, n = 100, 5
+  focus = diffusion.ddim_timesteps(n_train, n)
+  key = jax.random.PRNGKey(7)
+  big = 20000
+  uniform = np.asarray(jax.random.randint(key, (big,), 0, n_train))
+  np.testing.assert_array_equal(np.asarray(diffusion.draw_steps(key, big, n_train)), uniform)
+  np.testing.assert_array_equal(
+      np.asarray(diffusion.draw_steps(key, big, n_train, focus, 0.0)), uniform)
+  only = np.asarray(diffusion.draw_steps(key, big, n_train, focus, 1.0))
+  assert set(np.unique(only)) == set(focus.tolist())
+  freq = np.bincount(only, minlength=n_train)[focus] / big
+  assert np.all(np.abs(freq - 1 / n) < 6 * np.sqrt((1 / n) * (1 - 1 / n) / big)), freq
+  half = np.asarray(diffusion.draw_steps(key, big, n_train, focus, 0.5))
+  assert half.min() >= 0 and half.max() < n_train
+  p = 0.5 + 0.5 * n / n_train
+  assert abs(np.isin(half, focus).mean() - p) < 6 * np.sqrt(p * (1 - p) / big)
+  # the DDPM loss queries the denoiser at the drawn steps
+  sched = diffusion.cosine_schedule(n_train)
+  x0 = jnp.zeros((64, 3, 2))
+  seen = []
+
+  def record(x, k):
+    seen.append(np.asarray(k))
+    return x
+  diffusion.ddpm_loss(record, sched, x0, jnp.ones((64, 3, 1)), key, focus_steps=focus,
+                      focus_share=1.0)
+  assert set(seen[0].tolist()) <= set(focus.tolist())
+  from configs import default
+  from jaxplan.nn.predictor import PredictorConfig
+  p = default.get_predictor_config()
+  p.sampler_step_share = -0.5
+  with pytest.raises(ValueError, match='sampler_step_share must be in'):
+    PredictorConfig.from_config(p)

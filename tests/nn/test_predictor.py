@@ -6,6 +6,7 @@ import numpy as np
 import optax
 import pytest
 
+from jaxplan import diffusion
 from jaxplan.batch import collate
 from jaxplan.ctrv import ctrv
 from jaxplan.data.features import FeatureConfig, make_samples
@@ -331,6 +332,29 @@ def test_noise_draws_average_the_loss_of_their_keys(batch, nets, jitted):
   p.noise_draws = 0
   with pytest.raises(ValueError, match='noise_draws must be an integer >= 1, got 0'):
     PredictorConfig.from_config(p)
+
+
+def test_sampler_step_share_trains_at_the_ddim_steps(batch, nets, jitted, monkeypatch):
+  """predictor.sampler_step_share 1: the DDPM loss queries the denoiser only at the steps the
+  DDIM sampler of predictor.ddim_steps visits (0: at others too)."""
+  net, params = nets['graph']
+  enc = jitted['graph']['encode'](params, batch)
+  seen = []
+  denoise = type(net).denoise
+
+  def recording(self, params, enc, x_k, k):
+    jax.debug.callback(lambda k: seen.append(np.asarray(k)), k)
+    return denoise(self, params, enc, x_k, k)
+  monkeypatch.setattr(type(net), 'denoise', recording)
+  steps = set(diffusion.ddim_timesteps(net.cfg.diffusion_steps, net.cfg.ddim_steps).tolist())
+  for share in (1.0, 0.0):
+    focused = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, sampler_step_share=share))
+    loss = jax.jit(focused.predictor_loss)
+    for i in range(8):
+      jax.block_until_ready(loss(params, enc, batch, jax.random.key(i))[0])
+    drawn = set(np.concatenate(seen).tolist())
+    assert (drawn <= steps) == (share == 1.0), (share, drawn, steps)
+    seen.clear()
 
 
 @pytest.fixture(scope='module')

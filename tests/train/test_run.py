@@ -199,7 +199,8 @@ def test_config_errors_name_the_key(tiny):
                           ('train.joint_warmup_steps', -1, 'train.joint_warmup_steps'),
                           ('train.planner_grad_scale', 1.5, 'train.planner_grad_scale'),
                           ('train.joint_predictor_lr_scale', -0.1,
-                           'train.joint_predictor_lr_scale')):
+                           'train.joint_predictor_lr_scale'),
+                          ('predictor.sampler_step_share', 1.5, 'sampler_step_share')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
@@ -211,6 +212,12 @@ def test_config_errors_name_the_key(tiny):
   c.input.risk_ps = (0.3, 1.2)
   with pytest.raises(ConfigError, match='input.risk_ps'):
     check_config(c, num_devices=1)
+  c = default.get_config()              # training favours the DDIM steps validation must use
+  c.predictor.sampler_step_share, c.eval.ddim_steps = 0.5, c.predictor.ddim_steps + 2
+  with pytest.raises(ConfigError, match='eval.ddim_steps: must equal predictor.ddim_steps'):
+    check_config(c, num_devices=1)
+  c.eval.ddim_steps = c.predictor.ddim_steps
+  check_config(c, num_devices=1)
   c = default.get_config()
   c.batch_size = 6
   with pytest.raises(ConfigError, match='divisible by the 4 devices'):
@@ -243,3 +250,15 @@ def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
     check_workdir_config(cfg, str(tmp_path))
   with pytest.raises(ConfigError, match='predictor.loss_space'):
     load_trained(cfg, str(tmp_path), source=None)               # before any checkpoint is read
+  # predictor.ddim_steps is a sampling key, unless the training favours its DDIM steps
+  for share, refused in ((0.0, False), (0.5, True)):
+    run = copy.deepcopy(cfg)
+    run.predictor.sampler_step_share = share
+    (tmp_path / 'config.json').write_text(run.to_json())
+    other = copy.deepcopy(run)
+    other.predictor.ddim_steps = run.predictor.ddim_steps + 1
+    if refused:
+      with pytest.raises(ConfigError, match='config.predictor.ddim_steps'):
+        check_workdir_config(other, str(tmp_path))
+    else:
+      check_workdir_config(other, str(tmp_path))
