@@ -101,11 +101,13 @@ def _flat(d, prefix=''):
   return out
 
 
-def check_workdir_config(config, workdir: str):
+def check_workdir_config(config, workdir: str, training: bool = False):
   """Raises ConfigError naming every shape-relevant key (SHAPE_KEYS) whose value differs from the
   config.json a previous run left in `workdir` (training, and evaluation: `load_trained`); other
   keys (train.num_steps, logging, eval, how the predictor is sampled) may change when a run is
-  continued or evaluated. A key either config lacks counts as its LEGACY_DEFAULTS value."""
+  continued or evaluated. A key either config lacks counts as its LEGACY_DEFAULTS value.
+  training: the check of a run that goes on training there (predictor.ddim_steps then counts
+  when predictor.sampler_step_share > 0)."""
   path = os.path.join(workdir, 'config.json')
   if not os.path.exists(path):
     return
@@ -113,8 +115,10 @@ def check_workdir_config(config, workdir: str):
   with open(path) as f:
     old = {**legacy, **_flat(json.load(f))}
   new = {**legacy, **_flat(json.loads(config.to_json()))}
-  # with predictor.sampler_step_share > 0 the training favours predictor.ddim_steps' steps
-  trains = set() if not new.get('predictor.sampler_step_share', 0) else {'predictor.ddim_steps'}
+  # a training run with predictor.sampler_step_share > 0 trains at predictor.ddim_steps' steps:
+  # it continues only with those (an evaluation may sample at others)
+  trains = ({'predictor.ddim_steps'} if training and new.get('predictor.sampler_step_share', 0)
+            else set())
   relevant = lambda k: (any(k == p or k.startswith(p + '.') for p in SHAPE_KEYS)
                         and (k not in SAMPLING_KEYS or k in trains))
   diff = sorted(k for k in set(old) | set(new) if relevant(k) and old.get(k) != new.get(k))
@@ -164,7 +168,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
   """
   check_config(config)
   lead = jax.process_index() == 0
-  check_workdir_config(config, workdir)        # before anything is written
+  check_workdir_config(config, workdir, training=True)   # before anything is written
   mesh = sharding.make_mesh()
   train_src = pipeline.make_source(config, 'train', progress=progress and lead)
   val_src = pipeline.make_source(config, 'val', progress=progress and lead)

@@ -250,15 +250,17 @@ def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
     check_workdir_config(cfg, str(tmp_path))
   with pytest.raises(ConfigError, match='predictor.loss_space'):
     load_trained(cfg, str(tmp_path), source=None)               # before any checkpoint is read
-  # predictor.ddim_steps is a sampling key, unless the training favours its DDIM steps
-  for share, refused in ((0.0, False), (0.5, True)):
+  # predictor.ddim_steps is a sampling key, except for training on with sampler_step_share > 0
+  # (it trains at those DDIM steps); an evaluation may sample at others
+  for share in (0.0, 0.5):
     run = copy.deepcopy(cfg)
     run.predictor.sampler_step_share = share
     (tmp_path / 'config.json').write_text(run.to_json())
     other = copy.deepcopy(run)
     other.predictor.ddim_steps = run.predictor.ddim_steps + 1
-    if refused:
+    check_workdir_config(other, str(tmp_path))
+    if share:
       with pytest.raises(ConfigError, match='config.predictor.ddim_steps'):
-        check_workdir_config(other, str(tmp_path))
+        check_workdir_config(other, str(tmp_path), training=True)
     else:
-      check_workdir_config(other, str(tmp_path))
+      check_workdir_config(other, str(tmp_path), training=True)
