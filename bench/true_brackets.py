@@ -26,10 +26,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from bench.common import header, table, write  # noqa: E402  (first: the XLA flags)
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.true_distribution import _rows, _scored  # noqa: E402
+from bench.true_distribution import _rows, cells, score_halves  # noqa: E402
 from configs import synthetic as synthetic_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.eval import distribution as D  # noqa: E402
@@ -45,15 +44,6 @@ def joined(samples, truth, half: int):
   return truth._replace(future=both('future'), future_valid=both('future_valid'))
 
 
-def halves_fn(half: int):
-  """fn(batch, draws, valid, key) for `_rows`: draws[:, :half] as the samples, the rest as the
-  truth, scored as validation scores the model (`_scored`)."""
-  @jax.jit
-  def fn(batch, draws, valid, key):
-    return _scored(draws[:, :half], draws[:, half:], valid[:, half:], batch)
-  return fn
-
-
 def bracket_rows(config, src, kinds=redraws_lib.ROUTES):
   """{(samples kind, truth kind): confidence dict} over the config's true-draw windows
   (eval.true_draws per window and kind): the first half of the samples kind's draws against
@@ -64,8 +54,8 @@ def bracket_rows(config, src, kinds=redraws_lib.ROUTES):
     if not np.array_equal(r.index, first.index):
       raise ValueError(f'true draws {k!r}: their windows differ from the {kinds[0]!r} ones')
   half = config.eval.true_draws // 2
-  fn = halves_fn(half)
-  return {(samples, truth): _rows({'x': fn}, src, joined(red[samples], red[truth], half),
+  return {(samples, truth): _rows({'x': score_halves}, src,
+                                  joined(red[samples], red[truth], half),
                                   config.eval.batch_size)['x']
           for truth in kinds for samples in kinds}
 
@@ -87,11 +77,7 @@ def main():
   cols = ['samples', 'truth'] + [t for t, _, _ in D.TABLE] + ['windows']
   body = []
   for (samples, truth), ci in rows.items():
-    cells = []
-    for _, k, scale in D.TABLE:
-      mean, h, _ = ci[k]
-      cells.append(f'{mean * scale:.2f}' + ('' if h != h else f' ± {h * scale:.2f}'))
-    body.append([f'{half} {NAMES[samples]} draws', f'{half} {NAMES[truth]} draws'] + cells
+    body.append([f'{half} {NAMES[samples]} draws', f'{half} {NAMES[truth]} draws'] + cells(ci)
                 + [ci['energy_score'][2]])
   write(args.out, header('The true draws of one kind as predictions of another')
         + f'{len(rows)} pairs of (samples, truth) kinds on the first window of '

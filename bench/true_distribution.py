@@ -59,6 +59,23 @@ def _scored(states, draws, draws_valid, batch):
   return res
 
 
+@jax.jit
+def score_halves(batch, draws, valid, key):
+  """The first half of the true draws as the samples, the other half as the truth (`_rows`'
+  fn): the reference the truth sets for any predictor, up to J / 2 draws."""
+  half = draws.shape[1] // 2
+  return _scored(draws[:, :half], draws[:, half:], valid[:, half:], batch)
+
+
+def cells(ci) -> list:
+  """The D.TABLE cells of one `_rows` entry: 'mean ± half-width' in the table's units."""
+  out = []
+  for _, k, scale in D.TABLE:
+    mean, half, _ = ci[k]
+    out.append(f'{mean * scale:.2f}' + ('' if half != half else f' ± {half * scale:.2f}'))
+  return out
+
+
 def log_floors(src, red, m: int) -> dict:
   """name -> (minADE, minFDE, windows) of one true draw and of the best of m draws against
   the logged future of the same windows."""
@@ -118,15 +135,10 @@ def main():
   def one_draw(batch, draws, valid, key):        # draw 0 predicts, draws 1.. are the truth
     return _scored(draws[:, :1], draws[:, 1:], valid[:, 1:], batch)
 
-  @jax.jit
-  def true_draws(batch, draws, valid, key):      # disjoint halves: samples vs truth
-    half = draws.shape[1] // 2
-    return _scored(draws[:, :half], draws[:, half:], valid[:, half:], batch)
-
   rows = _rows({f'ours (M = {e.num_samples} DDIM samples)': ours, 'CTRV (M = 1)': ctrv,
                 'one true draw (M = 1)': one_draw,
                 f'{args.draws // 2} true draws (vs the other {args.draws - args.draws // 2})':
-                true_draws}, src, red, e.batch_size)
+                score_halves}, src, red, e.batch_size)
   floors = log_floors(src, red, e.num_samples)
   commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT, capture_output=True,
                           text=True).stdout.strip()
@@ -151,11 +163,7 @@ def main():
            '| predictor | ' + ' | '.join(t for t, _, _ in D.TABLE) + ' | windows |',
            '|---|' + '---|' * (len(D.TABLE) + 1)]
   for name, ci in rows.items():
-    cells = []
-    for _, k, scale in D.TABLE:
-      mean, half, _ = ci[k]
-      cells.append(f'{mean * scale:.2f}' + ('' if half != half else f' ± {half * scale:.2f}'))
-    lines.append(f'| {name} | ' + ' | '.join(cells) + f' | {ci["energy_score"][2]} |')
+    lines.append(f'| {name} | ' + ' | '.join(cells(ci)) + f' | {ci["energy_score"][2]} |')
   lines += ['', 'The true draws as predictions of the log (joint minADE / minFDE over the '
             'surrounding agents, as the open-loop tables score a predictor):', '',
             '| predictor | minADE m | minFDE m | windows |', '|---|---|---|---|']

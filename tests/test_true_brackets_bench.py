@@ -3,7 +3,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from bench.true_brackets import halves_fn, joined
+from bench.true_brackets import joined
+from bench.true_distribution import score_halves
 from jaxplan.data.redraws import Redraws
 
 
@@ -28,7 +29,7 @@ def test_the_samples_first_half_is_scored_against_the_truths_second_half():
   samples = _red(np.concatenate([x, far], 1))
   truth = _red(np.concatenate([far, x], 1))
   batch = _Batch(jnp.ones((1, 3, 2), bool))
-  fn = halves_fn(2)
+  fn = score_halves
   red = joined(samples, truth, 2)
   np.testing.assert_array_equal(red.future[:, :2], x)
   np.testing.assert_array_equal(red.future[:, 2:], x)
