@@ -454,6 +454,14 @@ LEVERS.update({
     'joint_sss0.5': ('half the training samples\' diffusion steps drawn from the DDIM sampler\'s, '
                      'the rest uniform (predictor.sampler_step_share 0.5), then the config\'s '
                      'joint stage', {'joint': True, 'predictor.sampler_step_share': 0.5}),
+    # more (window, noise) pairs per update at the config's training time: 4 draws of (k, noise)
+    # per encoded window make a pre-training step 1.52x and a joint step 1.23x as long (the
+    # encoder runs once; scratch timing of the batch-16 steps, 2026-12-24), so 6800 pre-training
+    # steps instead of 11000 fill the same minutes
+    'joint_noise4_eq': ('4 noise draws per encoded window in the DDPM loss '
+                        '(predictor.noise_draws 4) in the config\'s training time: 6800 + 2000 '
+                        'steps', {'joint': True, 'predictor.noise_draws': 4,
+                                  'train.pretrain_steps': 6800, 'train.num_steps': 8800}),
 })
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
