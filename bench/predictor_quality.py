@@ -462,6 +462,12 @@ LEVERS.update({
                         '(predictor.noise_draws 4) in the config\'s training time: 6800 + 2000 '
                         'steps', {'joint': True, 'predictor.noise_draws': 4,
                                   'train.pretrain_steps': 6800, 'train.num_steps': 8800}),
+    # 8 draws: a step about 2.2x / 1.54x as long (extrapolated from 1, 2 and 4 draws: about 15 /
+    # 9 ms per extra draw), so 4300 pre-training steps
+    'joint_noise8_eq': ('8 noise draws per encoded window in the DDPM loss '
+                        '(predictor.noise_draws 8) in about the config\'s training time: 4300 + '
+                        '2000 steps', {'joint': True, 'predictor.noise_draws': 8,
+                                       'train.pretrain_steps': 4300, 'train.num_steps': 6300}),
 })
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
