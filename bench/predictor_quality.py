@@ -469,6 +469,13 @@ LEVERS.update({
                         '2000 steps', {'joint': True, 'predictor.noise_draws': 8,
                                        'train.pretrain_steps': 4300, 'train.num_steps': 6300}),
 })
+# configs/synthetic.py as it was from 2026-12-24 until 4 noise draws (11000 + 2000 steps, one
+# draw): every lever above but the noise-draw ones ran on it, and keeps it at size 'full' (under
+# the older pins, which name their own steps)
+SYNTHETIC_UNTIL_NOISE4 = {'predictor.noise_draws': 1, 'train.pretrain_steps': 11000,
+                          'train.num_steps': 13000}
+PINNED = {lever: {**SYNTHETIC_UNTIL_NOISE4, **PINNED.get(lever, {})} for lever in LEVERS
+          if lever not in ('joint_noise4_eq', 'joint_noise8_eq')}
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
 # against the draws that keep the hidden junction choices (true_*), then against those that draw

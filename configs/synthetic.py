@@ -84,8 +84,18 @@ def get_config(size: str = 'full'):
   # minFDE 1.20 +- 0.14 / 2.95 +- 0.36 m (0.46x / 0.40x CTRV), -0.05 / -0.11 m against the old
   # joint stage from the same pre-training and -0.11 / -0.25 m against the old config, better
   # in every seed; diversity ratio 1.23 (r) / 0.78 (d)
-  c.train.num_steps = 13000
-  c.train.pretrain_steps = 11000
+  # Since 2026-12-24 (latest): 4 draws of (diffusion step, noise) per encoded window in the DDPM
+  # loss (predictor.noise_draws; not the paper's, which draws one). The encoder runs once per
+  # window, so a pre-training step takes 1.52x and a joint step 1.23x as long, and 6800 + 2000
+  # steps fill the 11000 + 2000 steps' minutes: 4x the (window, noise) pairs per update for
+  # 0.62x the updates. On 3 seeds: minADE / minFDE 1.13 +- 0.05 / 2.71 +- 0.12 m (0.43x / 0.37x
+  # CTRV) against 1.20 / 2.95, better in every seed; precision and coverage up by 0.02 against
+  # both brackets; the plan's collision rate with the logged agents 7.8 vs 5.3 %, worse in every
+  # seed (bench/results/predictor_quality.md, first section). 8 draws in the same minutes
+  # (4300 + 2000 steps) fell between the two on seed 0
+  c.predictor.noise_draws = 4
+  c.train.num_steps = 8800
+  c.train.pretrain_steps = 6800
   c.train.learning_rate = 1e-3
   c.train.warmup_steps = 200
   c.train.joint_learning_rate = 3e-4

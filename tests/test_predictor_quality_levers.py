@@ -19,9 +19,11 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   EV frame, 2000 + 1000 steps; then the relative-pose encoder in the agent frame, 3000 + 1000,
   then 4000 + 1000, all at batch 32; then batch 16, 8000 + 2000, on 500 scenes, then on 2000
   (each lever that measured one names the same config; every lever defined until 2026-12-24 is
-  pinned to that one, SYNTHETIC_UNTIL_1224); the config as it is now: 11000 + 2000, the joint
-  stage on its own schedule and a tenth of the planner's gradient into the predictor, which is
-  joint_pre11k_jlr3e-4_pg0.1's config."""
+  pinned to that one, SYNTHETIC_UNTIL_1224); then 11000 + 2000, the joint stage on its own
+  schedule and a tenth of the planner's gradient into the predictor, which is
+  joint_pre11k_jlr3e-4_pg0.1's config (every lever but the noise-draw ones keeps it,
+  SYNTHETIC_UNTIL_NOISE4); the config as it is now: that with 4 noise draws and 6800 + 2000,
+  which is joint_noise4_eq's config."""
   import bench.predictor_quality as pq
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
@@ -44,12 +46,21 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
                                                                    3000, 4000)
   old = lever_config('full', 'joint_graph_ev', 0)
   assert (old.predictor.encoder, old.batch_size, old.train.pretrain_steps) == ('graph', 32, 2000)
+  assert now.predictor.noise_draws == 1
+  pg = lever_config('full', 'joint_pre11k_jlr3e-4_pg0.1', 0)   # the config until 4 noise draws
+  assert (pg.predictor.noise_draws, pg.train.pretrain_steps, pg.train.num_steps,
+          pg.train.joint_learning_rate, pg.train.joint_warmup_steps,
+          pg.train.planner_grad_scale) == (1, 11000, 13000, 3e-4, 100, 0.1)
   monkeypatch.setattr(pq, 'PINNED', {})                     # the config as it is now
   current = lever_config('full', 'joint', 0)
-  assert (current.train.pretrain_steps, current.train.num_steps,
+  assert (current.predictor.noise_draws, current.train.pretrain_steps, current.train.num_steps,
           current.train.joint_learning_rate, current.train.joint_warmup_steps,
-          current.train.planner_grad_scale) == (11000, 13000, 3e-4, 100, 0.1)
-  assert lever_config('full', 'joint_pre11k_jlr3e-4_pg0.1', 0).to_dict() == current.to_dict()
+          current.train.planner_grad_scale) == (4, 6800, 8800, 3e-4, 100, 0.1)
+  assert lever_config('full', 'joint_noise4_eq', 0).to_dict() == current.to_dict()
+  with pg.unlocked():
+    pg.predictor.noise_draws, pg.train.pretrain_steps, pg.train.num_steps = 4, 6800, 8800
+    pg.train.eval_every = pg.train.checkpoint_every = 6800   # lever_config's, at the pre-training's end
+  assert pg.to_dict() == current.to_dict()   # the two differ in nothing else
 
 
 def test_the_old_default_joint_stage_is_pinned_at_size_default(monkeypatch):
