@@ -477,7 +477,7 @@ SYNTHETIC_UNTIL_NOISE4 = {'predictor.noise_draws': 1, 'train.pretrain_steps': 11
 PINNED = {lever: {**SYNTHETIC_UNTIL_NOISE4, **PINNED.get(lever, {})} for lever in LEVERS
           if lever not in ('joint_noise4_eq', 'joint_noise8_eq')}
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
-# 2026-12-24 that is joint_pre11k_jlr3e-4_pg0.1's config
+# 2026-12-24 (latest) that is joint_noise4_eq's config
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
