@@ -454,6 +454,14 @@ LEVERS.update({
     'joint_sss0.5': ('half the training samples\' diffusion steps drawn from the DDIM sampler\'s, '
                      'the rest uniform (predictor.sampler_step_share 0.5), then the config\'s '
                      'joint stage', {'joint': True, 'predictor.sampler_step_share': 0.5}),
+})
+# configs/synthetic.py as it was from 2026-12-24 until 4 noise draws (11000 + 2000 steps, one
+# draw): every lever above ran on it, and keeps it at size 'full' (under the older pins, which
+# name their own steps); the noise-draw levers below run on the config as it is
+SYNTHETIC_UNTIL_NOISE4 = {'predictor.noise_draws': 1, 'train.pretrain_steps': 11000,
+                          'train.num_steps': 13000}
+PINNED = {lever: {**SYNTHETIC_UNTIL_NOISE4, **PINNED.get(lever, {})} for lever in LEVERS}
+LEVERS.update({
     # more (window, noise) pairs per update at the config's training time: 4 draws of (k, noise)
     # per encoded window make a pre-training step 1.52x and a joint step 1.23x as long (the
     # encoder runs once; scratch timing of the batch-16 steps, 2026-12-24), so 6800 pre-training
@@ -469,13 +477,6 @@ LEVERS.update({
                         '2000 steps', {'joint': True, 'predictor.noise_draws': 8,
                                        'train.pretrain_steps': 4300, 'train.num_steps': 6300}),
 })
-# configs/synthetic.py as it was from 2026-12-24 until 4 noise draws (11000 + 2000 steps, one
-# draw): every lever above but the noise-draw ones ran on it, and keeps it at size 'full' (under
-# the older pins, which name their own steps)
-SYNTHETIC_UNTIL_NOISE4 = {'predictor.noise_draws': 1, 'train.pretrain_steps': 11000,
-                          'train.num_steps': 13000}
-PINNED = {lever: {**SYNTHETIC_UNTIL_NOISE4, **PINNED.get(lever, {})} for lever in LEVERS
-          if lever not in ('joint_noise4_eq', 'joint_noise8_eq')}
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 (latest) that is joint_noise4_eq's config
 # against the draws that keep the hidden junction choices (true_*), then against those that draw

@@ -59,7 +59,7 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   assert lever_config('full', 'joint_noise4_eq', 0).to_dict() == current.to_dict()
   with pg.unlocked():
     pg.predictor.noise_draws, pg.train.pretrain_steps, pg.train.num_steps = 4, 6800, 8800
-    pg.train.eval_every = pg.train.checkpoint_every = 6800   # lever_config's, at the pre-training's end
+    pg.train.eval_every = pg.train.checkpoint_every = 6800  # lever_config's: the pre-training's end
   assert pg.to_dict() == current.to_dict()   # the two differ in nothing else
 
 
