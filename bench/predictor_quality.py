@@ -479,6 +479,19 @@ LEVERS.update({
 })
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 (latest) that is joint_noise4_eq's config
+# noise draws on configs/default.py (--size default; 2026-12-24, evening): its training is a small
+# part of the main job's minutes (1300 steps of 56-74 ms in about 6 min of data, compiling and
+# validation), and 4 draws make a step 1.29x (pre-training) / 1.23x (joint) as long (scratch
+# timing, alone, batch 16), about 20 s in all: the config's steps, not fewer
+LEVERS.update({
+    'joint_noise4_same_steps': ('4 noise draws per encoded window in the DDPM loss '
+                                '(predictor.noise_draws 4) at the config\'s steps (about 20 s '
+                                'more of training on configs/default.py; --size default)',
+                                {'joint': True, 'predictor.noise_draws': 4}),
+    'joint_noise2_same_steps': ('2 noise draws per encoded window in the DDPM loss '
+                                '(predictor.noise_draws 2) at the config\'s steps (--size '
+                                'default)', {'joint': True, 'predictor.noise_draws': 2}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
