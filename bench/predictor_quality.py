@@ -491,6 +491,15 @@ LEVERS.update({
     'joint_noise2_same_steps': ('2 noise draws per encoded window in the DDPM loss '
                                 '(predictor.noise_draws 2) at the config\'s steps (--size '
                                 'default)', {'joint': True, 'predictor.noise_draws': 2}),
+    # 4 draws gain after pre-training and its joint stage gave it back on seeds 0 and 1: the
+    # predictor's joint rate at 0.3x (the control MLP and the cost weights keep 1e-3), from the
+    # same pre-training
+    'joint_noise4_pred0.3': ('joint_noise4_same_steps with the predictor\'s joint rate at 0.3x '
+                             '(train.joint_predictor_lr_scale; the control MLP and the cost '
+                             'weights at 1e-3), from its pre-training (--size default)',
+                             {'joint': True, 'pretrain_of': 'joint_noise4_same_steps',
+                              'predictor.noise_draws': 4,
+                              'train.joint_predictor_lr_scale': 0.3}),
 })
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
