@@ -479,6 +479,12 @@ LEVERS.update({
 })
 # levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
 # 2026-12-24 (latest) that is joint_noise4_eq's config
+# configs/default.py as it was until 2 noise draws (2026-12-24, evening; one draw, the paper's):
+# every lever above ran on it and keeps it at size 'default' (under the older pins); the
+# noise-draw levers below name their own
+DEFAULT_UNTIL_NOISE2 = {'predictor.noise_draws': 1}
+PINNED_DEFAULT = {lever: {**DEFAULT_UNTIL_NOISE2, **PINNED_DEFAULT.get(lever, {})}
+                  for lever in LEVERS}
 # noise draws on configs/default.py (--size default; 2026-12-24, evening): its training is a small
 # part of the main job's minutes (1300 steps of 56-74 ms in about 6 min of data, compiling and
 # validation), and 4 draws make a step 1.29x (pre-training) / 1.23x (joint) as long (scratch

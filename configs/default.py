@@ -144,8 +144,14 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.loss_weighting = 'uniform'
   p.snr_gamma = 5.0
   # noise draws (diffusion step and noise) per encoded scene in the DDPM loss, averaged: n
-  # denoiser passes and one encoder pass per scene (1: the paper)
-  p.noise_draws = 1
+  # denoiser passes and one encoder pass per scene (1: the paper; configs/womd.py). 2 since
+  # 2026-12-24 (evening), at the same 1000 + 300 steps: a step barely longer (57.6 vs 56.2 ms
+  # pre-training, 76 vs 74 ms joint, alone); on 6 seeds minADE / minFDE 1.68 +- 0.04 / 3.76
+  # +- 0.21 m against one draw's 1.78 / 4.05, better in every seed (-0.10 +- 0.06 / -0.30 +-
+  # 0.15 m), the energy score better against both brackets, plan L2 at 5 s 5.5 vs 7.0 m
+  # (bench/results/predictor_quality.md, first section). 4 draws gained more in pre-training
+  # and gave more of it back in the joint stage (3 seeds)
+  p.noise_draws = 2
   # the share of training samples whose diffusion step is one of the DDIM sampler's (ddim_steps
   # of the diffusion_steps) rather than uniform over all (0: the paper); eval.ddim_steps must
   # then equal ddim_steps

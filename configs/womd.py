@@ -17,7 +17,8 @@ The CPU-scale choices of configs/default.py (per-agent denoiser head, the EV sco
 no planner gradient into the predicted agents, a DDPM term in the joint stage, coarser
 denoiser tokens and memory, the circle-clearance safety term, samples as residuals to CTRV
 scored on the integrated states, the joint stage on a schedule of its own with a tenth of the
-planner's gradient into the predictor) are all reset here to the paper's.
+planner's gradient into the predictor, several noise draws per encoded scene in the DDPM loss)
+are all reset here to the paper's.
 """
 from configs import default
 
@@ -44,6 +45,9 @@ PAPER = {
     # integrated-state loss, no preconditioning)
     'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
     'predictor.precondition': False,
+    # Sec. III: one diffusion step and noise per training sample (the CPU configs: 2 or 4 draws
+    # per encoded scene, predictor.noise_draws)
+    'predictor.noise_draws': 1,
     # Sec. III (DIPP's safety term): the closest agent ahead in the route's Frenet corridor
     'planner.safety': 'frenet',
     # Sec. III: L_pred regresses one single-step sample onto the log
@@ -72,6 +76,7 @@ def paper_predictor(c):
   p.anchor = 'none'             # x0 is the actions themselves, scored per step
   p.loss_space = 'actions'
   p.precondition = False
+  p.noise_draws = 1             # one (diffusion step, noise) per sample in the DDPM loss
 
 
 def paper_training(c):

@@ -82,6 +82,25 @@ def test_the_old_default_joint_stage_is_pinned_at_size_default(monkeypatch):
   assert lever_config('default', 'joint_jlr1e-3_pg0.1', 0).to_dict() == now.to_dict()
 
 
+def test_the_default_config_before_two_noise_draws_is_pinned(monkeypatch):
+  """configs/default.py drew one (diffusion step, noise) per scene until 2026-12-24 (evening):
+  joint_jlr1e-3_pg0.1 (its runs) keeps that at size 'default' (DEFAULT_UNTIL_NOISE2); the
+  config as it is now is joint_noise2_same_steps's, and the two differ in the draws alone."""
+  import bench.predictor_quality as pq
+  old = lever_config('default', 'joint_jlr1e-3_pg0.1', 0)
+  assert old.predictor.noise_draws == 1
+  assert lever_config('default', 'joint', 0).predictor.noise_draws == 1
+  now = lever_config('default', 'joint_noise2_same_steps', 0)
+  monkeypatch.setattr(pq, 'PINNED_DEFAULT', {})
+  current = lever_config('default', 'joint_jlr1e-3_pg0.1', 0)     # the config as it is now
+  assert (current.predictor.noise_draws, current.train.pretrain_steps,
+          current.train.num_steps) == (2, 1000, 1300)
+  assert now.to_dict() == current.to_dict()
+  with old.unlocked():
+    old.predictor.noise_draws = 2
+  assert old.to_dict() == current.to_dict()      # nothing else differs
+
+
 def test_a_run_on_another_generator_is_not_reused(monkeypatch):
   """The run folder's hash covers the synthetic generator's code, not only the config."""
   import bench.predictor_quality as pq
