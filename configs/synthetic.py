@@ -72,8 +72,9 @@ def get_config(size: str = 'full'):
   c.eval.ddim_steps = 5
   # Since 2026-12-24: 11000 + 2000 steps (the relative attention's step got 0.8x as long,
   # bench/results/train_compare.md), and a joint stage that keeps what the longer pre-training
-  # gained (bench/results/predictor_quality.md, first section): on the one cosine (1.1e-4 ->
-  # 5e-5) with the planner's gradient into the predictor in full, it gave the gain back
+  # gained (bench/results/predictor_quality.md, "A joint stage that keeps a longer
+  # pre-training"): on the one cosine (1.1e-4 -> 5e-5) with the planner's gradient into the
+  # predictor in full, it gave the gain back
   # (minADE 1.28 -> 1.31 m on seed 0). The joint losses' gradient norm is 40-200 against the
   # pre-training's 0.9 (clipped at 5), so the DDPM term has little say in the joint updates;
   # with the planner's gradient cut from the predictor it kept its accuracy (1.28 m), without
@@ -84,15 +85,15 @@ def get_config(size: str = 'full'):
   # minFDE 1.20 +- 0.14 / 2.95 +- 0.36 m (0.46x / 0.40x CTRV), -0.05 / -0.11 m against the old
   # joint stage from the same pre-training and -0.11 / -0.25 m against the old config, better
   # in every seed; diversity ratio 1.23 (r) / 0.78 (d)
-  # Since 2026-12-24 (latest): 4 draws of (diffusion step, noise) per encoded window in the DDPM
+  # Since 2026-12-24 (afternoon): 4 draws of (diffusion step, noise) per encoded window in the DDPM
   # loss (predictor.noise_draws; not the paper's, which draws one). The encoder runs once per
   # window, so a pre-training step takes 1.52x and a joint step 1.23x as long, and 6800 + 2000
   # steps fill the 11000 + 2000 steps' minutes: 4x the (window, noise) pairs per update for
   # 0.62x the updates. On 3 seeds: minADE / minFDE 1.13 +- 0.05 / 2.71 +- 0.12 m (0.43x / 0.37x
   # CTRV) against 1.20 / 2.95, better in every seed; precision and coverage up by 0.02 against
   # both brackets; the plan's collision rate with the logged agents 7.8 vs 5.3 %, worse in every
-  # seed (bench/results/predictor_quality.md, first section). 8 draws in the same minutes
-  # (4300 + 2000 steps) fell between the two on seed 0
+  # seed (bench/results/predictor_quality.md, "4 noise draws per encoded window"). 8 draws in
+  # the same minutes (4300 + 2000 steps) fell between the two on seed 0
   c.predictor.noise_draws = 4
   c.train.num_steps = 8800
   c.train.pretrain_steps = 6800
