@@ -506,6 +506,14 @@ LEVERS.update({
                              {'joint': True, 'pretrain_of': 'joint_noise4_same_steps',
                               'predictor.noise_draws': 4,
                               'train.joint_predictor_lr_scale': 0.3}),
+    # the same slower joint predictor on the 2-draw pre-training (the config since 2026-12-24,
+    # evening)
+    'joint_noise2_pred0.3': ('joint_noise2_same_steps (the config) with the predictor\'s joint '
+                             'rate at 0.3x (train.joint_predictor_lr_scale; the control MLP and '
+                             'the cost weights at 1e-3), from its pre-training (--size default)',
+                             {'joint': True, 'pretrain_of': 'joint_noise2_same_steps',
+                              'predictor.noise_draws': 2,
+                              'train.joint_predictor_lr_scale': 0.3}),
 })
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
