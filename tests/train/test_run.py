@@ -244,9 +244,12 @@ def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
   old = copy.deepcopy(cfg)
   with old.unlocked():
     old.predictor.anchor, old.predictor.loss_space = 'none', 'actions'
+    old.predictor.noise_draws = 1                                # (configs/default.py draws 2)
     old.predictor.temperature = 0.5                              # sampling only: allowed
   check_workdir_config(old, str(tmp_path))
   with pytest.raises(ConfigError, match="config.predictor.anchor 'none' there, 'ctrv' now"):
+    check_workdir_config(cfg, str(tmp_path))
+  with pytest.raises(ConfigError, match='config.predictor.noise_draws 1 there, 2 now'):
     check_workdir_config(cfg, str(tmp_path))
   with pytest.raises(ConfigError, match='predictor.loss_space'):
     load_trained(cfg, str(tmp_path), source=None)               # before any checkpoint is read
