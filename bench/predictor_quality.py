@@ -486,9 +486,10 @@ DEFAULT_UNTIL_NOISE2 = {'predictor.noise_draws': 1}
 PINNED_DEFAULT = {lever: {**DEFAULT_UNTIL_NOISE2, **PINNED_DEFAULT.get(lever, {})}
                   for lever in LEVERS}
 # noise draws on configs/default.py (--size default; 2026-12-24, evening): its training is a small
-# part of the main job's minutes (1300 steps of 56-74 ms in about 6 min of data, compiling and
+# part of the main job's minutes (1300 steps of 56-74 ms; the rest is data, compiling and
 # validation), and 4 draws make a step 1.29x (pre-training) / 1.23x (joint) as long (scratch
-# timing, alone, batch 16), about 20 s in all: the config's steps, not fewer
+# timing, alone, batch 16), about 20 s in all: the config's steps, not fewer. Levers added after
+# this block run on configs/default.py as it is at size default: joint_noise2_same_steps's config
 LEVERS.update({
     'joint_noise4_same_steps': ('4 noise draws per encoded window in the DDPM loss '
                                 '(predictor.noise_draws 4) at the config\'s steps (about 20 s '
