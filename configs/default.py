@@ -150,8 +150,9 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # +- 0.21 m against one draw's 1.78 / 4.05, better in every seed (-0.10 +- 0.06 / -0.30 +-
   # 0.15 m), the energy score better against both brackets, plan L2 at 5 s 5.5 vs 7.0 m
   # (bench/results/predictor_quality.md, first section). 4 draws gained more in pre-training
-  # and gave more of it back in the joint stage (3 seeds; level with 2 draws when the joint
-  # stage trains the predictor at 0.3x, which does nothing for 2 draws: 6 seeds)
+  # and gave it back in the joint stage (6 seeds: level with 2 at the end); with the predictor
+  # at 0.3x in the joint stage they end -0.03 +- 0.06 m against 2, which it does not help
+  # (6 seeds each): not adopted
   p.noise_draws = 2
   # the share of training samples whose diffusion step is one of the DDIM sampler's (ddim_steps
   # of the diffusion_steps) rather than uniform over all (0: the paper); eval.ddim_steps must
