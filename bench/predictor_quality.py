@@ -388,13 +388,22 @@ LEVERS = {
                       'predictor', {'joint': True, 'train.loss_weights.prediction': 0.0,
                                     'train.planner_grad_to_ev': False}),
 }
+
+
+def pin_defined(pinned: dict, until: dict) -> dict:
+  """`pinned` (lever -> config values) with `until` (a config as it was) under every lever
+  defined so far: each keeps that config, its older pins winning, so its stored runs stay its own
+  when the config file moves on."""
+  return {lever: {**until, **pinned.get(lever, {})} for lever in LEVERS}
+
+
 # configs/synthetic.py as it was until 2026-12-24 (8000 + 2000 steps, the one cosine through the
 # joint stage, the planner's gradient into the predictor in full): every lever above ran on it,
 # and keeps it (applied before the lever's own values, at size 'full'), so its runs stay its own
 SYNTHETIC_UNTIL_1224 = {'train.pretrain_steps': 8000, 'train.num_steps': 10000,
                         'train.joint_learning_rate': 0.0, 'train.joint_warmup_steps': 0,
                         'train.planner_grad_scale': 1.0}
-PINNED = {lever: SYNTHETIC_UNTIL_1224 for lever in LEVERS}
+PINNED = pin_defined({}, SYNTHETIC_UNTIL_1224)
 # configs/default.py's joint stage (1000 + 300 steps; at 2e-3 peak the one cosine is at
 # 3.6e-4 -> 1e-4 through it) against configs/synthetic.py's since 2026-12-24: --size default,
 # from `joint`'s pre-training at step 1000
@@ -422,7 +431,7 @@ LEVERS.update({
 # size 'default'; since then configs/default.py is joint_jlr1e-3_pg0.1's config
 DEFAULT_UNTIL_1224 = {'train.joint_learning_rate': 0.0, 'train.joint_warmup_steps': 0,
                       'train.planner_grad_scale': 1.0}
-PINNED_DEFAULT = {lever: DEFAULT_UNTIL_1224 for lever in LEVERS}
+PINNED_DEFAULT = pin_defined({}, DEFAULT_UNTIL_1224)
 # configs/synthetic.py as it is (11000 + 2000, the joint stage of 2026-12-24): the peak learning
 # rate x2 was 0.13 m ahead after a 3000-step pre-training and gave it back in the old joint stage
 LEVERS.update({
@@ -460,7 +469,7 @@ LEVERS.update({
 # name their own steps); the noise-draw levers below run on the config as it is
 SYNTHETIC_UNTIL_NOISE4 = {'predictor.noise_draws': 1, 'train.pretrain_steps': 11000,
                           'train.num_steps': 13000}
-PINNED = {lever: {**SYNTHETIC_UNTIL_NOISE4, **PINNED.get(lever, {})} for lever in LEVERS}
+PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_NOISE4)
 LEVERS.update({
     # more (window, noise) pairs per update at the config's training time: 4 draws of (k, noise)
     # per encoded window make a pre-training step 1.52x and a joint step 1.23x as long (the
@@ -483,8 +492,7 @@ LEVERS.update({
 # every lever above ran on it and keeps it at size 'default' (under the older pins); the
 # noise-draw levers below name their own
 DEFAULT_UNTIL_NOISE2 = {'predictor.noise_draws': 1}
-PINNED_DEFAULT = {lever: {**DEFAULT_UNTIL_NOISE2, **PINNED_DEFAULT.get(lever, {})}
-                  for lever in LEVERS}
+PINNED_DEFAULT = pin_defined(PINNED_DEFAULT, DEFAULT_UNTIL_NOISE2)
 # noise draws on configs/default.py (--size default; 2026-12-24, evening): its training is a small
 # part of the main job's minutes (1300 steps of 56-74 ms; the rest is data, compiling and
 # validation), and 4 draws make a step 1.29x (pre-training) / 1.23x (joint) as long (scratch
