@@ -524,6 +524,15 @@ LEVERS.update({
                               'predictor.noise_draws': 2,
                               'train.joint_predictor_lr_scale': 0.3}),
 })
+# configs/synthetic.py's steps were sized on a machine about 2x slower than the one of
+# 2026-12-24 (night): there joint_noise4_eq (the config) trained in 13.9 min alone, half its 30-min
+# budget. Twice the pre-training (about 10 min more there) at the config's joint stage
+LEVERS.update({
+    'joint_noise4_pre13600': ('the config (4 noise draws) with twice its pre-training: 13600 + '
+                              '2000 steps', {'joint': True, 'predictor.noise_draws': 4,
+                                             'train.pretrain_steps': 13600,
+                                             'train.num_steps': 15600}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
