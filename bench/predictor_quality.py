@@ -533,6 +533,22 @@ LEVERS.update({
                                              'train.pretrain_steps': 13600,
                                              'train.num_steps': 15600}),
 })
+# its joint stage took back part of what the longer pre-training gained on seed 0 (minADE 1.10 ->
+# 1.12 m, against 1.22 -> 1.17 at 6800): the predictor's joint rate lower, from the same
+# pre-training (the control MLP and the cost weights keep 3e-4)
+PRE13600 = {'joint': True, 'pretrain_of': 'joint_noise4_pre13600', 'predictor.noise_draws': 4,
+            'train.pretrain_steps': 13600, 'train.num_steps': 15600}
+LEVERS.update({
+    'joint_noise4_pre13600_pred0.3': ('joint_noise4_pre13600 with the predictor\'s joint rate at '
+                                      '0.3x (train.joint_predictor_lr_scale), from its '
+                                      'pre-training',
+                                      {**PRE13600, 'train.joint_predictor_lr_scale': 0.3}),
+    'joint_noise4_pre13600_pred0': ('joint_noise4_pre13600 with the predictor held fixed in the '
+                                    'joint stage (train.joint_predictor_lr_scale 0: the control '
+                                    'MLP and the cost weights learn through its samples), from '
+                                    'its pre-training',
+                                    {**PRE13600, 'train.joint_predictor_lr_scale': 0.0}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
