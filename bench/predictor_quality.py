@@ -486,8 +486,8 @@ LEVERS.update({
                         '2000 steps', {'joint': True, 'predictor.noise_draws': 8,
                                        'train.pretrain_steps': 4300, 'train.num_steps': 6300}),
 })
-# levers added from here on (LEVERS.update) run on configs/synthetic.py as it is; since
-# 2026-12-24 (latest) that is joint_noise4_eq's config
+# levers added from here on (LEVERS.update) ran on configs/synthetic.py as it was then:
+# joint_noise4_eq's config (until 2026-12-24, night: SYNTHETIC_UNTIL_PRE13600 below keeps it)
 # configs/default.py as it was until 2 noise draws (2026-12-24, evening; one draw, the paper's):
 # every lever above ran on it and keeps it at size 'default' (under the older pins); the
 # noise-draw levers below name their own
@@ -524,9 +524,15 @@ LEVERS.update({
                               'predictor.noise_draws': 2,
                               'train.joint_predictor_lr_scale': 0.3}),
 })
+# configs/synthetic.py as it was from 4 noise draws until 2026-12-24 (night): joint_noise4_eq's
+# 6800 + 2000 steps. Every lever above keeps them at size 'full' (under the older pins, which
+# name their own steps); the config as it is now is joint_noise4_pre13600's.
+SYNTHETIC_UNTIL_PRE13600 = {'train.pretrain_steps': 6800, 'train.num_steps': 8800}
+PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_PRE13600)
 # configs/synthetic.py's steps were sized on a machine about 2x slower than the one of
-# 2026-12-24 (night): there joint_noise4_eq (the config) trained in 13.9 min alone, half its 30-min
-# budget. Twice the pre-training (about 10 min more there) at the config's joint stage
+# 2026-12-24 (night): there joint_noise4_eq (the config until then) trained in 13.9 min alone,
+# half its 30-min budget. Twice the pre-training (about 10 min more there) at the config's joint
+# stage; levers added from here on run on configs/synthetic.py as it is: this one's config
 LEVERS.update({
     'joint_noise4_pre13600': ('the config (4 noise draws) with twice its pre-training: 13600 + '
                               '2000 steps', {'joint': True, 'predictor.noise_draws': 4,

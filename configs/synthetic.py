@@ -1,6 +1,8 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
-seeds; about 28-30 minutes per seed on 2 cores, alone, after generating its 2000-scene pool
-once, about 8 min, cached under input.cache_dir):
+seeds; 21-23 minutes per seed alone on the 2-core machine of 2026-12-24 (night) at its usual
+rate, 33 when it ran at 0.65x of it; about twice that on the slower 2-core machine its earlier
+steps were sized on; after generating its 2000-scene pool once, about 8 min, cached under
+input.cache_dir):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
   python train.py --config configs/synthetic.py:smoke --workdir /tmp/s   # tiny, for the tests
@@ -94,9 +96,18 @@ def get_config(size: str = 'full'):
   # both brackets; the plan's collision rate with the logged agents 7.8 vs 5.3 %, worse in every
   # seed (bench/results/predictor_quality.md, "4 noise draws per encoded window"). 8 draws in
   # the same minutes (4300 + 2000 steps) fell between the two on seed 0
+  # Since 2026-12-24 (night): twice the pre-training, 13600 + 2000 steps
+  # (bench/results/predictor_quality.md, "Twice the pre-training"). The 6800 + 2000 steps were
+  # sized on a machine about 2x slower than the one that measured this; there they trained in
+  # 13.9 min alone, these 21.1 / 22.6 / 32.7 min (seed 2 while the machine ran at 0.65x its
+  # usual rate throughout: the 30-min budget holds at that rate only with the old steps). On 3
+  # seeds there: minADE / minFDE 1.07 / 2.57 m (0.41x / 0.36x its CTRV's
+  # 2.60 / 7.24), against the 6800 + 2000 steps' 1.17 / 2.83 m on seed 0 there (1.13 / 2.71 m on
+  # 3 seeds of the slower machine). Its joint stage with the predictor at 0.3x or held fixed
+  # (train.joint_predictor_lr_scale) did no better
   c.predictor.noise_draws = 4
-  c.train.num_steps = 8800
-  c.train.pretrain_steps = 6800
+  c.train.num_steps = 15600
+  c.train.pretrain_steps = 13600
   c.train.learning_rate = 1e-3
   c.train.warmup_steps = 200
   c.train.joint_learning_rate = 3e-4
