@@ -101,10 +101,11 @@ def get_config(size: str = 'full'):
   # sized on a machine about 2x slower than the one that measured this; there they trained in
   # 13.9 min alone, these 21.1 / 22.6 / 32.7 min (seed 2 while the machine ran at 0.65x its
   # usual rate throughout: the 30-min budget holds at that rate only with the old steps). On 3
-  # seeds there: minADE / minFDE 1.07 / 2.57 m (0.41x / 0.36x its CTRV's
+  # seeds there: minADE / minFDE 1.06 / 2.57 m (0.41x / 0.36x its CTRV's
   # 2.60 / 7.24), against the 6800 + 2000 steps' 1.17 / 2.83 m on seed 0 there (1.13 / 2.71 m on
   # 3 seeds of the slower machine). Its joint stage with the predictor at 0.3x or held fixed
-  # (train.joint_predictor_lr_scale) did no better
+  # (train.joint_predictor_lr_scale) did no better at the predictor (held fixed: the plan's L2
+  # at 5 s 0.38 m better, the samples wider than a diversity ratio (r) of 1.3)
   c.predictor.noise_draws = 4
   c.train.num_steps = 15600
   c.train.pretrain_steps = 13600
