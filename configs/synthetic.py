@@ -1,8 +1,8 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
 seeds; 21-23 minutes per seed alone on the 2-core machine of 2026-12-24 (night) at its usual
-rate, 33 when it ran at 0.65x of it; about twice that on the slower 2-core machine its earlier
-steps were sized on; after generating its 2000-scene pool once, about 8 min, cached under
-input.cache_dir):
+rate, 33 when it ran at about 0.6x of it; about twice that on the slower 2-core machine its
+earlier steps were sized on; after generating its 2000-scene pool once, about 8 min, cached
+under input.cache_dir):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
   python train.py --config configs/synthetic.py:smoke --workdir /tmp/s   # tiny, for the tests
@@ -98,10 +98,10 @@ def get_config(size: str = 'full'):
   # the same minutes (4300 + 2000 steps) fell between the two on seed 0
   # Since 2026-12-24 (night): twice the pre-training, 13600 + 2000 steps
   # (bench/results/predictor_quality.md, "Twice the pre-training"). The 6800 + 2000 steps were
-  # sized on a machine about 2x slower than the one that measured this; there they trained in
-  # 13.9 min alone, these 21.1 / 22.6 / 32.7 min (seed 2 while the machine ran at 0.65x its
-  # usual rate throughout: the 30-min budget holds at that rate only with the old steps). On 3
-  # seeds there: minADE / minFDE 1.06 / 2.57 m (0.41x / 0.36x its CTRV's
+  # sized on a machine about 2x slower than the one that measured this; on this one they trained
+  # in 13.9 min alone, and 13600 + 2000 in 21.1 / 22.6 / 32.7 min (seed 2 while the machine ran
+  # at about 0.6x its usual rate throughout: at that rate the 30-min budget holds only for the
+  # old steps). On 3 seeds there: minADE / minFDE 1.06 / 2.57 m (0.41x / 0.36x its CTRV's
   # 2.60 / 7.24), against the 6800 + 2000 steps' 1.17 / 2.83 m on seed 0 there (1.13 / 2.71 m on
   # 3 seeds of the slower machine). Its joint stage with the predictor at 0.3x or held fixed
   # (train.joint_predictor_lr_scale) did no better at the predictor (held fixed: the plan's L2
