@@ -533,17 +533,16 @@ PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_PRE13600)
 # 2026-12-24 (night): there joint_noise4_eq (the config until then) trained in 13.9 min alone,
 # half its 30-min budget. Twice the pre-training (about 10 min more there) at the config's joint
 # stage; levers added from here on run on configs/synthetic.py as it is: this one's config
+PRE13600 = {'joint': True, 'predictor.noise_draws': 4, 'train.pretrain_steps': 13600,
+            'train.num_steps': 15600}
 LEVERS.update({
     'joint_noise4_pre13600': ('the config (4 noise draws) with twice its pre-training: 13600 + '
-                              '2000 steps', {'joint': True, 'predictor.noise_draws': 4,
-                                             'train.pretrain_steps': 13600,
-                                             'train.num_steps': 15600}),
+                              '2000 steps', PRE13600),
 })
 # its joint stage took back part of what the longer pre-training gained on seed 0 (minADE 1.10 ->
 # 1.12 m, against 1.22 -> 1.17 at 6800): the predictor's joint rate lower, from the same
 # pre-training (the control MLP and the cost weights keep 3e-4)
-PRE13600 = {'joint': True, 'pretrain_of': 'joint_noise4_pre13600', 'predictor.noise_draws': 4,
-            'train.pretrain_steps': 13600, 'train.num_steps': 15600}
+PRE13600 = {**PRE13600, 'pretrain_of': 'joint_noise4_pre13600'}
 LEVERS.update({
     'joint_noise4_pre13600_pred0.3': ('joint_noise4_pre13600 with the predictor\'s joint rate at '
                                       '0.3x (train.joint_predictor_lr_scale), from its '

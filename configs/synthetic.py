@@ -102,8 +102,9 @@ def get_config(size: str = 'full'):
   # in 13.9 min alone, and 13600 + 2000 in 21.1 / 22.6 / 32.7 min (seed 2 while the machine ran
   # at about 0.6x its usual rate throughout: at that rate the 30-min budget holds only for the
   # old steps). On 3 seeds there: minADE / minFDE 1.06 / 2.57 m (0.41x / 0.36x its CTRV's
-  # 2.60 / 7.24), against the 6800 + 2000 steps' 1.17 / 2.83 m on seed 0 there (1.13 / 2.71 m on
-  # 3 seeds of the slower machine). Its joint stage with the predictor at 0.3x or held fixed
+  # 2.60 / 7.24), against the 6800 + 2000 steps' 1.18 / 2.84 on the same 3 seeds there: -0.11 /
+  # -0.27 m, better in every seed, but the plan's L2 at 5 s +0.28 m, worse in every seed (1.13 /
+  # 2.71 m on 3 seeds of the slower machine). Its joint stage with the predictor at 0.3x or held fixed
   # (train.joint_predictor_lr_scale) did no better at the predictor (held fixed: the plan's L2
   # at 5 s 0.38 m better, the samples wider than a diversity ratio (r) of 1.3)
   c.predictor.noise_draws = 4
