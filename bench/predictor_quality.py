@@ -630,8 +630,7 @@ ADDED_KEYS = tuple(f'predictor.{k}' for k in (
 def run_hash(cfg) -> str:
   """config_hash without eval.true_draw_routes and planner.test.track_best: which true draws
   validation scores against and which iterate the test-setting planner returns change neither
-  the training nor this bench's prediction metrics (nor does predictor.gat_neighbours, a layout
-  of the same function); a run made before the redrawn kind existed
+  the training nor this bench's prediction metrics; a run made before the redrawn kind existed
   gets its true_redrawn_* metrics from its final checkpoint (`draw_metrics`). Keys of
   ADDED_KEYS at their old value are left out too. The synthetic generator's code
   (synthetic.source_digest) is in: a run on other scenes is never reused."""
@@ -645,11 +644,6 @@ def run_hash(cfg) -> str:
     # where a run keeps checkpoints changes nothing it trains (a resume is exact): hashed at the
     # value the saved runs had, so they stay found
     c.train.checkpoint_every = c.train.num_steps
-    # the lane-graph attention's layout computes the same function (tests/nn/
-    # test_graph_attention.py) in other float32 rounding, as another CPU would: a run made with
-    # the dense layout stands for the sparse one and back
-    if 'gat_neighbours' in c.predictor:
-      del c.predictor['gat_neighbours']
     for key in ADDED_KEYS:
       node, leaf = key.rsplit('.', 1)
       if leaf in c[node] and c[node][leaf] == LEGACY_DEFAULTS[key]:

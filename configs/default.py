@@ -101,11 +101,6 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # lane-graph edge types with the self loop: 5 (the paper's), 6 to read data.conflict_distance's
   # CONFLICT edges
   p.lane_edge_types = 5
-  # the lane-graph attention over each node's first 4 neighbours instead of all node pairs: the
-  # same function, about half its time in a training step (jaxplan/nn/graph_attention.py). The
-  # synthetic lane graph's nodes have at most 4 (successor, predecessor, left, right; every
-  # window of both configs' pools); a node with more is an error naming this key (0: dense)
-  p.gat_neighbours = 4
   p.denoiser_layers = 2
   # 'joint' (the paper: one token per future step holding all agents) or 'factorized' (one
   # token per agent and step, time and agent attention alternating; needs agent_head False)

@@ -65,9 +65,6 @@ def paper_predictor(c):
   p.dim = 256
   p.heads = 8
   p.gat_layers = 3
-  # dense lane-graph attention, any degree (WOMD's junction nodes have 7 neighbours in the
-  # sample of ../shared/data/real; K > 0 is the faster layout where the data's degree is known)
-  p.gat_neighbours = 0
   p.denoiser_layers = 4
   p.ff_mult = 4
   p.memory_stride = 1

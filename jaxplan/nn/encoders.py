@@ -155,11 +155,10 @@ class SceneEncoder(_Common):
   """The directed-lane-graph encoder. __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
 
   def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0),
-               edge_types=NUM_EDGE_TYPES, gat_neighbours=0):
+               edge_types=NUM_EDGE_TYPES):
     self._init_common(dim, heads, rngs, input_scale)
     self.lane_mlp = MLP([5, dim, dim], rngs=rngs)
-    self.gat = GraphAttention(dim, heads, gat_layers, rngs=rngs, num_edge_types=edge_types,
-                              max_neighbours=gat_neighbours)
+    self.gat = GraphAttention(dim, heads, gat_layers, rngs=rngs, num_edge_types=edge_types)
     self.a2l = nnx.MultiHeadAttention(heads, dim, dim, dim, rngs=rngs, decode=False, keep_rngs=False)
 
   def lanes(self, batch):
@@ -209,10 +208,8 @@ def register_encoder(name: str, cls) -> None:
   refuses duplicates. cls(dim, heads, gat_layers, *, rngs) is an nnx.Module whose
   __call__(batch) returns (O [B, A, H, D], agent_mask [B, A]), like SceneEncoder. It gets the
   keyword input_scale (m, m/s: what positions and velocities are divided by) only where
-  predictor.input_scale is not (1, 1), edge_types (the lane graph's edge types, self loop
-  included) only where predictor.lane_edge_types is not 5, and gat_neighbours (the layout of its
-  graph attention: jaxplan/nn/graph_attention.py) only where predictor.gat_neighbours is not 0
-  and its __init__ takes that keyword (an encoder without graph attention need not)."""
+  predictor.input_scale is not (1, 1), and edge_types (the lane graph's edge types, self loop
+  included) only where predictor.lane_edge_types is not 5."""
   if name in ENCODERS:
     raise KeyError(f'encoder {name!r} already registered; known: {sorted(ENCODERS)}')
   ENCODERS[name] = cls

@@ -12,7 +12,6 @@ Inside, the Flax NNX modules are split once (`nnx.split`) into a static graphdef
 state; every function merges them, so jit, vmap and grad see pure functions of `params`.
 """
 import dataclasses
-import inspect
 from typing import Callable, NamedTuple, Optional
 
 import jax
@@ -47,9 +46,6 @@ class PredictorConfig:
   # paper's successor / predecessor / left / right), or 6 to read the CONFLICT edges that
   # data.conflict_distance > 0 adds (jaxplan/data/lane_graph.py; not in the paper)
   lane_edge_types: int = 5
-  # the lane-graph attention's layout, the same function either way: 0 dense over all node pairs
-  # (any degree), K > 0 over each node's first K neighbours (an error where one has more)
-  gat_neighbours: int = 0
   denoiser_layers: int = 2
   # 'joint' (the paper: one token per step holding every agent) or 'factorized' (one token per
   # agent and step, time and agent attention alternating: denoiser.FactorizedDenoiser)
@@ -206,9 +202,6 @@ class PredictorConfig:
     if out.lane_edge_types not in (5, 6):
       raise ValueError(f'predictor config: lane_edge_types must be 5 or 6 (with conflict edges), '
                        f'got {out.lane_edge_types!r}')
-    if not (isinstance(out.gat_neighbours, int) and out.gat_neighbours >= 0):
-      raise ValueError(f'predictor config: gat_neighbours must be an integer >= 0 (0: dense), '
-                       f'got {out.gat_neighbours!r}')
     if len(out.input_scale) != 2 or not all(float(x) > 0 for x in out.input_scale):
       raise ValueError(f'predictor config: input_scale needs 2 positive numbers (m, m/s), got '
                        f'{out.input_scale!r}')
@@ -266,10 +259,7 @@ class PredictorNet(nnx.Module):
              else {'input_scale': tuple(cfg.input_scale)})
     if cfg.lane_edge_types != 5:
       scale['edge_types'] = cfg.lane_edge_types
-    encoder = ENCODERS[cfg.encoder]
-    if cfg.gat_neighbours and 'gat_neighbours' in inspect.signature(encoder).parameters:
-      scale['gat_neighbours'] = cfg.gat_neighbours
-    self.encoder = encoder(cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs, **scale)
+    self.encoder = ENCODERS[cfg.encoder](cfg.dim, cfg.heads, cfg.gat_layers, rngs=rngs, **scale)
     args = (num_agents, horizon, history, cfg.dim, cfg.heads, cfg.denoiser_layers, cfg.ff_mult,
             cfg.memory_stride, cfg.steps_per_token)
     self.denoiser = (FactorizedDenoiser(*args, rngs=rngs) if cfg.denoiser == 'factorized'

@@ -131,9 +131,9 @@ class RelativeSceneEncoder(SceneEncoder):
   __call__(batch) -> (O [B, A, H, D], agent_mask [B, A])."""
 
   def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0),
-               edge_types=NUM_EDGE_TYPES, gat_neighbours=0):
+               edge_types=NUM_EDGE_TYPES):
     super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale,
-                     edge_types=edge_types, gat_neighbours=gat_neighbours)
+                     edge_types=edge_types)
     del self.a2a, self.a2l                # replaced by their relative versions below
     self.agent_rel = MLP([7, dim, dim], rngs=rngs)
     self.lane_rel = MLP([8, dim, dim], rngs=rngs)
@@ -178,9 +178,9 @@ class InteractionEncoder(RelativeSceneEncoder):
   lane_occupancy = False
 
   def __init__(self, dim, heads, gat_layers, *, rngs: nnx.Rngs, input_scale=(1.0, 1.0),
-               edge_types=NUM_EDGE_TYPES, gat_neighbours=0):
+               edge_types=NUM_EDGE_TYPES):
     super().__init__(dim, heads, gat_layers, rngs=rngs, input_scale=input_scale,
-                     edge_types=edge_types, gat_neighbours=gat_neighbours)
+                     edge_types=edge_types)
     self.map_ln = nnx.LayerNorm(dim, rngs=rngs)
     if self.lane_occupancy:
       self.occupancy_rel = MLP([8, dim, dim], rngs=rngs)

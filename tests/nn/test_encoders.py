@@ -82,32 +82,7 @@ def test_an_encoder_without_input_scale_still_builds_at_the_default(batch):
     net, params = init(jax.random.PRNGKey(0), batch, cfg)
     enc = net.encode(params, batch)
     assert np.isfinite(np.asarray(enc.agent_feat)).all()
-    # nor gat_neighbours, a keyword it does not take: it keeps its own (dense) graph attention
-    _, again = init(jax.random.PRNGKey(0), batch, dataclasses.replace(cfg, gat_neighbours=4))
-    assert jax.tree.all(jax.tree.map(np.array_equal, again, params))
     with pytest.raises(TypeError, match='input_scale'):
       init(jax.random.PRNGKey(0), batch, dataclasses.replace(cfg, input_scale=(20.0, 10.0)))
   finally:
     del ENCODERS['legacy_for_test']
-
-
-@pytest.mark.parametrize('name', ['graph', 'graph_relative', 'relative_occupancy'])
-def test_the_sparse_graph_attention_is_the_same_encoder(batch, name):
-  """gat_neighbours 4 (configs/default.py's; the synthetic lane graph's degree) gives what the
-  dense layout gives with the same weights: float32, the same sums in another order."""
-  dense = ENCODERS[name](16, 2, 2, rngs=nnx.Rngs(0))
-  sparse = ENCODERS[name](16, 2, 2, rngs=nnx.Rngs(0), gat_neighbours=4)
-  assert int(np.max(np.sum(np.asarray(batch.lane_edges) > 0, -1))) >= 3   # a real graph
-  got, mask = sparse(batch)
-  want, _ = dense(batch)
-  np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)
-  with pytest.raises(Exception, match='more than predictor.gat_neighbours = 1'):
-    np.asarray(ENCODERS[name](16, 2, 2, rngs=nnx.Rngs(0), gat_neighbours=1)(batch)[0])
-
-
-def test_gat_neighbours_config_errors():
-  from configs import default
-  p = default.get_predictor_config()
-  p.gat_neighbours = -1
-  with pytest.raises(ValueError, match=r'gat_neighbours must be an integer >= 0 \(0: dense\)'):
-    PredictorConfig.from_config(p)

@@ -3,12 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxplan.nn.graph_attention import (graph_attention, graph_attention_stack, init_gat_layer,
-                                        neighbour_lists, sparse_graph_attention)
+from jaxplan.nn.graph_attention import graph_attention, graph_attention_stack, init_gat_layer
 
 D, HEADS, L = 8, 2, 7
-# the two layouts: dense over all pairs (0), neighbour lists of L - 1 (any graph on L nodes)
-LAYOUTS = [0, L - 1]
 
 
 def _layers(n=2, seed=0, types=5):
@@ -23,56 +20,52 @@ def _chain():
   return e
 
 
-def _run(layers, h, e, mask, k=0):
-  return np.asarray(graph_attention_stack(layers, jnp.asarray(h), jnp.asarray(e), jnp.asarray(mask),
-                                          k))
+def _run(layers, h, e, mask):
+  return np.asarray(graph_attention_stack(layers, jnp.asarray(h), jnp.asarray(e), jnp.asarray(mask)))
 
 
-@pytest.mark.parametrize('k', LAYOUTS)
-def test_unreachable_nodes_do_not_influence(k):
+def test_unreachable_nodes_do_not_influence():
   rng = np.random.default_rng(0)
   h = rng.normal(size=(L, D)).astype(np.float32)
   e, mask = _chain(), np.ones(L, bool)
   layers = _layers(2)
-  base = _run(layers, h, e, mask, k)
+  base = _run(layers, h, e, mask)
   far = h.copy()
   far[3] += 5.0                       # 3 hops from node 0: outside 2 layers
   far[5] += 5.0                       # no path at all
-  out = _run(layers, far, e, mask, k)
+  out = _run(layers, far, e, mask)
   np.testing.assert_allclose(out[0], base[0], atol=1e-6)
   near = h.copy()
   near[2] += 5.0                      # 2 hops: inside
-  assert np.abs(_run(layers, near, e, mask, k)[0] - base[0]).max() > 1e-3
+  assert np.abs(_run(layers, near, e, mask)[0] - base[0]).max() > 1e-3
 
 
-@pytest.mark.parametrize('k', LAYOUTS)
-def test_permuting_nodes_permutes_outputs(k):
+def test_permuting_nodes_permutes_outputs():
   rng = np.random.default_rng(1)
   h = rng.normal(size=(L, D)).astype(np.float32)
   e, mask = _chain(), np.ones(L, bool)
   mask[6] = False
   perm = rng.permutation(L)
   layers = _layers(2)
-  base = _run(layers, h, e, mask, k)
-  out = _run(layers, h[perm], e[np.ix_(perm, perm)], mask[perm], k)
+  base = _run(layers, h, e, mask)
+  out = _run(layers, h[perm], e[np.ix_(perm, perm)], mask[perm])
   np.testing.assert_allclose(out, base[perm], rtol=1e-5, atol=1e-5)   # float32, sums reordered
 
 
-@pytest.mark.parametrize('k', LAYOUTS)
-def test_edge_types_matter_and_padding_is_inert(k):
+def test_edge_types_matter_and_padding_is_inert():
   rng = np.random.default_rng(2)
   h = rng.normal(size=(L, D)).astype(np.float32)
   e, mask = _chain(), np.ones(L, bool)
   layers = _layers(1)
-  base = _run(layers, h, e, mask, k)
+  base = _run(layers, h, e, mask)
   swapped = np.where(e == 1, 2, np.where(e == 2, 1, e))
-  assert np.abs(_run(layers, h, swapped, mask, k) - base)[:5].max() > 1e-3
+  assert np.abs(_run(layers, h, swapped, mask) - base)[:5].max() > 1e-3
   # a padded node connected to real ones changes nothing, whatever its features
   mask[4] = False
-  pad = _run(layers, h, e, mask, k)
+  pad = _run(layers, h, e, mask)
   h2 = h.copy()
   h2[4] = 1e3
-  np.testing.assert_allclose(_run(layers, h2, e, mask, k), pad, atol=1e-6)
+  np.testing.assert_allclose(_run(layers, h2, e, mask), pad, atol=1e-6)
   assert np.all(pad[4] == 0)
 
 
@@ -106,8 +99,6 @@ def test_layer_matches_a_node_by_node_reference_batched_or_not(types):
   (p,) = _layers(1, seed=4, types=types)
   batched = np.asarray(jax.jit(graph_attention)(p, jnp.asarray(h), jnp.asarray(e),
                                                 jnp.asarray(mask)))
-  sparse = np.asarray(jax.jit(graph_attention_stack, static_argnums=4)(
-      [p], jnp.asarray(h), jnp.asarray(e), jnp.asarray(mask), L - 1))
   for k in range(b):
     ref = _reference_layer(p, h[k].astype(np.float64), e[k], mask[k])
     one = np.asarray(graph_attention(p, jnp.asarray(h[k]), jnp.asarray(e[k]),
@@ -115,84 +106,18 @@ def test_layer_matches_a_node_by_node_reference_batched_or_not(types):
     # float32 against float64: products of O(1) terms summed over <= L neighbours
     np.testing.assert_allclose(batched[k], ref, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(one, ref, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(sparse[k], ref, rtol=1e-4, atol=1e-4)
-    assert np.all(batched[k][~mask[k]] == 0) and np.all(sparse[k][~mask[k]] == 0)
+    assert np.all(batched[k][~mask[k]] == 0)
 
 
-@pytest.mark.parametrize('k', [0, 2])     # 2: the chain's degree, so a dropped edge must not count
-def test_an_edge_type_without_projections_is_dropped(k):
+def test_an_edge_type_without_projections_is_dropped():
   """5-type params given a CONFLICT edge (type 5) act as if it were absent."""
   rng = np.random.default_rng(5)
   h = rng.normal(size=(L, D)).astype(np.float32)
   e, mask = _chain(), np.ones(L, bool)
   layers = _layers(1)
   with_conflict = e.copy()
-  with_conflict[0, 5] = with_conflict[5, 0] = with_conflict[1, 5] = 5
-  np.testing.assert_allclose(_run(layers, h, with_conflict, mask, k), _run(layers, h, e, mask, k),
+  with_conflict[0, 5] = with_conflict[5, 0] = 5
+  np.testing.assert_allclose(_run(layers, h, with_conflict, mask), _run(layers, h, e, mask),
                              atol=1e-6)
   six = _layers(1, types=6)
-  k6 = k and 3                            # node 1 has 3 neighbours with the CONFLICT edge read
-  assert np.abs(_run(six, h, with_conflict, mask, k6) - _run(six, h, e, mask, k6))[[0, 5]].min() > 1e-3
-
-
-def _random_graph(rng, b, num_l, degree, types=5):
-  """edges [b, L, L] with exactly `degree` random out-neighbours per node, of random types."""
-  e = np.zeros((b, num_l, num_l), np.int32)
-  for i in range(b):
-    for n in range(num_l):
-      others = np.delete(np.arange(num_l), n)
-      e[i, n, rng.choice(others, degree, replace=False)] = rng.integers(1, types, degree)
-  return e
-
-
-def test_neighbour_lists_hold_each_nodes_neighbours_in_order():
-  rng = np.random.default_rng(6)
-  e = _random_graph(rng, 2, L, 3)
-  mask = np.ones((2, L), bool)
-  mask[1, 2] = False
-  index, types, valid = (np.asarray(x) for x in neighbour_lists(jnp.asarray(e), jnp.asarray(mask), 5, 4))
-  for b in range(2):
-    for n in range(L):
-      if not mask[b, n]:
-        assert not valid[b, n].any()
-        continue
-      want = [j for j in range(L) if e[b, n, j] > 0 and mask[b, j]]
-      assert index[b, n, 0] == n and types[b, n, 0] == 0 and valid[b, n, 0]
-      got = index[b, n, 1:][valid[b, n, 1:]]
-      assert list(got) == want and list(types[b, n, 1:][valid[b, n, 1:]]) == list(e[b, n, want])
-
-
-def test_both_layouts_have_the_same_values_and_gradients_over_a_batch():
-  """Two layers on [2, 3, L, D] (two leading axes), 3 neighbours per node, lists of 3 and 5."""
-  rng = np.random.default_rng(7)
-  h = jnp.asarray(rng.normal(size=(2, 3, L, D)), jnp.float32)
-  e = jnp.asarray(_random_graph(rng, 6, L, 3).reshape(2, 3, L, L))
-  mask = jnp.asarray(rng.random((2, 3, L)) < 0.8)
-  layers = _layers(2, seed=8)
-  w = jnp.asarray(rng.normal(size=(D,)), jnp.float32)
-
-  def loss(layers, h, k):
-    return jnp.sum(jnp.tanh(graph_attention_stack(layers, h, e, mask, k)) * w)
-
-  grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2)
-  ref = grad(layers, h, 0)
-  for k in (3, 5):
-    out = grad(layers, h, k)
-    # float32, the same terms summed in another order: a few ulps of O(1) values
-    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(ref)):
-      np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-
-
-def test_a_node_with_more_neighbours_than_the_lists_is_an_error():
-  """The chain with node 0 also linked to 5 and 6: node 0 has 3 neighbours, every other <= 2."""
-  rng = np.random.default_rng(9)
-  h = rng.normal(size=(L, D)).astype(np.float32)
-  e = _chain()
-  e[0, 5] = e[0, 6] = 3
-  layers, mask = _layers(1), np.ones(L, bool)
-  np.testing.assert_allclose(_run(layers, h, e, mask, 3), _run(layers, h, e, mask), atol=1e-5)
-  with pytest.raises(Exception, match='3 neighbours, more than predictor.gat_neighbours = 2'):
-    _run(layers, h, e, mask, 2)
-  # a padded neighbour is not read, so it does not count
-  mask[6] = False
-  np.testing.assert_allclose(_run(layers, h, e, mask, 2), _run(layers, h, e, mask), atol=1e-5)
+  assert np.abs(_run(six, h, with_conflict, mask) - _run(six, h, e, mask))[[0, 5]].min() > 1e-3
