@@ -554,6 +554,16 @@ LEVERS.update({
                                     'its pre-training',
                                     {**PRE13600, 'train.joint_predictor_lr_scale': 0.0}),
 })
+# the pre-training's peak at 2e-3, in the config's minutes: on 11000 + 2000 steps of one draw it
+# gave minADE -0.03 m on seed 0 (joint_lr2e-3) and was not run on more seeds; the config's
+# joint stage keeps its own peak (train.joint_learning_rate 3e-4)
+LEVERS.update({
+    'joint_noise4_pre13600_lr2e-3': ('joint_noise4_pre13600 (the config) with the pre-training\'s '
+                                     'peak learning rate at 2e-3 (train.learning_rate; 1e-3 in '
+                                     'the config), in the same steps and minutes',
+                                     {**{k: v for k, v in PRE13600.items() if k != 'pretrain_of'},
+                                      'train.learning_rate': 2e-3}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
