@@ -533,16 +533,16 @@ PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_PRE13600)
 # 2026-12-24 (night): there joint_noise4_eq (the config until then) trained in 13.9 min alone,
 # half its 30-min budget. Twice the pre-training (about 10 min more there) at the config's joint
 # stage; levers added from here on run on configs/synthetic.py as it is: this one's config
-PRE13600 = {'joint': True, 'predictor.noise_draws': 4, 'train.pretrain_steps': 13600,
-            'train.num_steps': 15600}
+STEPS13600 = {'joint': True, 'predictor.noise_draws': 4, 'train.pretrain_steps': 13600,
+              'train.num_steps': 15600}
 LEVERS.update({
     'joint_noise4_pre13600': ('the config (4 noise draws) with twice its pre-training: 13600 + '
-                              '2000 steps', PRE13600),
+                              '2000 steps', STEPS13600),
 })
 # its joint stage took back part of what the longer pre-training gained on seed 0 (minADE 1.10 ->
 # 1.12 m, against 1.22 -> 1.17 at 6800): the predictor's joint rate lower, from the same
 # pre-training (the control MLP and the cost weights keep 3e-4)
-PRE13600 = {**PRE13600, 'pretrain_of': 'joint_noise4_pre13600'}
+PRE13600 = {**STEPS13600, 'pretrain_of': 'joint_noise4_pre13600'}
 LEVERS.update({
     'joint_noise4_pre13600_pred0.3': ('joint_noise4_pre13600 with the predictor\'s joint rate at '
                                       '0.3x (train.joint_predictor_lr_scale), from its '
@@ -561,8 +561,7 @@ LEVERS.update({
     'joint_noise4_pre13600_lr2e-3': ('joint_noise4_pre13600 (the config) with the pre-training\'s '
                                      'peak learning rate at 2e-3 (train.learning_rate; 1e-3 in '
                                      'the config), in the same steps and minutes',
-                                     {**{k: v for k, v in PRE13600.items() if k != 'pretrain_of'},
-                                      'train.learning_rate': 2e-3}),
+                                     {**STEPS13600, 'train.learning_rate': 2e-3}),
 })
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
