@@ -563,7 +563,7 @@ LEVERS.update({
                                      'the config), in the same steps and minutes',
                                      {**STEPS13600, 'train.learning_rate': 2e-3}),
 })
-# on seed 0 that pre-trained to minADE 1.17 m against the config's 1.10, its denoising loss
+# on seed 0 that pre-trained to minADE 1.16 m against the config's 1.10, its denoising loss
 # higher in every 1000 steps: the other way, the peak at 5e-4 (the paper's, at batch 512)
 LEVERS.update({
     'joint_noise4_pre13600_lr5e-4': ('joint_noise4_pre13600 (the config) with the pre-training\'s '
