@@ -554,22 +554,18 @@ LEVERS.update({
                                     'its pre-training',
                                     {**PRE13600, 'train.joint_predictor_lr_scale': 0.0}),
 })
-# the pre-training's peak at 2e-3, in the config's minutes: on 11000 + 2000 steps of one draw it
-# gave minADE -0.03 m on seed 0 (joint_lr2e-3) and was not run on more seeds; the config's
-# joint stage keeps its own peak (train.joint_learning_rate 3e-4)
+# the pre-training's peak learning rate, in the config's steps and minutes (the joint stage keeps
+# its own, train.joint_learning_rate 3e-4): 2e-3 first (on 11000 + 2000 steps of one draw it
+# gave minADE -0.03 m on seed 0, joint_lr2e-3, and was not run on more seeds); on seed 0 that
+# pre-trained to 1.16 m against the config's 1.10, its denoising loss higher in every 1000
+# steps, so then the other way, 5e-4 (the paper's, at batch 512)
 LEVERS.update({
-    'joint_noise4_pre13600_lr2e-3': ('joint_noise4_pre13600 (the config) with the pre-training\'s '
-                                     'peak learning rate at 2e-3 (train.learning_rate; 1e-3 in '
-                                     'the config), in the same steps and minutes',
-                                     {**STEPS13600, 'train.learning_rate': 2e-3}),
-})
-# on seed 0 that pre-trained to minADE 1.16 m against the config's 1.10, its denoising loss
-# higher in every 1000 steps: the other way, the peak at 5e-4 (the paper's, at batch 512)
-LEVERS.update({
-    'joint_noise4_pre13600_lr5e-4': ('joint_noise4_pre13600 (the config) with the pre-training\'s '
-                                     'peak learning rate at 5e-4 (train.learning_rate; 1e-3 in '
-                                     'the config), in the same steps and minutes',
-                                     {**STEPS13600, 'train.learning_rate': 5e-4}),
+    f'joint_noise4_pre13600_lr{lr}': (f'joint_noise4_pre13600 (the config) with the '
+                                      f'pre-training\'s peak learning rate at {lr} '
+                                      '(train.learning_rate; 1e-3 in the config), in the same '
+                                      'steps and minutes',
+                                      {**STEPS13600, 'train.learning_rate': float(lr)})
+    for lr in ('2e-3', '5e-4')
 })
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
