@@ -567,6 +567,15 @@ LEVERS.update({
                                       {**STEPS13600, 'train.learning_rate': float(lr)})
     for lr in ('2e-3', '5e-4')
 })
+# the weights' moving average on the config's steps: at 8000 + 2000 steps of 500 scenes (joint_ema,
+# seed 0) it gave minADE -0.05 m after pre-training and -0.02 m at the end, and it was never
+# measured on the config since; it costs no training time (one tree update per step)
+LEVERS.update({
+    'joint_noise4_pre13600_ema': ('joint_noise4_pre13600 (the config) validated and evaluated '
+                                  'with a moving average of the weights (train.ema_decay 0.999: '
+                                  'about the last 1000 steps), in the same steps and minutes',
+                                  {**STEPS13600, 'train.ema_decay': 0.999}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
