@@ -114,6 +114,29 @@ def test_joint_steps_of_a_doubled_batch_train_and_resume_on_the_same_data(tiny, 
 
 
 @pytest.mark.slow
+def test_a_moving_average_of_the_weights_resumes_exactly(tiny, tmp_path):
+  """train.ema_decay > 0: the average is part of the checkpointed state, so a run stopped in
+  its joint stage and resumed ends with the same average, bit for bit, as one that ran through,
+  and validates with it (final_metrics equal; the average lags the weights)."""
+  from jaxplan.train.loop import train_and_evaluate
+  cfg = tiny['cfg'].copy_and_resolve_references()
+  cfg.eval.true_draws = 0
+  cfg.train.ema_decay = 0.9
+  through, cut = tmp_path / 'through', tmp_path / 'cut'
+  fa, _ = train_and_evaluate(cfg, str(through), progress=False)
+  train_and_evaluate(cfg, str(cut), progress=False, stop_after=8)
+  assert not (cut / 'final_metrics.json').exists()
+  fb, _ = train_and_evaluate(cfg, str(cut), progress=False)
+  a, b = _params(through, 12), _params(cut, 12)
+  assert a['ema'] is not None and len(_leaves(a['ema'])) > 10
+  for x, y in zip(_leaves(a['ema']), _leaves(b['ema'])):
+    np.testing.assert_array_equal(x, y)
+  lag = max(np.abs(x - y).max() for x, y in zip(_leaves(a['ema']), _leaves(a['params'])))
+  assert lag > 1e-4
+  assert json.loads(json.dumps(fa)) == json.loads(json.dumps(fb))
+
+
+@pytest.mark.slow
 def test_sharded_step_equals_single_device_step(tiny, tiny_cache):
   r = subprocess.run([sys.executable, 'tests/train/multidevice_check.py', tiny_cache], cwd=ROOT,
                      env=_env('--xla_force_host_platform_device_count=4', precise=True),
