@@ -576,6 +576,11 @@ LEVERS.update({
                                   'about the last 1000 steps), in the same steps and minutes',
                                   {**STEPS13600, 'train.ema_decay': 0.999}),
 })
+# configs/synthetic.py as it was until 2026-12-25: joint_noise4_pre13600's, without the moving
+# average. Every lever above keeps it at size 'full'; the config as it is now is
+# joint_noise4_pre13600_ema's, and levers added from here on run on it
+SYNTHETIC_UNTIL_EMA = {'train.ema_decay': 0.0}
+PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_EMA)
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider

@@ -1,6 +1,6 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
 seeds; 21-23 minutes per seed alone on the 2-core machine of 2026-12-24 (night) at its usual
-rate, 33 when it ran at about 0.6x of it; about twice that on the slower 2-core machine its
+rate, 29-38 when it ran at about 0.6-0.7x of it; about twice that on the slower 2-core machine its
 earlier steps were sized on; after generating its 2000-scene pool once, about 8 min, cached
 under input.cache_dir):
 
@@ -107,6 +107,13 @@ def get_config(size: str = 'full'):
   # 2.71 m on 3 seeds of the slower machine). Its joint stage with the predictor at 0.3x or held fixed
   # (train.joint_predictor_lr_scale) did no better at the predictor (held fixed: the plan's L2
   # at 5 s 0.38 m better, the samples wider than a diversity ratio (r) of 1.3)
+  # Since 2026-12-25: validated and evaluated with a moving average of the weights
+  # (train.ema_decay 0.999, about the last 1000 steps; bench/results/predictor_quality.md, "A
+  # moving average of the weights"). The training itself is bit for bit the same, so it costs
+  # no minutes. On 3 seeds: minADE / minFDE 1.05 / 2.55 m (0.405x / 0.35x CTRV) against 1.06 /
+  # 2.57, minADE better in every seed (-0.01 +- 0.01 m; -0.03 after pre-training), the spread
+  # and the plan level. configs/default.py keeps none: its 1300 steps are one window of it
+  c.train.ema_decay = 0.999
   c.predictor.noise_draws = 4
   c.train.num_steps = 15600
   c.train.pretrain_steps = 13600

@@ -24,8 +24,10 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   joint_pre11k_jlr3e-4_pg0.1's config (every lever but the noise-draw ones keeps it,
   SYNTHETIC_UNTIL_NOISE4); then that with 4 noise draws and 6800 + 2000, which is
   joint_noise4_eq's config (every lever until 2026-12-24, night, keeps it,
-  SYNTHETIC_UNTIL_PRE13600); the config as it is now: that with 13600 + 2000, which is
-  joint_noise4_pre13600's config."""
+  SYNTHETIC_UNTIL_PRE13600); then that with 13600 + 2000, which is joint_noise4_pre13600's
+  config (every lever until 2026-12-25 keeps it, SYNTHETIC_UNTIL_EMA); the config as it is now:
+  that validated with a moving average of the weights, which is joint_noise4_pre13600_ema's
+  config."""
   import bench.predictor_quality as pq
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
@@ -60,16 +62,22 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
     pg.predictor.noise_draws, pg.train.pretrain_steps, pg.train.num_steps = 4, 6800, 8800
     pg.train.eval_every = pg.train.checkpoint_every = 6800  # lever_config's: the pre-training's end
   assert pg.to_dict() == eq.to_dict()   # the two differ in nothing else
+  pre = lever_config('full', 'joint_noise4_pre13600', 0)   # the config until 2026-12-25
+  assert (pre.train.pretrain_steps, pre.train.num_steps, pre.train.ema_decay) == (13600, 15600, 0)
+  with eq.unlocked():
+    eq.train.pretrain_steps, eq.train.num_steps = 13600, 15600
+    eq.train.eval_every = eq.train.checkpoint_every = 13600
+  assert eq.to_dict() == pre.to_dict()   # the two differ in the steps alone
   monkeypatch.setattr(pq, 'PINNED', {})                     # the config as it is now
   current = lever_config('full', 'joint', 0)
   assert (current.predictor.noise_draws, current.train.pretrain_steps, current.train.num_steps,
           current.train.joint_learning_rate, current.train.joint_warmup_steps,
-          current.train.planner_grad_scale) == (4, 13600, 15600, 3e-4, 100, 0.1)
-  assert lever_config('full', 'joint_noise4_pre13600', 0).to_dict() == current.to_dict()
-  with eq.unlocked():
-    eq.train.pretrain_steps, eq.train.num_steps = 13600, 15600
-    eq.train.eval_every = eq.train.checkpoint_every = 13600
-  assert eq.to_dict() == current.to_dict()   # the two differ in the steps alone
+          current.train.planner_grad_scale, current.train.ema_decay) == (4, 13600, 15600, 3e-4,
+                                                                         100, 0.1, 0.999)
+  assert lever_config('full', 'joint_noise4_pre13600_ema', 0).to_dict() == current.to_dict()
+  with pre.unlocked():
+    pre.train.ema_decay = 0.999
+  assert pre.to_dict() == current.to_dict()   # the two differ in the moving average alone
 
 
 def test_the_old_default_joint_stage_is_pinned_at_size_default(monkeypatch):
