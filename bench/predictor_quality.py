@@ -567,9 +567,10 @@ LEVERS.update({
                                       {**STEPS13600, 'train.learning_rate': float(lr)})
     for lr in ('2e-3', '5e-4')
 })
-# the weights' moving average on the config's steps: at 8000 + 2000 steps of 500 scenes (joint_ema,
-# seed 0) it gave minADE -0.05 m after pre-training and -0.02 m at the end, and it was never
-# measured on the config since; it costs no training time (one tree update per step)
+# the weights' moving average on the config's steps: on seed 0 at 8000 + 2000 steps it gave minADE
+# -0.05 / -0.02 m after pre-training / at the end on 500 scenes (joint_ema), -0.03 / -0.01 m on
+# 2000 (joint_data4x_ema), and it was not measured on more seeds; it costs no training time (one
+# tree update per step)
 LEVERS.update({
     'joint_noise4_pre13600_ema': ('joint_noise4_pre13600 (the config) validated and evaluated '
                                   'with a moving average of the weights (train.ema_decay 0.999: '

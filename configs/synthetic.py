@@ -1,7 +1,7 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
 seeds; 21-23 minutes per seed alone on the 2-core machine of 2026-12-24 (night) at its usual
-rate, 29-38 when it ran at about 0.6-0.7x of it; about twice that on the slower 2-core machine its
-earlier steps were sized on; after generating its 2000-scene pool once, about 8 min, cached
+rate, 29-38 when it ran at about 0.6-0.7x of it; about twice that on the slower 2-core machine
+its earlier steps were sized on; after generating its 2000-scene pool once, about 8 min, cached
 under input.cache_dir):
 
   python train.py --config configs/synthetic.py --workdir runs/synthetic
