@@ -38,19 +38,23 @@ def _leaves(tree):
 
 
 # The resume runs validate without the true-distribution metrics (their own programs, traced
-# in each of the three processes; tests/data/test_redraws.py covers them in validation).
-NO_TRUE = ('--config.eval.true_draws=0',)
+# in each of the three processes; tests/data/test_redraws.py covers them in validation), and
+# keep a moving average of the weights (train.ema_decay), which is part of the state.
+RESUME_ARGS = ('--config.eval.true_draws=0', '--config.train.ema_decay=0.9')
 
 
 @pytest.mark.slow
 def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys):
+  """A run killed after its checkpoint at step 4 and resumed ends with the same state, bit for
+  bit, as one that ran through: the weights, the optimiser and the moving average of the
+  weights (which lags them, and which validation uses: the final metrics are equal too)."""
   full, cut = tmp_path / 'full', tmp_path / 'cut'
   # One run after the other: the first compiles every program, the others reuse them from the
   # suite's compilation cache (on 2 cores, two concurrent cold compiles take longer than both).
-  r = subprocess.run(_train_cmd(full, tiny_cache, *NO_TRUE), cwd=ROOT, env=_env(),
+  r = subprocess.run(_train_cmd(full, tiny_cache, *RESUME_ARGS), cwd=ROOT, env=_env(),
                      capture_output=True, text=True, timeout=900)
   assert r.returncode == 0, r.stderr[-3000:]
-  p_cut = subprocess.Popen(_train_cmd(cut, tiny_cache, *NO_TRUE), cwd=ROOT, env=_env(),
+  p_cut = subprocess.Popen(_train_cmd(cut, tiny_cache, *RESUME_ARGS), cwd=ROOT, env=_env(),
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   first = cut / 'checkpoints' / '4'
   deadline = time.time() + 300
@@ -60,14 +64,18 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
   p_cut.send_signal(signal.SIGKILL)
   assert p_cut.wait() == -signal.SIGKILL
   assert not (cut / 'final_metrics.json').exists()            # it really was cut short
-  r = subprocess.run(_train_cmd(cut, tiny_cache, *NO_TRUE), cwd=ROOT, env=_env(),
+  r = subprocess.run(_train_cmd(cut, tiny_cache, *RESUME_ARGS), cwd=ROOT, env=_env(),
                      capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   assert 'resumed from' in r.stdout + r.stderr
-  a, b = _leaves(_params(full, 12)), _leaves(_params(cut, 12))
+  ta = _params(full, 12)
+  a, b = _leaves(ta), _leaves(_params(cut, 12))
   assert len(a) == len(b) > 10
   for x, y in zip(a, b):
     np.testing.assert_array_equal(x, y)
+  assert ta['ema'] is not None and len(_leaves(ta['ema'])) > 10
+  lag = max(np.abs(x - y).max() for x, y in zip(_leaves(ta['ema']), _leaves(ta['params'])))
+  assert lag > 1e-4
   fa = json.load(open(full / 'final_metrics.json'))
   fb = json.load(open(cut / 'final_metrics.json'))
   assert fa == fb
@@ -83,7 +91,7 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
   before = {p: p.stat().st_mtime_ns for p in full.rglob('*') if p.is_file()}
   cfg = tiny_config.get_config()
   cfg.input.cache_dir = tiny_cache
-  cfg.eval.true_draws = 0
+  cfg.eval.true_draws, cfg.train.ema_decay = 0, 0.9
   again, _ = train_and_evaluate(cfg, str(full), progress=True)
   assert 'finished at step 12' in capsys.readouterr().out
   assert json.loads(json.dumps(again)) == fa
@@ -111,29 +119,6 @@ def test_joint_steps_of_a_doubled_batch_train_and_resume_on_the_same_data(tiny, 
   assert final['step'] == 12 and np.isfinite(final['val_loss'])
   data = lambda step: json.loads((wd / 'checkpoints' / str(step) / 'data' / 'metadata').read_text())
   assert data(8) == {'next_index': 10} and data(12) == {'next_index': 18}
-
-
-@pytest.mark.slow
-def test_a_moving_average_of_the_weights_resumes_exactly(tiny, tmp_path):
-  """train.ema_decay > 0: the average is part of the checkpointed state, so a run stopped in
-  its joint stage and resumed ends with the same average, bit for bit, as one that ran through,
-  and validates with it (final_metrics equal; the average lags the weights)."""
-  from jaxplan.train.loop import train_and_evaluate
-  cfg = tiny['cfg'].copy_and_resolve_references()
-  cfg.eval.true_draws = 0
-  cfg.train.ema_decay = 0.9
-  through, cut = tmp_path / 'through', tmp_path / 'cut'
-  fa, _ = train_and_evaluate(cfg, str(through), progress=False)
-  train_and_evaluate(cfg, str(cut), progress=False, stop_after=8)
-  assert not (cut / 'final_metrics.json').exists()
-  fb, _ = train_and_evaluate(cfg, str(cut), progress=False)
-  a, b = _params(through, 12), _params(cut, 12)
-  assert a['ema'] is not None and len(_leaves(a['ema'])) > 10
-  for x, y in zip(_leaves(a['ema']), _leaves(b['ema'])):
-    np.testing.assert_array_equal(x, y)
-  lag = max(np.abs(x - y).max() for x, y in zip(_leaves(a['ema']), _leaves(a['params'])))
-  assert lag > 1e-4
-  assert json.loads(json.dumps(fa)) == json.loads(json.dumps(fb))
 
 
 @pytest.mark.slow
