@@ -582,6 +582,17 @@ LEVERS.update({
 # joint_noise4_pre13600_ema's, and levers added from here on run on it
 SYNTHETIC_UNTIL_EMA = {'train.ema_decay': 0.0}
 PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_EMA)
+# the config's 13600 + 2000 steps trained in 21-23 min alone at this machine's usual rate, and
+# more updates is the lever that has moved minADE most (6800 -> 13600 pre-training steps: -0.11 m
+# on 3 seeds); its held-out windows score no worse than its first training windows (seed 0:
+# minADE 1.11 vs 1.23 m), so it is not memorising them. 3400 more pre-training steps (about 4.5
+# min at the usual rate, 27 min in all) at the config's joint stage
+LEVERS.update({
+    'joint_noise4_pre17000_ema': ('the config (joint_noise4_pre13600_ema) with 3400 more '
+                                  'pre-training steps: 17000 + 2000',
+                                  {'joint': True, 'train.pretrain_steps': 17000,
+                                   'train.num_steps': 19000}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
