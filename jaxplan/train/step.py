@@ -114,21 +114,28 @@ LOSSES = {'pretrain': pretrain_loss, 'joint': joint_loss}
 PLANNER_GROUPS = ('controls', 'weights')
 
 
+def top_group(path) -> str:
+  """The top-level parameter group of a pytree key path (e.g. 'controls', 'predictor')."""
+  return getattr(path[0], 'key', getattr(path[0], 'name', None))
+
+
+def check_planner_groups(params, who: str):
+  """Raises naming `who` unless some top-level group of `params` is in PLANNER_GROUPS (a tree
+  without them would have every leaf taken for the predictor's)."""
+  names = {top_group(path) for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]}
+  if not names & set(PLANNER_GROUPS):
+    raise ValueError(f'{who}: no planner group {PLANNER_GROUPS} among the parameters\' '
+                     f'top-level groups {sorted(map(str, names))}')
+
+
 def scale_predictor_updates(updates, factor: float):
   """The updates of every top-level group outside PLANNER_GROUPS (the predictor's) times
   factor: with Adam, that group's learning rate times factor. factor 1 returns them as they are."""
   if factor == 1.0:
     return updates
-
-  def top(path):
-    return getattr(path[0], 'key', getattr(path[0], 'name', None))
-
-  names = {top(path) for path, _ in jax.tree_util.tree_flatten_with_path(updates)[0]}
-  if not names & set(PLANNER_GROUPS):
-    raise ValueError(f'scale_predictor_updates: no planner group {PLANNER_GROUPS} among the '
-                     f'parameters\' top-level groups {sorted(map(str, names))}')
+  check_planner_groups(updates, 'scale_predictor_updates')
   return jax.tree_util.tree_map_with_path(
-      lambda path, u: u if top(path) in PLANNER_GROUPS else u * factor, updates)
+      lambda path, u: u if top_group(path) in PLANNER_GROUPS else u * factor, updates)
 
 
 def make_train_step(model: PlanningModel, tx: optax.GradientTransformation, stage: str,
