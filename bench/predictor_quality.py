@@ -593,6 +593,18 @@ LEVERS.update({
                                   {'joint': True, 'train.pretrain_steps': 17000,
                                    'train.num_steps': 19000}),
 })
+# on seed 0 its joint stage gave back 0.04 m of minADE (1.057 -> 1.099 m; the config's: 1.076 ->
+# 1.109): the predictor's joint rate lower (0.3x: its peak 9e-5, about the pre-training's rate
+# where it ends, so the joint stage does not heat the predictor up again), from the same
+# pre-training; the control MLP and the cost weights keep 3e-4
+PRE17000 = {'joint': True, 'train.pretrain_steps': 17000, 'train.num_steps': 19000,
+            'pretrain_of': 'joint_noise4_pre17000_ema'}
+LEVERS.update({
+    'joint_noise4_pre17000_ema_pred0.3': ('joint_noise4_pre17000_ema with the predictor\'s joint '
+                                          'rate at 0.3x (train.joint_predictor_lr_scale), from '
+                                          'its pre-training',
+                                          {**PRE17000, 'train.joint_predictor_lr_scale': 0.3}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
