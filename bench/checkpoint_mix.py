@@ -2,7 +2,8 @@
 finished joint run's two kept checkpoints, validated as training validates, no training:
 
   python bench/checkpoint_mix.py --lever joint_noise4_pre13600_ema --seeds 0,1,2 \
-      [--alphas 0,0.3,0.5,1] [--workdir runs/predictor_quality] [--out bench/results/checkpoint_mix.md]
+      [--alphas 0,0.3,0.5,1] [--workdir runs/predictor_quality] \
+      [--out bench/results/checkpoint_mix.md]
 
 For each alpha the predictor's groups are alpha * (the end of pre-training) + (1 - alpha) * (the
 end of the joint stage), each the run's evaluation parameters (its moving average where it keeps

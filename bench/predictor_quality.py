@@ -605,6 +605,17 @@ LEVERS.update({
                                           'its pre-training',
                                           {**PRE17000, 'train.joint_predictor_lr_scale': 0.3}),
 })
+# the same on the config's own pre-training (13600 steps): is the gain the lower joint rate's,
+# in the config's minutes? (Without the moving average, joint_noise4_pre13600_pred0.3 ended
+# level with its config, 1.06 m on 3 seeds)
+LEVERS.update({
+    'joint_noise4_pre13600_ema_pred0.3': ('the config (joint_noise4_pre13600_ema) with the '
+                                          'predictor\'s joint rate at 0.3x '
+                                          '(train.joint_predictor_lr_scale), from its '
+                                          'pre-training',
+                                          {**STEPS13600, 'pretrain_of': 'joint_noise4_pre13600_ema',
+                                           'train.joint_predictor_lr_scale': 0.3}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
