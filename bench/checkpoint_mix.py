@@ -7,7 +7,7 @@ finished joint run's two kept checkpoints, validated as training validates, no t
 
 For each alpha the predictor's groups are alpha * (the end of pre-training) + (1 - alpha) * (the
 end of the joint stage), each the run's evaluation parameters (its moving average where it keeps
-one: `state.eval_params`); the planner's groups (step.PLANNER_GROUPS: the control MLP and the
+one: `load_trained`); the planner's groups (step.PLANNER_GROUPS: the control MLP and the
 cost weights) are the end's. alpha 0 is the run itself (its validation is reproduced); alpha 1
 is the pre-trained predictor under the jointly trained planner. A longer moving average of the
 predictor alone, kept across the joint stage, would give a mix between these: the table says
@@ -27,9 +27,8 @@ from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
 from bench.predictor_quality import lever_config, run_hash  # noqa: E402
 from jaxplan.data import pipeline  # noqa: E402
 from jaxplan.eval import baselines, open_loop  # noqa: E402
-from jaxplan.train.checkpoint import Checkpoints  # noqa: E402
-from jaxplan.train.loop import check_workdir_config, true_draws, validate  # noqa: E402
-from jaxplan.train.state import build, eval_params  # noqa: E402
+from jaxplan.train.checkpoint import load_trained  # noqa: E402
+from jaxplan.train.loop import true_draws, validate  # noqa: E402
 from jaxplan.train.step import PLANNER_GROUPS, check_planner_groups, top_group  # noqa: E402
 
 KEYS = (('min_ade', 'minADE m'), ('min_fde', 'minFDE m'),
@@ -56,17 +55,13 @@ def run_mixes(size: str, lever: str, seed: int, workroot: str, alphas) -> list:
   pre_step, end_step = cfg.train.pretrain_steps, cfg.train.num_steps
   if pre_step >= end_step:
     raise SystemExit(f'{lever}: not a joint lever (no joint stage to mix with)')
-  check_workdir_config(cfg, wd)
-  src = pipeline.make_source(cfg, 'val', progress=False)
-  model, abstract, _, _, _ = build(cfg, src, abstract=True)
-  ckpt = Checkpoints(os.path.join(wd, 'checkpoints'), cfg.train.keep_checkpoints, False)
-  kept = set(ckpt.manager.all_steps())
-  if not {pre_step, end_step} <= kept:
+  kept = {s for s in (pre_step, end_step) if os.path.isdir(os.path.join(wd, 'checkpoints', str(s)))}
+  if kept != {pre_step, end_step}:
     raise SystemExit(f'{wd}: needs checkpoints at steps {pre_step} and {end_step}, has '
-                     f'{sorted(kept)} (run the lever first: bench/predictor_quality.py)')
-  pre = eval_params(ckpt.restore(abstract, pre_step)[0])
-  end = eval_params(ckpt.restore(abstract, end_step)[0])
-  ckpt.close()
+                     f'{sorted(kept)} of them (run the lever first: bench/predictor_quality.py)')
+  src = pipeline.make_source(cfg, 'val', progress=False)
+  _, pre, _ = load_trained(cfg, wd, src, step=pre_step)
+  model, end, _ = load_trained(cfg, wd, src, step=end_step)
   eval_fn = open_loop.make_evaluate_fn(model, cfg.eval.num_samples, cfg.eval.ddim_steps,
                                        baselines.primary_method(model))
   truth = true_draws(cfg, model, src)

@@ -587,18 +587,16 @@ PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_EMA)
 # on 3 seeds); its held-out windows score no worse than its first training windows (seed 0:
 # minADE 1.11 vs 1.23 m), so it is not memorising them. 3400 more pre-training steps (about 4.5
 # min at the usual rate, 27 min in all) at the config's joint stage
+STEPS17000 = {'joint': True, 'train.pretrain_steps': 17000, 'train.num_steps': 19000}
 LEVERS.update({
     'joint_noise4_pre17000_ema': ('the config (joint_noise4_pre13600_ema) with 3400 more '
-                                  'pre-training steps: 17000 + 2000',
-                                  {'joint': True, 'train.pretrain_steps': 17000,
-                                   'train.num_steps': 19000}),
+                                  'pre-training steps: 17000 + 2000', STEPS17000),
 })
 # on seed 0 its joint stage gave back 0.04 m of minADE (1.057 -> 1.099 m; the config's: 1.076 ->
 # 1.109): the predictor's joint rate lower (0.3x: its peak 9e-5, about the pre-training's rate
 # where it ends, so the joint stage does not heat the predictor up again), from the same
 # pre-training; the control MLP and the cost weights keep 3e-4
-PRE17000 = {'joint': True, 'train.pretrain_steps': 17000, 'train.num_steps': 19000,
-            'pretrain_of': 'joint_noise4_pre17000_ema'}
+PRE17000 = {**STEPS17000, 'pretrain_of': 'joint_noise4_pre17000_ema'}
 LEVERS.update({
     'joint_noise4_pre17000_ema_pred0.3': ('joint_noise4_pre17000_ema with the predictor\'s joint '
                                           'rate at 0.3x (train.joint_predictor_lr_scale), from '

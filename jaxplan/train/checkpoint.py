@@ -114,10 +114,10 @@ class Checkpoints:
     self.manager.close()
 
 
-def load_trained(config, workdir: str, source, which: str = 'latest'):
+def load_trained(config, workdir: str, source, which: str = 'latest', step: int = None):
   """(model, params, step) of a trained run: its latest checkpoint (the end of training, the
   default: 'best' by validation loss can be a pre-training checkpoint whose control MLP and
-  cost weights were never trained) or 'best'."""
+  cost weights were never trained), 'best', or the checkpoint of `step` where one is given."""
   from jaxplan.train.loop import check_workdir_config
   from jaxplan.train.state import build, eval_params
   # a run trained with another model config would load into the same shapes and mean something
@@ -129,6 +129,8 @@ def load_trained(config, workdir: str, source, which: str = 'latest'):
     raise FileNotFoundError(f'{workdir}: no checkpoint to evaluate (train first: python train.py '
                             f'--config ... --workdir {workdir})')
   # 'best' falls back to the newest intact checkpoint for runs saved without metrics
-  state, _, step = ckpt.restore(state, ckpt.best_step() if which == 'best' else None)
+  if step is None and which == 'best':
+    step = ckpt.best_step()
+  state, _, step = ckpt.restore(state, step)
   ckpt.close()
   return model, eval_params(state), step

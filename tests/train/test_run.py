@@ -92,6 +92,15 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
   cfg = tiny_config.get_config()
   cfg.input.cache_dir = tiny_cache
   cfg.eval.true_draws, cfg.train.ema_decay = 0, 0.9
+  # load_trained reads the moving average of the latest checkpoint, or of a step it is given
+  from jaxplan.data import pipeline
+  from jaxplan.train.checkpoint import load_trained
+  src = pipeline.make_source(cfg, 'val', progress=False)
+  for step, want in ((8, 8), (None, 12)):
+    _, loaded, got = load_trained(cfg, str(full), src, step=step)
+    assert got == want
+    for x, y in zip(_leaves(loaded), _leaves(_params(full, want)['ema']), strict=True):
+      np.testing.assert_array_equal(x, y)
   again, _ = train_and_evaluate(cfg, str(full), progress=True)
   assert 'finished at step 12' in capsys.readouterr().out
   assert json.loads(json.dumps(again)) == fa
