@@ -26,9 +26,8 @@ import jax  # noqa: E402
 from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
 from bench.predictor_quality import lever_config, run_hash  # noqa: E402
 from jaxplan.data import pipeline  # noqa: E402
-from jaxplan.eval import baselines, open_loop  # noqa: E402
 from jaxplan.train.checkpoint import load_trained  # noqa: E402
-from jaxplan.train.loop import true_draws, validate  # noqa: E402
+from jaxplan.train.loop import make_validation  # noqa: E402
 from jaxplan.train.step import PLANNER_GROUPS, check_planner_groups, top_group  # noqa: E402
 
 KEYS = (('min_ade', 'minADE m'), ('min_fde', 'minFDE m'),
@@ -62,13 +61,10 @@ def run_mixes(size: str, lever: str, seed: int, workroot: str, alphas) -> list:
   src = pipeline.make_source(cfg, 'val', progress=False)
   _, pre, _ = load_trained(cfg, wd, src, step=pre_step)
   model, end, _ = load_trained(cfg, wd, src, step=end_step)
-  eval_fn = open_loop.make_evaluate_fn(model, cfg.eval.num_samples, cfg.eval.ddim_steps,
-                                       baselines.primary_method(model))
-  truth = true_draws(cfg, model, src)
-  key = jax.random.key(cfg.seed + 1)                      # validation's key (train.loop)
+  validation = make_validation(cfg, model, src)          # as training validates
   out = []
   for a in alphas:
-    m = validate(eval_fn, mix_predictor(pre, end, a), src, cfg, key, truth)
+    m = validation(mix_predictor(pre, end, a))
     out.append({k: float(v) for k, v in m.items()})
     print(f'seed {seed} alpha {a}: ' + ', '.join(f'{k} {out[-1][k]:.4f}' for k, _ in KEYS
                                                    if k in out[-1]), flush=True)

@@ -121,6 +121,12 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   # without the scene, and the guidance weight of the DDIM samples (0: none)
   p.cond_dropout = 0.0
   p.guidance = 0.0
+  # M multi-step samples as the k-means centres of oversample * M draws (jaxplan.clustering; not
+  # in the paper; 1: M plain draws), each its cluster's 'mean' (or 'medoid'), reduce_iters
+  # Lloyd iterations from the first M draws
+  p.oversample = 1
+  p.reduce = 'mean'
+  p.reduce_iters = 10
   p.num_samples = 10           # M joint futures
   p.clip = 5.0                 # |normalised x0| clip while sampling
   p.action_scale = (1.0, 1.0, 0.05, 0.3, 0.3)   # normalises (dx, dy, dtheta, dvx, dvy) per step

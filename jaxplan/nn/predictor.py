@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from jaxplan import diffusion
+from jaxplan import clustering, diffusion
 from jaxplan.ctrv import ctrv
 from jaxplan.geometry import rotate_into
 from jaxplan.nn.denoiser import Denoiser, FactorizedDenoiser
@@ -133,6 +133,14 @@ class PredictorConfig:
   # accuracy at every w tried (bench/results/predictor_quality.md), so both are off.
   cond_dropout: float = 0.0
   guidance: float = 0.0
+  # Multi-step samples drawn oversample * M at a time and reduced to M by k-means over every
+  # agent's positions (`jaxplan.clustering.reduce_samples`, `reduce_iters` Lloyd iterations from
+  # the first M draws; reduce 'mean': each cluster's mean, 'medoid': its member nearest the
+  # centre). 1: M plain draws (the paper). Training's single-step sample is never reduced. Not in
+  # the paper
+  oversample: int = 1
+  reduce: str = 'mean'
+  reduce_iters: int = 10
   fixed_weights: tuple = (('red_light', 10.0), ('safety', 10.0))
   # Learned weights are w_i = scale_i * n * softmax(mlp(1))_i (DIPP: softmax times fixed scales):
   # they trade off against each other but cannot all collapse to 0 under the cost loss.
@@ -221,6 +229,15 @@ class PredictorConfig:
       raise ValueError('predictor config: guidance > 0 needs the unconditional denoiser, which '
                        'only a model trained with cond_dropout > 0 has; set predictor.cond_dropout '
                        '(e.g. 0.1) for training, or guidance 0')
+    if not (isinstance(out.oversample, int) and out.oversample >= 1):
+      raise ValueError(f'predictor config: oversample must be an integer >= 1, got '
+                       f'{out.oversample!r}')
+    if out.reduce not in clustering.REDUCTIONS:
+      raise ValueError(f'predictor config: reduce must be one of {clustering.REDUCTIONS}, got '
+                       f'{out.reduce!r}')
+    if not (isinstance(out.reduce_iters, int) and out.reduce_iters >= 0):
+      raise ValueError(f'predictor config: reduce_iters must be an integer >= 0, got '
+                       f'{out.reduce_iters!r}')
     if out.precondition and out.skip_connection:
       raise ValueError('predictor config: precondition already has the skip connection (c_skip); '
                        'set at most one of precondition and skip_connection')
@@ -474,10 +491,19 @@ class Predictor(PlanningHeads):
                                    num_steps=num_steps or self.cfg.ddim_steps,
                                    eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip,
                                    temperature=self.cfg.temperature)
-    x = jnp.moveaxis(jax.vmap(one)(jax.random.split(key, m)), 0, 1)      # [B, M, A, T, 5]
+    k = 1 if single_step else self.cfg.oversample
+    x = jnp.moveaxis(jax.vmap(one)(jax.random.split(key, m * k)), 0, 1)  # [B, k M, A, T, 5]
     if enc.x0_mean is not None:
       x = x + enc.x0_mean[:, None]
-    return self.to_actions(enc, x)
+    actions = self.to_actions(enc, x)
+    if k == 1:
+      return actions
+    # k-means over every existing agent's positions (relative to its current one)
+    pos = jnp.cumsum(actions[..., :2], axis=-2)                           # [B, k M, A, T, 2]
+    w = jnp.broadcast_to(enc.agent_mask[:, :, None, None], pos.shape[:1] + pos.shape[2:])
+    return clustering.reduce_samples(actions, pos.reshape(b, m * k, -1),
+                                     w.reshape(b, -1).astype(pos.dtype), m,
+                                     self.cfg.reduce_iters, self.cfg.reduce)
 
 
 

@@ -67,13 +67,25 @@ def true_draws(config, model, source, progress: bool = False) -> list:
   return out
 
 
+def make_validation(config, model, source, progress: bool = False):
+  """params -> `validate`'s metrics, as training validates: the same evaluation function
+  (`ours` planning against M samples), key and true draws, so that a kept checkpoint validated
+  again (e.g. sampled otherwise: SAMPLING_KEYS) is scored on the same terms."""
+  eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps,
+                                       baselines.primary_method(model))
+  key = jax.random.key(config.seed + 1)
+  truth = true_draws(config, model, source, progress)
+  return lambda params: validate(eval_fn, params, source, config, key, truth)
+
+
 # Keys whose change makes a workdir's checkpoints another model (parameter shapes, the data's
 # shapes, what the weights mean): a run in that workdir with other values stops before writing.
 SHAPE_KEYS = ('predictor', 'data', 'planner.terms', 'planner.key_times', 'train.learn_weights',
               'train.ev_only', 'seed')
 # predictor keys that only change how a trained model is sampled: free to change between runs
 SAMPLING_KEYS = ('predictor.temperature', 'predictor.guidance', 'predictor.eta',
-                 'predictor.ddim_steps', 'predictor.num_samples', 'predictor.clip')
+                 'predictor.ddim_steps', 'predictor.num_samples', 'predictor.clip',
+                 'predictor.oversample', 'predictor.reduce', 'predictor.reduce_iters')
 # keys added after runs were saved without them: the value that reproduces such a run
 LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions',
                    'predictor.precondition': False, 'predictor.sigma_data': 0.5,
@@ -88,7 +100,9 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'train.joint_batch_size': 0, 'predictor.cond_dropout': 0.0,
                    'predictor.guidance': 0.0, 'train.joint_learning_rate': 0.0,
                    'train.joint_warmup_steps': 0, 'train.planner_grad_scale': 1.0,
-                   'train.joint_predictor_lr_scale': 1.0, 'predictor.sampler_step_share': 0.0}
+                   'train.joint_predictor_lr_scale': 1.0, 'predictor.sampler_step_share': 0.0,
+                   'predictor.oversample': 1, 'predictor.reduce': 'mean',
+                   'predictor.reduce_iters': 10}
 
 
 def _flat(d, prefix=''):
@@ -212,15 +226,12 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
                                           config.train.joint_predictor_lr_scale),
                                       **joint_options(config)),
                       donate_argnums=0) for s in ('pretrain', 'joint')}
-  eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps,
-                                       baselines.primary_method(model))
-  eval_key = jax.random.key(config.seed + 1)
-  truth = true_draws(config, model, val_src, progress and lead)
+  validation = make_validation(config, model, val_src, progress and lead)
   # a run restarting at step s logs steps > s (and step 0 when s = 0) again
   log = MetricLogger(workdir, enabled=lead, resume_step=start if start else -1)
   val = {}
   if start == 0:
-    val = validate(eval_fn, eval_params(state), val_src, config, eval_key, truth)
+    val = validation(eval_params(state))
     log.write(0, 'val', val)
   bar = tqdm(total=num_steps, initial=start, desc='train', disable=not (progress and lead),
              unit='step')
@@ -258,7 +269,7 @@ def train_and_evaluate(config, workdir: str, progress: bool = True, stop_after: 
     if evaluate_now or step % config.train.checkpoint_every == 0:
       check_finite(step, metrics, files_of)         # never validate or save a non-finite step
     if evaluate_now:
-      val = validate(eval_fn, eval_params(state), val_src, config, eval_key, truth)
+      val = validation(eval_params(state))
       log.write(step, 'val', val)
       bar.write(f'step {step}: ' + ', '.join(f'{k} {v:.3f}' for k, v in val.items()))
     if step % config.train.checkpoint_every == 0 or step == num_steps:

@@ -494,3 +494,40 @@ def test_cond_dropout_trains_the_dropped_scenes_without_their_scene(batch, nets,
   p.cond_dropout = 1.0
   with pytest.raises(ValueError, match=r'cond_dropout must be in \[0, 1\)'):
     PredictorConfig.from_config(p)
+
+
+def test_oversampled_samples_are_the_kmeans_means_of_the_plain_draws(batch, nets):
+  """predictor.oversample k: the M samples are `clustering.reduce_samples` of the k M plain
+  draws of the same key (k-means over every existing agent's positions, from the first M), so
+  each is the mean of the draws nearest it; the single-step sample (training's) is never
+  reduced; padded agents do not enter the distance."""
+  from jaxplan import clustering
+  net, params = nets['graph']
+  enc = jax.jit(net.encode)(params, batch)
+  key, m, k = jax.random.key(3), 2, 3
+  over = dataclasses.replace(net, cfg=dataclasses.replace(net.cfg, oversample=k, reduce_iters=4))
+  got = jax.jit(lambda p, e: over.sample(p, e, key, num_samples=m))(params, enc)
+  plain = np.asarray(jax.jit(lambda p, e: net.sample(p, e, key, num_samples=m * k))(params, enc))
+  assert got.shape == (4, m, 11, 50, 5)
+  # by hand: Lloyd in numpy on the existing agents' positions
+  pos = np.cumsum(plain[..., :2], axis=-2)
+  mask = np.asarray(enc.agent_mask)
+  for b in range(4):
+    f = pos[b][:, mask[b]].reshape(m * k, -1)
+    c = f[:m].copy()
+    for _ in range(4):
+      a = ((f[:, None] - c[None]) ** 2).sum(-1).argmin(1)
+      c = np.stack([f[a == j].mean(0) if (a == j).any() else c[j] for j in range(m)])
+    a = ((f[:, None] - c[None]) ** 2).sum(-1).argmin(1)
+    want = np.stack([plain[b][a == j].mean(0) if (a == j).any() else plain[b][j]
+                     for j in range(m)])
+    np.testing.assert_allclose(np.asarray(got[b]), want, rtol=1e-4, atol=1e-4)
+  assert np.abs(np.asarray(got) - plain[:, :m]).max() > 1e-3        # not the first M draws
+  one = jax.jit(lambda p, e: over.sample(p, e, key, num_samples=m, single_step=True))(params, enc)
+  ref = jax.jit(lambda p, e: net.sample(p, e, key, num_samples=m, single_step=True))(params, enc)
+  np.testing.assert_array_equal(np.asarray(one), np.asarray(ref))
+  assert clustering.REDUCTIONS == ('mean', 'medoid')
+  with pytest.raises(ValueError, match='oversample must be an integer >= 1'):
+    PredictorConfig.from_config({'oversample': 0})
+  with pytest.raises(ValueError, match="reduce must be one of"):
+    PredictorConfig.from_config({'reduce': 'median'})

@@ -101,6 +101,16 @@ def test_sigkill_then_resume_is_bit_identical(tiny, tiny_cache, tmp_path, capsys
     assert got == want
     for x, y in zip(_leaves(loaded), _leaves(_params(full, want)['ema']), strict=True):
       np.testing.assert_array_equal(x, y)
+  # the latest checkpoint validated again (loop.make_validation: bench/predictor_quality.py's
+  # evaluate_of levers) scores what training's final validation scored: the same program, key
+  # and windows
+  from jaxplan.train.loop import make_validation
+  model, loaded, _ = load_trained(cfg, str(full), src)
+  revalidated = make_validation(cfg, model, src)(loaded)
+  for k in ('min_ade', 'min_fde'):
+    assert revalidated[k] == pytest.approx(fa[k], rel=1e-5), k
+  # (the plan: Gauss-Newton iterations, which amplify any rounding difference)
+  assert revalidated['plan_l2_5s'] == pytest.approx(fa['plan_l2_5s'], rel=1e-3)
   again, _ = train_and_evaluate(cfg, str(full), progress=True)
   assert 'finished at step 12' in capsys.readouterr().out
   assert json.loads(json.dumps(again)) == fa
@@ -263,6 +273,7 @@ def test_a_run_is_only_evaluated_or_resumed_with_its_own_model_config(tmp_path):
     old.predictor.anchor, old.predictor.loss_space = 'none', 'actions'
     old.predictor.noise_draws = 1                                # (configs/default.py draws 2)
     old.predictor.temperature = 0.5                              # sampling only: allowed
+    old.predictor.oversample, old.predictor.reduce = 3, 'medoid'   # (so are these)
   check_workdir_config(old, str(tmp_path))
   with pytest.raises(ConfigError, match="config.predictor.anchor 'none' there, 'ctrv' now"):
     check_workdir_config(cfg, str(tmp_path))
