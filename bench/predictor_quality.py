@@ -38,7 +38,8 @@ from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
 from jaxplan.data.synthetic import source_digest  # noqa: E402
 from jaxplan.eval import baselines, metrics as M  # noqa: E402
 from jaxplan.eval.distribution import PREFIX  # noqa: E402
-from jaxplan.train.loop import LEGACY_DEFAULTS, train_and_evaluate  # noqa: E402
+from jaxplan.train.loop import (LEGACY_DEFAULTS, SAMPLING_KEYS, make_validation,  # noqa: E402
+                               train_and_evaluate)
 
 # name -> (what it changes, overrides; a callable value maps the base config's value). The
 # overrides apply to the size's config as it is now: since 2026-12-22 configs/synthetic.py is
@@ -614,6 +615,26 @@ LEVERS.update({
                                           {**STEPS13600, 'pretrain_of': 'joint_noise4_pre13600_ema',
                                            'train.joint_predictor_lr_scale': 0.3}),
 })
+# The config's runs sampled otherwise, no training (`evaluate_of`): its M = 10 samples the k-means
+# centres of 5 x 10 DDIM draws (predictor.oversample; jaxplan.clustering), each its cluster's
+# mean, 10 Lloyd iterations from the first 10 draws
+LEVERS.update({
+    'joint_noise4_pre13600_ema_k5': ('the config (joint_noise4_pre13600_ema), its M samples the '
+                                     'k-means centres of 5 M draws (predictor.oversample 5), '
+                                     'no training',
+                                     {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema',
+                                      'predictor.oversample': 5}),
+    'joint_noise4_pre13600_ema_k3': ('the config (joint_noise4_pre13600_ema), its M samples the '
+                                     'k-means centres of 3 M draws (predictor.oversample 3), '
+                                     'no training',
+                                     {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema',
+                                      'predictor.oversample': 3}),
+})
+# configs/synthetic.py as it was until 2026-12-25 (later): M plain DDIM draws. Every lever above
+# keeps it at size 'full'; the config as it is now is joint_noise4_pre13600_ema_k3's (the same
+# training as joint_noise4_pre13600_ema, its samples the k-means centres of 3 M draws)
+SYNTHETIC_UNTIL_K3 = {'predictor.oversample': 1}
+PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_K3)
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
@@ -651,7 +672,7 @@ def lever_config(size: str, lever: str, seed: int):
     if key == 'joint':
       joint = value
       continue
-    if key == 'pretrain_of':
+    if key in ('pretrain_of', 'evaluate_of'):
       continue
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
@@ -682,7 +703,8 @@ def validation_at(workdir: str, step: int) -> dict:
 ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'loss_weighting', 'snr_gamma', 'denoiser', 'skip_connection', 'sample_space', 'state_scale',
     'state_scale_power', 'residual_frame', 'noise_draws', 'input_scale', 'mean_head',
-    'mean_head_weight', 'cond_dropout', 'guidance', 'sampler_step_share')) + (
+    'mean_head_weight', 'cond_dropout', 'guidance', 'sampler_step_share', 'oversample',
+    'reduce', 'reduce_iters')) + (
         'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps',
         'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
 
@@ -723,6 +745,8 @@ def run_lever(size: str, lever: str, seed: int, workroot: str):
       with open(done, 'w') as f:
         json.dump(out, f, indent=1)
     return out
+  if 'evaluate_of' in LEVERS[lever][1]:
+    return evaluate_lever(size, lever, seed, workroot, cfg, wd)
   source = LEVERS[lever][1].get('pretrain_of')
   if source and not checkpoint_step(wd):
     start_from_pretraining(size, source, seed, workroot, cfg, wd)
@@ -762,6 +786,50 @@ def same_pretraining(cfg, source_cfg) -> bool:
       node, leaf = key.rsplit('.', 1)
       c[node][leaf] = source_cfg[node][leaf]
   return run_hash(c) == run_hash(source_cfg)
+
+
+# keys that only change how a trained model is sampled and evaluated: two runs that differ only
+# in these train the same (`evaluate_of`)
+def same_training(cfg, source_cfg) -> bool:
+  """Whether `cfg` trains exactly as `source_cfg` does: equal once the sampling keys
+  (loop.SAMPLING_KEYS) and the eval section are set to the source's."""
+  c = cfg.copy_and_resolve_references()
+  with c.unlocked():
+    for key in SAMPLING_KEYS:
+      node, leaf = key.rsplit('.', 1)
+      if leaf in source_cfg[node]:
+        c[node][leaf] = source_cfg[node][leaf]
+      elif leaf in c[node]:
+        del c[node][leaf]
+    c.eval = source_cfg.eval
+  return run_hash(c) == run_hash(source_cfg)
+
+
+def evaluate_lever(size: str, lever: str, seed: int, workroot: str, cfg, wd: str) -> dict:
+  """A lever that trains as lever `evaluate_of` does and is sampled or evaluated otherwise: that
+  run's checkpoints at the end of its pre-training and at its end validated with `cfg`, as
+  training validates (`loop.make_validation`); no training (its minutes are the source's)."""
+  from jaxplan.train.checkpoint import load_trained
+  source = LEVERS[lever][1]['evaluate_of']
+  src_cfg = lever_config(size, source, seed)
+  if not same_training(cfg, src_cfg):
+    raise ValueError(f'{wd}: evaluate_of {source!r}, but the two configs differ outside how '
+                     'the model is sampled and evaluated (loop.SAMPLING_KEYS, eval): they do '
+                     'not train the same')
+  trained = run_lever(size, source, seed, workroot)
+  src_wd = os.path.join(workroot, size, f'{source}-s{seed}-{run_hash(src_cfg)}')
+  val_src = pipeline.make_source(cfg, 'val', progress=False)
+  pre, end = cfg.train.pretrain_steps, cfg.train.num_steps
+  out = {'minutes': trained['minutes'], 'steps': trained['steps'], 'evaluate_of': source}
+  for name, step in (('metrics', end), ('pretrain_metrics', pre)):
+    if name == 'pretrain_metrics' and pre >= end:
+      continue
+    model, params, _ = load_trained(cfg, src_wd, val_src, step=step)
+    out[name] = {'step': step, **make_validation(cfg, model, val_src)(params)}
+  os.makedirs(wd, exist_ok=True)
+  with open(os.path.join(wd, 'lever.json'), 'w') as f:
+    json.dump(out, f, indent=1)
+  return out
 
 
 def start_from_pretraining(size: str, source: str, seed: int, workroot: str, cfg, wd: str):
@@ -935,7 +1003,10 @@ def main():
   text += (f'Config: {"configs/default.py" if args.size == "default" else "configs/synthetic.py:" + args.size}'
            f' ({cfg.input.train_scenes} training scenes, batch {cfg.batch_size}, '
            f'{cfg.train.pretrain_steps} pre-training steps, M = {cfg.eval.num_samples} DDIM '
-           f'samples in {cfg.eval.ddim_steps} steps); seeds {seeds} (mean ± t-interval of the '
+           f'samples in {cfg.eval.ddim_steps} steps'
+           + (f', each the k-means centre of {cfg.predictor.oversample} M draws'
+              if cfg.predictor.oversample > 1 else '')
+           + f'); seeds {seeds} (mean ± t-interval of the '
            f'seed values where more than one). minADE / minFDE over the {n_val} held-out windows '
            '(CTRV: the same windows); coverage, precision (2 m endpoint radius), diversity '
            f'ratio and energy score on the first window of {n_true} held-out scenes against '

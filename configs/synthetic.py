@@ -114,6 +114,17 @@ def get_config(size: str = 'full'):
   # 2.57, minADE better in every seed (-0.01 +- 0.01 m; -0.03 after pre-training), the spread
   # and the plan level. configs/default.py keeps none: its 1300 steps are one window of it
   c.train.ema_decay = 0.999
+  # Since 2026-12-25 (later): each of the M = 10 samples the k-means centre of 3 x 10 DDIM draws
+  # (predictor.oversample; jaxplan.clustering, not in the paper). No training: the same runs
+  # validated again (bench/results/predictor_quality.md, "M samples from 3 M draws"). On 3
+  # seeds: minADE / minFDE 1.00 / 2.44 m (0.38x / 0.34x CTRV) against 1.05 / 2.55, better in
+  # every seed; precision +0.016 (r) / +0.012 (d), coverage -0.002 (r) / -0.009 (d), the
+  # ratios level; the plan level (L2 at 5 s +0.03 m, collision +0.3 %). 5 x 10 draws gave
+  # minADE 0.98 m at coverage -0.01 (r) / -0.02 (d). Sampling 3x the draws makes a validation
+  # about 2.3x as long (6 -> 14 s): it validates every 2000 steps instead of every 1000, about
+  # the same minutes (8 x 14 s against 16 x 6 s). configs/default.py keeps plain draws: on its
+  # 1300 steps' predictor (one run) minADE -0.07 m but coverage (r) -0.04
+  c.predictor.oversample = 3
   c.predictor.noise_draws = 4
   c.train.num_steps = 15600
   c.train.pretrain_steps = 13600
@@ -123,7 +134,7 @@ def get_config(size: str = 'full'):
   c.train.joint_warmup_steps = 100
   c.train.planner_grad_scale = 0.1
   c.train.log_every = 50
-  c.train.eval_every = 1000
+  c.train.eval_every = 2000
   c.train.checkpoint_every = 500
   c.eval.batch_size = 30
   c.eval.true_draw_scenes = 40  # every held-out scene's first window (10 draws each, cached)

@@ -70,8 +70,8 @@ def test_reduce_samples_means_medoids_and_an_empty_cluster():
   d = jnp.array([[[1.0], [2.0], [6.0]]])
   out = clustering.reduce_samples(d, f, w, 2, 3, 'mean')
   np.testing.assert_allclose(np.asarray(out[0, :, 0]), [3.0, 2.0], atol=1e-6)
-  np.testing.assert_allclose(np.asarray(clustering.reduce_samples(d, f, w, 2, 3, 'medoid')[0, :, 0]),
-                             [1.0, 2.0])
+  med = clustering.reduce_samples(d, f, w, 2, 3, 'medoid')
+  np.testing.assert_allclose(np.asarray(med[0, :, 0]), [1.0, 2.0])
 
 
 def test_reduce_samples_averages_whole_samples_by_their_features():

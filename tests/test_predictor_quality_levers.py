@@ -25,9 +25,10 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   SYNTHETIC_UNTIL_NOISE4); then that with 4 noise draws and 6800 + 2000, which is
   joint_noise4_eq's config (every lever until 2026-12-24, night, keeps it,
   SYNTHETIC_UNTIL_PRE13600); then that with 13600 + 2000, which is joint_noise4_pre13600's
-  config (every lever until 2026-12-25 keeps it, SYNTHETIC_UNTIL_EMA); the config as it is now:
-  that validated with a moving average of the weights, which is joint_noise4_pre13600_ema's
-  config."""
+  config (every lever until 2026-12-25 keeps it, SYNTHETIC_UNTIL_EMA); then that validated with
+  a moving average of the weights, which is joint_noise4_pre13600_ema's config (every lever
+  until 2026-12-25, later, keeps it: SYNTHETIC_UNTIL_K3); the config as it is now: that sampled
+  as the k-means centres of 3 M draws, which is joint_noise4_pre13600_ema_k3's config."""
   import bench.predictor_quality as pq
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
@@ -72,12 +73,18 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   current = lever_config('full', 'joint', 0)
   assert (current.predictor.noise_draws, current.train.pretrain_steps, current.train.num_steps,
           current.train.joint_learning_rate, current.train.joint_warmup_steps,
-          current.train.planner_grad_scale, current.train.ema_decay) == (4, 13600, 15600, 3e-4,
-                                                                         100, 0.1, 0.999)
-  assert lever_config('full', 'joint_noise4_pre13600_ema', 0).to_dict() == current.to_dict()
+          current.train.planner_grad_scale, current.train.ema_decay,
+          current.predictor.oversample) == (4, 13600, 15600, 3e-4, 100, 0.1, 0.999, 3)
+  assert lever_config('full', 'joint_noise4_pre13600_ema_k3', 0).to_dict() == current.to_dict()
+  monkeypatch.undo()
+  ema = lever_config('full', 'joint_noise4_pre13600_ema', 0)   # the config until 2026-12-25, later
+  assert ema.predictor.oversample == 1
   with pre.unlocked():
     pre.train.ema_decay = 0.999
-  assert pre.to_dict() == current.to_dict()   # the two differ in the moving average alone
+  assert pre.to_dict() == ema.to_dict()   # the two differ in the moving average alone
+  with ema.unlocked():
+    ema.predictor.oversample = 3
+  assert ema.to_dict() == current.to_dict()   # and these two in the sampler alone
 
 
 def test_the_old_default_joint_stage_is_pinned_at_size_default(monkeypatch):
@@ -171,6 +178,33 @@ def test_only_joint_stage_levers_share_a_pretraining():
     assert not pq.same_pretraining(other, source), key
   other = lever_config('full', 'joint_pre11k', 1)            # another seed
   assert not pq.same_pretraining(other, source)
+
+
+def test_sampling_levers_train_as_their_source():
+  """An `evaluate_of` lever validates its source's checkpoints with its own sampling: it must
+  train exactly as the source does (same_training), which sampling and eval keys leave true and
+  any training key breaks."""
+  import bench.predictor_quality as pq
+  sampled = [lv for lv, (_, v) in LEVERS.items() if v.get('evaluate_of')]
+  assert {'joint_noise4_pre13600_ema_k3', 'joint_noise4_pre13600_ema_k5'} <= set(sampled)
+  for lever in sampled:
+    source = lever_config('full', LEVERS[lever][1]['evaluate_of'], 0)
+    cfg = lever_config('full', lever, 0)
+    assert cfg.predictor.oversample != source.predictor.oversample, lever
+    assert pq.same_training(cfg, source), lever
+  source = lever_config('full', 'joint_noise4_pre13600_ema', 0)
+  for key, value in (('predictor.temperature', 0.8), ('predictor.reduce', 'medoid'),
+                     ('eval.num_samples', 20), ('eval.ddim_steps', 3)):
+    other = lever_config('full', 'joint_noise4_pre13600_ema_k3', 0)
+    node, leaf = key.rsplit('.', 1)
+    other[node][leaf] = value
+    assert pq.same_training(other, source), key
+  for key, value in (('train.learning_rate', 2e-3), ('predictor.noise_draws', 2),
+                     ('train.ema_decay', 0.99), ('seed', 1)):
+    other = lever_config('full', 'joint_noise4_pre13600_ema_k3', 0)
+    node, leaf = key.rsplit('.', 1) if '.' in key else (None, key)
+    (other[node] if node else other)[leaf] = value
+    assert not pq.same_training(other, source), key
 
 
 def test_a_joint_stage_lever_starts_from_the_shared_pretraining(tmp_path):
