@@ -123,7 +123,8 @@ def get_predictor_config() -> ml_collections.ConfigDict:
   p.guidance = 0.0
   # M multi-step samples as the k-means centres of oversample * M draws (jaxplan.clustering; not
   # in the paper; 1: M plain draws), each its cluster's 'mean' (or 'medoid'), reduce_iters
-  # Lloyd iterations from the first M draws
+  # Lloyd iterations from the first M draws; evaluation and validation only (training's samples
+  # are never reduced)
   p.oversample = 1
   p.reduce = 'mean'
   p.reduce_iters = 10

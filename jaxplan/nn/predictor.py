@@ -136,8 +136,8 @@ class PredictorConfig:
   # Multi-step samples drawn oversample * M at a time and reduced to M by k-means over every
   # agent's positions (`jaxplan.clustering.reduce_samples`, `reduce_iters` Lloyd iterations from
   # the first M draws; reduce 'mean': each cluster's mean, 'medoid': its member nearest the
-  # centre). 1: M plain draws (the paper). Training's single-step sample is never reduced. Not in
-  # the paper
+  # centre). 1: M plain draws (the paper). Training's samples are never reduced (`sample`'s
+  # oversample argument), so it is a sampling-only key (loop.SAMPLING_KEYS). Not in the paper
   oversample: int = 1
   reduce: str = 'mean'
   reduce_iters: int = 10
@@ -470,8 +470,11 @@ class Predictor(PlanningHeads):
     return self.predictor_loss(params, self.encode(params, batch), batch, key)
 
   def sample(self, params, enc: Encoding, key, num_samples=None, num_steps=None, eta=None,
-             single_step=False):
-    """M joint futures as actions [B, M, A, T, 5] (physical units), one call for all M."""
+             single_step=False, oversample=None):
+    """M joint futures as actions [B, M, A, T, 5] (physical units), one call for all M.
+    oversample: draws per returned sample (None: cfg.oversample; training passes 1, so that
+    the sampling-only key never changes what a run trains; the single-step sample is never
+    reduced)."""
     m = num_samples or self.cfg.num_samples
     b, a = enc.agent_mask.shape
     shape = (b, a, self.horizon, 5)
@@ -491,7 +494,7 @@ class Predictor(PlanningHeads):
                                    num_steps=num_steps or self.cfg.ddim_steps,
                                    eta=self.cfg.eta if eta is None else eta, clip=self.cfg.clip,
                                    temperature=self.cfg.temperature)
-    k = 1 if single_step else self.cfg.oversample
+    k = 1 if single_step else (self.cfg.oversample if oversample is None else oversample)
     x = jnp.moveaxis(jax.vmap(one)(jax.random.split(key, m * k)), 0, 1)  # [B, k M, A, T, 5]
     if enc.x0_mean is not None:
       x = x + enc.x0_mean[:, None]

@@ -70,7 +70,7 @@ def joint_loss(model: PlanningModel, params, batch, key, loss_weights, cost_scal
   enc = net.encode(params, batch)
   if joint_sample_steps:
     actions = net.sample(params, enc, k_sample, num_samples=joint_samples,
-                         num_steps=joint_sample_steps)                           # [B,M,A,T,5]
+                         num_steps=joint_sample_steps, oversample=1)             # [B,M,A,T,5]
   else:
     actions = net.sample(params, enc, k_sample, num_samples=joint_samples, single_step=True)
   plan_actions = scale_gradient(actions, planner_grad_scale)

@@ -499,8 +499,8 @@ def test_cond_dropout_trains_the_dropped_scenes_without_their_scene(batch, nets,
 def test_oversampled_samples_are_the_kmeans_means_of_the_plain_draws(batch, nets):
   """predictor.oversample k: the M samples are `clustering.reduce_samples` of the k M plain
   draws of the same key (k-means over every existing agent's positions, from the first M), so
-  each is the mean of the draws nearest it; the single-step sample (training's) is never
-  reduced; padded agents do not enter the distance."""
+  each is the mean of the draws nearest it; training's samples (single-step, or multi-step with
+  oversample=1) are never reduced; padded agents do not enter the distance."""
   from jaxplan import clustering
   net, params = nets['graph']
   enc = jax.jit(net.encode)(params, batch)
@@ -525,6 +525,10 @@ def test_oversampled_samples_are_the_kmeans_means_of_the_plain_draws(batch, nets
   assert np.abs(np.asarray(got) - plain[:, :m]).max() > 1e-3        # not the first M draws
   one = jax.jit(lambda p, e: over.sample(p, e, key, num_samples=m, single_step=True))(params, enc)
   ref = jax.jit(lambda p, e: net.sample(p, e, key, num_samples=m, single_step=True))(params, enc)
+  np.testing.assert_array_equal(np.asarray(one), np.asarray(ref))
+  # training's multi-step samples (train.joint_sample_steps) pass oversample=1: plain draws
+  one = jax.jit(lambda p, e: over.sample(p, e, key, num_samples=m, oversample=1))(params, enc)
+  ref = jax.jit(lambda p, e: net.sample(p, e, key, num_samples=m))(params, enc)
   np.testing.assert_array_equal(np.asarray(one), np.asarray(ref))
   assert clustering.REDUCTIONS == ('mean', 'medoid')
   with pytest.raises(ValueError, match='oversample must be an integer >= 1'):
