@@ -268,11 +268,11 @@ class GameFormerPredictor(predictor_lib.PlanningHeads):
     return jnp.sum(jnp.where(agent_mask[..., None], logp, 0.0), 1)
 
   def sample(self, params, enc: GFEncoding, key=None, num_samples=None, num_steps=None,
-             eta=None, single_step=False):
+             eta=None, single_step=False, oversample=None):
     """The top num_samples joint modes of the last level by joint score, as actions
-    [B, M, A, T, 5] (physical units). Deterministic: key, num_steps, eta, single_step are
-    accepted for the predictor interface and unused."""
-    del key, num_steps, eta, single_step
+    [B, M, A, T, 5] (physical units). Deterministic: key, num_steps, eta, single_step and
+    oversample are accepted for the predictor interface and unused."""
+    del key, num_steps, eta, single_step, oversample
     m = num_samples or self.cfg.modes
     if m > self.cfg.modes:
       raise ValueError(f'GameFormer predicts {self.cfg.modes} modes, {m} asked for: set '

@@ -95,6 +95,11 @@ def test_sample_returns_modes_by_joint_score(setup):
   np.testing.assert_allclose(acts[:, :, -1], 0.0, atol=1e-6)
   with pytest.raises(ValueError, match='modes'):
     net.sample(s['params'], enc, None, num_samples=CFG.modes + 1)
+  # the joint stage's multi-step call (train.joint_sample_steps; jaxplan/train/step.py) passes
+  # num_steps and oversample, which the GameFormer accepts and ignores (traced only)
+  out = jax.eval_shape(lambda p, e: net.sample(p, e, None, num_samples=CFG.modes, num_steps=4,
+                                               oversample=1), s['params'], enc)
+  assert out.shape == acts.shape
 
 
 def test_trajectory_states_heading_and_velocity_by_hand():
