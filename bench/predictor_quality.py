@@ -635,6 +635,14 @@ LEVERS.update({
 # training as joint_noise4_pre13600_ema, its samples the k-means centres of 3 M draws)
 SYNTHETIC_UNTIL_K3 = {'predictor.oversample': 1}
 PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_K3)
+# DDIM's stochasticity (predictor.eta) on the k-means sampler: in bench/sampler_sweep.py's key,
+# eta 0.5 gave minADE -0.018 m, better in every seed (bench/results/sampler_sweep.md)
+LEVERS.update({
+    'joint_noise4_pre13600_ema_k3_eta0.5': ('joint_noise4_pre13600_ema_k3 with DDIM eta 0.5 '
+                                            '(predictor.eta), no training',
+                                            {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema',
+                                             'predictor.eta': 0.5}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
