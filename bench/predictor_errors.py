@@ -1,4 +1,5 @@
-"""Where a trained predictor's error lives: per agent, by speed at "now", against the truth's own.
+"""Where a trained predictor's error lives: per agent, by speed at "now", against the truth's own;
+and where its coverage is lost, by how far the truth spreads.
 
   python bench/predictor_errors.py --runs DIR[,DIR...] [--size full] \
       [--lever joint_relative_af_long] [--out bench/results/predictor_errors.md]
@@ -38,6 +39,9 @@ from jaxplan.train.checkpoint import load_trained  # noqa: E402
 from jaxplan.train.loop import check_workdir_config  # noqa: E402
 
 SPEEDS = ((0.0, 0.5), (0.5, 5.0), (5.0, 10.0), (10.0, np.inf))   # m/s at the current step
+# how far an agent's true endpoints spread (m: the largest distance of a draw's endpoint from the
+# draws' mean endpoint): nearly fixed by the past, a few metres, separate modes
+SPREADS = ((0.0, 1.0), (1.0, 3.0), (3.0, np.inf))
 
 
 def per_agent_errors(samples, future, valid):
@@ -51,6 +55,30 @@ def per_agent_errors(samples, future, valid):
   scene = (ade * steps[:, None]).sum(-1) / np.maximum(steps.sum(-1), 1.0)[:, None]   # [B, M]
   joint = np.take_along_axis(ade, scene.argmin(1)[:, None, None], 1)[:, 0]
   return mean, ade.min(1), joint
+
+
+def coverage_by_spread(samples_end, draws_end, ok, threshold: float = 2.0) -> dict:
+  """Endpoint coverage (jaxplan.eval.distribution's: a (draw, agent) pair is covered when some
+  sample's endpoint of that agent lies within `threshold` m of the draw's) split by how far the
+  agent's true endpoints spread (SPREADS).
+
+  Args: samples_end [B, M, N, 2], draws_end [B, J, N, 2], ok [B, J, N] (the agent valid at the
+    draw's final step). Returns {class: (coverage, share of the pairs, mean distance from a pair's
+    endpoint to the nearest sample's, m)}, 'all' first; a class with no pair: nans.
+  """
+  okf = ok.astype(np.float64)
+  mean = (draws_end * okf[..., None]).sum(1) / np.maximum(okf.sum(1), 1.0)[..., None]   # [B, N, 2]
+  spread = np.where(ok, np.linalg.norm(draws_end - mean[:, None], axis=-1), 0.0).max(1)  # [B, N]
+  near = np.linalg.norm(draws_end[:, :, None] - samples_end[:, None], axis=-1).min(2)   # [B, J, N]
+  out = {}
+  for lo, hi in ((0.0, np.inf),) + SPREADS:
+    label = 'all' if (lo, hi) == (0.0, np.inf) else (f'>= {lo:g} m' if hi == np.inf
+                                                     else f'[{lo:g}, {hi:g}) m')
+    m = ok & ((spread >= lo) & (spread < hi))[:, None]
+    n = int(m.sum())
+    out[label] = ((float((near[m] < threshold).mean()), n / max(int(ok.sum()), 1),
+                   float(near[m].mean())) if n else (np.nan, 0.0, np.nan))
+  return out
 
 
 def by_speed(errors, agent_valid, speed) -> dict:
@@ -74,7 +102,7 @@ def main(argv=None):
                                                 'predictor_errors.md'))
   args = ap.parse_args(argv)
   runs = args.runs.split(',')
-  ours, one_step = {}, {}
+  ours, one_step, coverage = {}, {}, {}
   for run in runs:
     with open(os.path.join(run, 'config.json')) as f:
       seed = int(json.load(f)['seed'])
@@ -106,7 +134,12 @@ def main(argv=None):
                                                                           len(index) - lo)])
       return np.concatenate(out)
 
-    ours[seed] = scored(sample(e.ddim_steps))
+    states = sample(e.ddim_steps)
+    ours[seed] = scored(states)
+    now = arrays['agents_valid'][:, None, 1:, -1]
+    coverage[seed] = {routes: coverage_by_spread(
+        states[:, :, 1:, -1, :2].astype(np.float64), red.future[:, :, 1:, -1, :2],
+        red.future_valid[:, :, 1:, -1] & now) for routes, red in reds.items()}
     # one step from pure noise: x0_hat at the noisiest level, the denoiser's estimate of the
     # conditional mean (its "mean" column)
     one_step[seed] = scored(sample(1))
@@ -137,6 +170,19 @@ def main(argv=None):
       'the whole scene, the choice joint minADE makes).\n\n')
   text += table(['predictor'] + [f'{c} m/s ({counts[c][1]} agents)' for c in classes],
                 table_rows)
+  text += ('\nWhere the coverage is lost: the same samples\' endpoint coverage (2 m) against each '
+           'kind of true draw, the (draw, agent) pairs split by how far the agent\'s true '
+           'endpoints spread (the largest distance of a draw\'s from their mean). Each cell: '
+           'coverage / share of the pairs / mean distance to the nearest sample (m).\n\n')
+  labels = list(coverage[next(iter(coverage))]['kept'])
+  cov_rows = []
+  for routes in reds:
+    cells = []
+    for c in labels:
+      vals = np.array([coverage[s][routes][c] for s in coverage])          # [seeds, 3]
+      cells.append(' / '.join(fmt(*across_seeds(vals[:, q])[:2]) for q in range(3)))
+    cov_rows.append([routes] + cells)
+  text += table(['true draws'] + [f'spread {c}' for c in labels], cov_rows)
   write(args.out, text)
   return rows
 

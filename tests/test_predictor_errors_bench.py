@@ -18,3 +18,24 @@ def test_per_agent_errors_by_hand():
   np.testing.assert_allclose(mean, [[0.5, 2.0]])
   # scene ADE over the 3 logged (agent, step)s: sample 0 (0 + 0 + 4) / 3, sample 1 (1 + 1 + 0) / 3
   np.testing.assert_allclose(joint, [[1.0, 0.0]])
+
+
+def test_coverage_by_spread_by_hand():
+  """One scene, 2 agents, 3 true draws, 1 sample. Agent 0's draws all end at (0, 0) (spread 0),
+  the sample 1 m away: covered. Agent 1's draws end at x = 0, 0 and 6, the second invalid at its
+  final step and left out: the valid ones' mean is x = 3, their spread 3 m (the >= 3 m class);
+  the sample ends at x = 5: the third draw is covered (1 m), the first is not (5 m)."""
+  from bench.predictor_errors import coverage_by_spread
+  draws = np.zeros((1, 3, 2, 2))
+  draws[0, 2, 1, 0] = 6.0
+  samples = np.zeros((1, 1, 2, 2))
+  samples[0, 0, 0, 1] = 1.0
+  samples[0, 0, 1, 0] = 5.0
+  ok = np.ones((1, 3, 2), bool)
+  ok[0, 1, 1] = False
+  out = coverage_by_spread(samples, draws, ok)
+  assert list(out) == ['all', '[0, 1) m', '[1, 3) m', '>= 3 m']
+  np.testing.assert_allclose(out['[0, 1) m'], (1.0, 3 / 5, 1.0))
+  np.testing.assert_allclose(out['>= 3 m'], (0.5, 2 / 5, 3.0))      # distances 5 and 1
+  np.testing.assert_allclose(out['all'], (4 / 5, 1.0, 9 / 5))
+  assert out['[1, 3) m'][1] == 0.0 and np.isnan(out['[1, 3) m'][0])
