@@ -54,7 +54,8 @@ def run_mixes(size: str, lever: str, seed: int, workroot: str, alphas) -> list:
   pre_step, end_step = cfg.train.pretrain_steps, cfg.train.num_steps
   if pre_step >= end_step:
     raise SystemExit(f'{lever}: not a joint lever (no joint stage to mix with)')
-  kept = {s for s in (pre_step, end_step) if os.path.isdir(os.path.join(wd, 'checkpoints', str(s)))}
+  kept = {s for s in (pre_step, end_step)
+          if os.path.isdir(os.path.join(wd, 'checkpoints', str(s)))}
   if kept != {pre_step, end_step}:
     raise SystemExit(f'{wd}: needs checkpoints at steps {pre_step} and {end_step}, has '
                      f'{sorted(kept)} of them (run the lever first: bench/predictor_quality.py)')

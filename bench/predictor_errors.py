@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
 from bench.predictor_quality import CONFIG_NAME, lever_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
-from jaxplan.eval import baselines  # noqa: E402
+from jaxplan.eval import baselines, distribution as D  # noqa: E402
 from jaxplan.train.checkpoint import load_trained  # noqa: E402
 from jaxplan.train.loop import check_workdir_config  # noqa: E402
 
@@ -57,7 +57,7 @@ def per_agent_errors(samples, future, valid):
   return mean, ade.min(1), joint
 
 
-def coverage_by_spread(samples_end, draws_end, ok, threshold: float = 2.0) -> dict:
+def coverage_by_spread(samples_end, draws_end, ok, threshold: float = D.THRESHOLD) -> dict:
   """Endpoint coverage (jaxplan.eval.distribution's: a (draw, agent) pair is covered when some
   sample's endpoint of that agent lies within `threshold` m of the draw's) split by how far the
   agent's true endpoints spread (SPREADS).

@@ -618,17 +618,16 @@ LEVERS.update({
 # The config's runs sampled otherwise, no training (`evaluate_of`): its M = 10 samples the k-means
 # centres of 5 x 10 DDIM draws (predictor.oversample; jaxplan.clustering), each its cluster's
 # mean, 10 Lloyd iterations from the first 10 draws
+SAMPLED13600 = {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema'}
 LEVERS.update({
     'joint_noise4_pre13600_ema_k5': ('the config (joint_noise4_pre13600_ema), its M samples the '
                                      'k-means centres of 5 M draws (predictor.oversample 5), '
                                      'no training',
-                                     {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema',
-                                      'predictor.oversample': 5}),
+                                     {**SAMPLED13600, 'predictor.oversample': 5}),
     'joint_noise4_pre13600_ema_k3': ('the config (joint_noise4_pre13600_ema), its M samples the '
                                      'k-means centres of 3 M draws (predictor.oversample 3), '
                                      'no training',
-                                     {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema',
-                                      'predictor.oversample': 3}),
+                                     {**SAMPLED13600, 'predictor.oversample': 3}),
 })
 # configs/synthetic.py as it was until 2026-12-25 (later): M plain DDIM draws. Every lever above
 # keeps it at size 'full'; the config as it is now is joint_noise4_pre13600_ema_k3's (the same
@@ -640,8 +639,7 @@ PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_K3)
 LEVERS.update({
     'joint_noise4_pre13600_ema_k3_eta0.5': ('joint_noise4_pre13600_ema_k3 with DDIM eta 0.5 '
                                             '(predictor.eta), no training',
-                                            {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema',
-                                             'predictor.eta': 0.5}),
+                                            {**SAMPLED13600, 'predictor.eta': 0.5}),
 })
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
@@ -785,32 +783,33 @@ JOINT_ONLY_KEYS = ('train.loss_weights', 'train.joint_samples', 'train.predictio
                    'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
 
 
-def same_pretraining(cfg, source_cfg) -> bool:
-  """Whether `cfg` pre-trains exactly as `source_cfg` does: equal once the joint-only keys
-  (JOINT_ONLY_KEYS) are set to the source's values."""
+def _same_outside(cfg, source_cfg, keys, sections=()) -> bool:
+  """Whether the two configs hash alike (run_hash) once `keys` (dotted) and whole `sections` of
+  `cfg` are set to the source's; a key the source lacks is removed."""
   c = cfg.copy_and_resolve_references()
   with c.unlocked():
-    for key in JOINT_ONLY_KEYS:
-      node, leaf = key.rsplit('.', 1)
-      c[node][leaf] = source_cfg[node][leaf]
-  return run_hash(c) == run_hash(source_cfg)
-
-
-# keys that only change how a trained model is sampled and evaluated: two runs that differ only
-# in these train the same (`evaluate_of`)
-def same_training(cfg, source_cfg) -> bool:
-  """Whether `cfg` trains exactly as `source_cfg` does: equal once the sampling keys
-  (loop.SAMPLING_KEYS) and the eval section are set to the source's."""
-  c = cfg.copy_and_resolve_references()
-  with c.unlocked():
-    for key in SAMPLING_KEYS:
+    for key in keys:
       node, leaf = key.rsplit('.', 1)
       if leaf in source_cfg[node]:
         c[node][leaf] = source_cfg[node][leaf]
       elif leaf in c[node]:
         del c[node][leaf]
-    c.eval = source_cfg.eval
+    for section in sections:
+      c[section] = source_cfg[section]
   return run_hash(c) == run_hash(source_cfg)
+
+
+def same_pretraining(cfg, source_cfg) -> bool:
+  """Whether `cfg` pre-trains exactly as `source_cfg` does: equal once the joint-only keys
+  (JOINT_ONLY_KEYS) are set to the source's values."""
+  return _same_outside(cfg, source_cfg, JOINT_ONLY_KEYS)
+
+
+def same_training(cfg, source_cfg) -> bool:
+  """Whether `cfg` trains exactly as `source_cfg` does (`evaluate_of`): equal once the keys that
+  only change how a trained model is sampled (loop.SAMPLING_KEYS) and the eval section are set
+  to the source's."""
+  return _same_outside(cfg, source_cfg, SAMPLING_KEYS, ('eval',))
 
 
 def evaluate_lever(size: str, lever: str, seed: int, workroot: str, cfg, wd: str) -> dict:
@@ -829,11 +828,13 @@ def evaluate_lever(size: str, lever: str, seed: int, workroot: str, cfg, wd: str
   val_src = pipeline.make_source(cfg, 'val', progress=False)
   pre, end = cfg.train.pretrain_steps, cfg.train.num_steps
   out = {'minutes': trained['minutes'], 'steps': trained['steps'], 'evaluate_of': source}
+  validation = None
   for name, step in (('metrics', end), ('pretrain_metrics', pre)):
     if name == 'pretrain_metrics' and pre >= end:
       continue
     model, params, _ = load_trained(cfg, src_wd, val_src, step=step)
-    out[name] = {'step': step, **make_validation(cfg, model, val_src)(params)}
+    validation = validation or make_validation(cfg, model, val_src)   # built once
+    out[name] = {'step': step, **validation(params)}
   os.makedirs(wd, exist_ok=True)
   with open(os.path.join(wd, 'lever.json'), 'w') as f:
     json.dump(out, f, indent=1)
