@@ -1,5 +1,6 @@
 """Where a trained predictor's error lives: per agent, by speed at "now", against the truth's own;
-and where its coverage is lost, by how far the truth spreads.
+where its coverage is lost, by how far the truth spreads; where its precision is lost, by speed,
+along the path and across it.
 
   python bench/predictor_errors.py --runs DIR[,DIR...] [--size full] \
       [--lever joint_relative_af_long] [--out bench/results/predictor_errors.md]
@@ -44,6 +45,15 @@ SPEEDS = ((0.0, 0.5), (0.5, 5.0), (5.0, 10.0), (10.0, np.inf))   # m/s at the cu
 SPREADS = ((0.0, 1.0), (1.0, 3.0), (3.0, np.inf))
 
 
+def _classes(edges, unit: str = ''):
+  """[(label, lo, hi)]: 'all' first, then one per (lo, hi) of `edges` ('[lo, hi)' or '>= lo',
+  with `unit` after)."""
+  out = [('all', 0.0, np.inf)]
+  for lo, hi in edges:
+    out.append((f'>= {lo:g}{unit}' if hi == np.inf else f'[{lo:g}, {hi:g}){unit}', lo, hi))
+  return out
+
+
 def per_agent_errors(samples, future, valid):
   """samples [B, M, A, T, 2], future [B, A, T, 2], valid [B, A, T] ->
   (mean, marginal, joint) per-agent ADEs, each [B, A] (agents with no valid step: 0)."""
@@ -71,9 +81,7 @@ def coverage_by_spread(samples_end, draws_end, ok, threshold: float = D.THRESHOL
   spread = np.where(ok, np.linalg.norm(draws_end - mean[:, None], axis=-1), 0.0).max(1)  # [B, N]
   near = np.linalg.norm(draws_end[:, :, None] - samples_end[:, None], axis=-1).min(2)   # [B, J, N]
   out = {}
-  for lo, hi in ((0.0, np.inf),) + SPREADS:
-    label = 'all' if (lo, hi) == (0.0, np.inf) else (f'>= {lo:g} m' if hi == np.inf
-                                                     else f'[{lo:g}, {hi:g}) m')
+  for label, lo, hi in _classes(SPREADS, ' m'):
     m = ok & ((spread >= lo) & (spread < hi))[:, None]
     n = int(m.sum())
     out[label] = ((float((near[m] < threshold).mean()), n / max(int(ok.sum()), 1),
@@ -81,15 +89,60 @@ def coverage_by_spread(samples_end, draws_end, ok, threshold: float = D.THRESHOL
   return out
 
 
+def precision_by_speed(samples_end, draws_end, ok, speed, threshold: float = D.THRESHOLD) -> dict:
+  """Endpoint precision (jaxplan.eval.distribution's: a (sample, agent) pair is precise when its
+  endpoint lies within `threshold` m of the agent's endpoint in some valid true draw) split by the
+  agent's speed at the current step (SPEEDS), and the pair's error to that nearest draw split
+  along and across the draw's final heading.
+
+  Args: samples_end [B, M, N, 2], draws_end [B, J, N, 3] (x, y, heading), ok [B, J, N] (the agent
+    valid at the draw's final step), speed [B, N] (m/s). Only agents valid in some draw count.
+    Returns {class: (precision, share of the pairs, mean distance to the nearest draw, mean
+    |along|, mean |across|, m)}, 'all' first; a class with no pair: nans.
+  """
+  diff = samples_end[:, None] - draws_end[:, :, None, :, :2]                   # [B, J, M, N, 2]
+  dist = np.where(ok[:, :, None], np.linalg.norm(diff, axis=-1), np.inf)       # [B, J, M, N]
+  nearest = dist.argmin(1)[:, None]                                            # [B, 1, M, N]
+  d = np.take_along_axis(diff, nearest[..., None], 1)[:, 0]                    # [B, M, N, 2]
+  heading = np.take_along_axis(np.broadcast_to(draws_end[:, :, None, :, 2], dist.shape),
+                               nearest, 1)[:, 0]                               # [B, M, N]
+  c, s = np.cos(heading), np.sin(heading)
+  along, across = np.abs(d[..., 0] * c + d[..., 1] * s), np.abs(d[..., 1] * c - d[..., 0] * s)
+  near = dist.min(1)                                                           # [B, M, N]
+  agent = np.broadcast_to(ok.any(1)[:, None], near.shape)
+  out = {}
+  for label, lo, hi in _classes(SPEEDS):
+    m = agent & ((speed >= lo) & (speed < hi))[:, None]
+    n = int(m.sum())
+    out[label] = ((float((near[m] < threshold).mean()), n / max(int(agent.sum()), 1),
+                   float(near[m].mean()), float(along[m].mean()), float(across[m].mean()))
+                  if n else (np.nan, 0.0, np.nan, np.nan, np.nan))
+  return out
+
+
 def by_speed(errors, agent_valid, speed) -> dict:
   """(mean, marginal, joint) per-agent ADEs [B, A] each -> {speed class: (3 means, agents)}."""
   out = {}
-  for lo, hi in ((0.0, np.inf),) + SPEEDS:
+  for label, lo, hi in _classes(SPEEDS):
     m = agent_valid & (speed >= lo) & (speed < hi)
-    label = 'all' if (lo, hi) == (0.0, np.inf) else (f'>= {lo:g}' if hi == np.inf
-                                                     else f'[{lo:g}, {hi:g})')
     out[label] = (tuple(float(e[m].mean()) for e in errors), int(m.sum()))
   return out
+
+
+def _by_class_table(per_seed: dict, title: str) -> str:
+  """{seed: {kind of draw: {class: tuple of numbers}}} -> a markdown table, a row per kind of
+  draw and a column per class (`title` formatted with it), each cell the tuple's mean ±
+  t-interval over the seeds, joined by ' / '."""
+  first = per_seed[next(iter(per_seed))]
+  labels = list(first[next(iter(first))])
+  rows = []
+  for routes in first:
+    cells = []
+    for c in labels:
+      vals = np.array([per_seed[s][routes][c] for s in per_seed])          # [seeds, values]
+      cells.append(' / '.join(fmt(*across_seeds(vals[:, q])[:2]) for q in range(vals.shape[1])))
+    rows.append([routes] + cells)
+  return table(['true draws'] + [title.format(c) for c in labels], rows)
 
 
 def main(argv=None):
@@ -102,7 +155,7 @@ def main(argv=None):
                                                 'predictor_errors.md'))
   args = ap.parse_args(argv)
   runs = args.runs.split(',')
-  ours, one_step, coverage = {}, {}, {}
+  ours, one_step, coverage, precision = {}, {}, {}, {}
   for run in runs:
     with open(os.path.join(run, 'config.json')) as f:
       seed = int(json.load(f)['seed'])
@@ -140,6 +193,9 @@ def main(argv=None):
     coverage[seed] = {routes: coverage_by_spread(
         states[:, :, 1:, -1, :2].astype(np.float64), red.future[:, :, 1:, -1, :2],
         red.future_valid[:, :, 1:, -1] & now) for routes, red in reds.items()}
+    precision[seed] = {routes: precision_by_speed(
+        states[:, :, 1:, -1, :2].astype(np.float64), red.future[:, :, 1:, -1, :3],
+        red.future_valid[:, :, 1:, -1] & now, speed) for routes, red in reds.items()}
     # one step from pure noise: x0_hat at the noisiest level, the denoiser's estimate of the
     # conditional mean (its "mean" column)
     one_step[seed] = scored(sample(1))
@@ -174,15 +230,12 @@ def main(argv=None):
            'kind of true draw, the (draw, agent) pairs split by how far the agent\'s true '
            'endpoints spread (the largest distance of a draw\'s from their mean). Each cell: '
            'coverage / share of the pairs / mean distance to the nearest sample (m).\n\n')
-  labels = list(coverage[next(iter(coverage))]['kept'])
-  cov_rows = []
-  for routes in reds:
-    cells = []
-    for c in labels:
-      vals = np.array([coverage[s][routes][c] for s in coverage])          # [seeds, 3]
-      cells.append(' / '.join(fmt(*across_seeds(vals[:, q])[:2]) for q in range(3)))
-    cov_rows.append([routes] + cells)
-  text += table(['true draws'] + [f'spread {c}' for c in labels], cov_rows)
+  text += _by_class_table(coverage, 'spread {}')
+  text += ('\nWhere the precision is lost: the same samples\' endpoint precision (2 m) against each '
+           'kind of true draw, the (sample, agent) pairs split by the agent\'s speed at the '
+           'current step. Each cell: precision / share of the pairs / mean distance to the nearest '
+           'true draw\'s endpoint / its part along / across that draw\'s final heading (m).\n\n')
+  text += _by_class_table(precision, '{} m/s')
   write(args.out, text)
   return rows
 

@@ -641,6 +641,20 @@ LEVERS.update({
                                             '(predictor.eta), no training',
                                             {**SAMPLED13600, 'predictor.eta': 0.5}),
 })
+# Where the config's precision is lost (bench/results/predictor_errors.md): the samples' error
+# is along the path (2.3-2.7 m against 0.8 m across it at the 5 s endpoint, nearly fixed agents,
+# (r)), and slow agents (0.5-5 m/s: starting, stopping, yielding) are precise at 0.35-0.41 (r)
+# against 0.93-0.95 for standing ones. Where a vehicle yields is where two lanes cross or merge:
+# the CONFLICT edges (joint_conflict, on the 2026-12-22 config, seed 0: minADE level after
+# pre-training, energy score better by 0.06-0.13 m) on the config as it is, in the same steps
+LEVERS.update({
+    'joint_noise4_pre13600_ema_k3_conflict': ('the config (joint_noise4_pre13600_ema_k3) with '
+                                              'CONFLICT edges in the lane graph '
+                                              '(data.conflict_distance 3 m, '
+                                              'predictor.lane_edge_types 6), in the same steps',
+                                              {**STEPS13600, 'data.conflict_distance': 3.0,
+                                               'predictor.lane_edge_types': 6}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider

@@ -39,3 +39,27 @@ def test_coverage_by_spread_by_hand():
   np.testing.assert_allclose(out['>= 3 m'], (0.5, 2 / 5, 3.0))      # distances 5 and 1
   np.testing.assert_allclose(out['all'], (4 / 5, 1.0, 9 / 5))
   assert out['[1, 3) m'][1] == 0.0 and np.isnan(out['[1, 3) m'][0])
+
+
+def test_precision_by_speed_by_hand():
+  """One scene, 2 agents, 2 true draws, 2 samples. Agent 0 (standing, 0.2 m/s) ends at (0, 0)
+  in both draws, heading +x; its samples end at (1, 0) (1 m along: precise) and (0, 3) (3 m
+  across: not). Agent 1 (12 m/s) ends at (10, 0) heading +y (pi / 2) in draw 0, and in draw 1
+  far away, invalid at its final step (left out); its samples end at (10, 4) (4 m along) and
+  (11, 0) (1 m across: precise)."""
+  from bench.predictor_errors import precision_by_speed
+  draws = np.zeros((1, 2, 2, 3))
+  draws[0, :, 1] = (10.0, 0.0, np.pi / 2)
+  draws[0, 1, 1, :2] = (11.0, 0.0)           # would be nearest to sample 1 were it valid
+  ok = np.array([[[True, True], [True, False]]])
+  samples = np.zeros((1, 2, 2, 2))
+  samples[0, 0, 0] = (1.0, 0.0)
+  samples[0, 1, 0] = (0.0, 3.0)
+  samples[0, 0, 1] = (10.0, 4.0)
+  samples[0, 1, 1] = (11.0, 0.0)
+  out = precision_by_speed(samples, draws, ok, np.array([[0.2, 12.0]]))
+  assert list(out) == ['all', '[0, 0.5)', '[0.5, 5)', '[5, 10)', '>= 10']
+  np.testing.assert_allclose(out['[0, 0.5)'], (0.5, 0.5, 2.0, 0.5, 1.5), atol=1e-12)
+  np.testing.assert_allclose(out['>= 10'], (0.5, 0.5, 2.5, 2.0, 0.5), atol=1e-12)
+  np.testing.assert_allclose(out['all'], (0.5, 1.0, 2.25, 1.25, 1.0), atol=1e-12)
+  assert out['[0.5, 5)'][1] == 0.0 and np.isnan(out['[0.5, 5)'][0])
