@@ -616,8 +616,8 @@ LEVERS.update({
                                            'train.joint_predictor_lr_scale': 0.3}),
 })
 # The config's runs sampled otherwise, no training (`evaluate_of`): its M = 10 samples the k-means
-# centres of 5 x 10 DDIM draws (predictor.oversample; jaxplan.clustering), each its cluster's
-# mean, 10 Lloyd iterations from the first 10 draws
+# centres of k x 10 DDIM draws (predictor.oversample k = 5 or 3; jaxplan.clustering), each its
+# cluster's mean, 10 Lloyd iterations from the first 10 draws
 SAMPLED13600 = {**STEPS13600, 'evaluate_of': 'joint_noise4_pre13600_ema'}
 LEVERS.update({
     'joint_noise4_pre13600_ema_k5': ('the config (joint_noise4_pre13600_ema), its M samples the '
@@ -641,10 +641,10 @@ LEVERS.update({
                                             '(predictor.eta), no training',
                                             {**SAMPLED13600, 'predictor.eta': 0.5}),
 })
-# Where the config's precision is lost (bench/results/predictor_errors.md): the samples' error
-# is along the path (2.3-2.7 m against 0.8 m across it at the 5 s endpoint, nearly fixed agents,
-# (r)), and slow agents (0.5-5 m/s: starting, stopping, yielding) are precise at 0.35-0.41 (r)
-# against 0.93-0.95 for standing ones. Where a vehicle yields is where two lanes cross or merge:
+# Where the config's precision is lost (bench/results/predictor_errors.md, 3 seeds): the samples'
+# error is along the path (2.57 m against 0.93 m across it at the 5 s endpoint, (r)), and slow
+# agents (0.5-5 m/s: starting, stopping, yielding) are precise at 0.39 (r) against 0.95 for
+# standing ones. Where a vehicle yields is where two lanes cross or merge:
 # the CONFLICT edges (joint_conflict, on the 2026-12-22 config, seed 0: minADE level after
 # pre-training, energy score better by 0.06-0.13 m) on the config as it is, in the same steps
 LEVERS.update({

@@ -7,7 +7,8 @@ future per region of the predictive distribution and averages the noise out of i
 idea as the sample clustering of MotionDiffuser (Jiang et al. 2023), here with Lloyd's k-means
 started from a plain draw of M (the first M of the N), so that the centres start where M
 samples would be and move towards the modes. Measured on configs/synthetic.py:
-bench/results/sampler_sweep.md.
+bench/results/predictor_quality.md (its section "M samples from 3 M draws") and
+bench/results/sampler_sweep.md (eta and temperature on it).
 """
 import jax
 import jax.numpy as jnp
