@@ -655,6 +655,20 @@ LEVERS.update({
                                               {**STEPS13600, 'data.conflict_distance': 3.0,
                                                'predictor.lane_edge_types': 6}),
 })
+# The truth simulates every vehicle of the scene; the model sees the EV's 10 nearest. On the 40
+# held-out scenes' windows (scratch count, 892 scored vehicles) 11 % of the scored vehicles
+# follow a leader (the nearest vehicle 0-40 m ahead within 2.5 m of their heading line) that is
+# not among them, and 37 % come within 8 m of an unseen vehicle in the next 5 s. Observing 16
+# (data.num_agents), scored on the same 10 nearest (eval.scored_agents), in the same steps
+LEVERS.update({
+    'joint_noise4_pre13600_ema_k3_agents16': ('the config (joint_noise4_pre13600_ema_k3) '
+                                              'observing the EV\'s 16 nearest agents '
+                                              '(data.num_agents), scored on the 10 nearest as '
+                                              'every other lever (eval.scored_agents), in the '
+                                              'same steps',
+                                              {**STEPS13600, 'data.num_agents': 16,
+                                               'eval.scored_agents': 10}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider
@@ -726,7 +740,7 @@ ADDED_KEYS = tuple(f'predictor.{k}' for k in (
     'mean_head_weight', 'cond_dropout', 'guidance', 'sampler_step_share', 'oversample',
     'reduce', 'reduce_iters')) + (
         'train.joint_batch_size', 'train.joint_learning_rate', 'train.joint_warmup_steps',
-        'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
+        'train.planner_grad_scale', 'train.joint_predictor_lr_scale', 'eval.scored_agents')
 
 
 def run_hash(cfg) -> str:
@@ -794,7 +808,7 @@ JOINT_ONLY_KEYS = ('train.loss_weights', 'train.joint_samples', 'train.predictio
                    'train.include_agents', 'train.planner_grad_to_agents',
                    'train.planner_grad_to_ev', 'train.learn_weights', 'train.joint_batch_size',
                    'train.joint_learning_rate', 'train.joint_warmup_steps',
-                   'train.planner_grad_scale', 'train.joint_predictor_lr_scale')
+                   'train.planner_grad_scale', 'train.joint_predictor_lr_scale', 'eval.scored_agents')
 
 
 def _same_outside(cfg, source_cfg, keys, sections=()) -> bool:

@@ -304,6 +304,10 @@ def get_eval_config() -> ml_collections.ConfigDict:
   e.num_samples = 10          # M
   e.ddim_steps = 3           # as predictor.ddim_steps (the paper: 20)
   e.max_batches = -1          # -1: the whole split
+  # n > 0: every metric scores only the EV and its n nearest surrounding agents (those the data
+  # orders first), while the model and the planner see all data.num_agents of them: a run that
+  # observes more agents is scored on the same agents as one that observes fewer. 0: all
+  e.scored_agents = 0
   # Synthetic data only: the predicted distribution against J true draws of the future
   # (jaxplan/eval/distribution.py, jaxplan/data/redraws.py) for the first window of the first
   # true_draw_scenes val scenes (<= 0: every scene); true_draws = 0 turns it off

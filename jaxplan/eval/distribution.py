@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from jaxplan.eval.metrics import sample_diversity
+from jaxplan.eval.metrics import sample_diversity, scored
 
 THRESHOLD = 2.0   # m, endpoint distance that counts as "the same mode"
 # metric-name prefix per kind of true draw (jaxplan.data.redraws.ROUTES)
@@ -128,9 +128,10 @@ def sample_metrics(states, batch, draws, draws_valid, threshold: float = THRESHO
 
 
 @functools.lru_cache(maxsize=16)
-def make_evaluate_fn(model, num_samples: int, ddim_steps: int):
+def make_evaluate_fn(model, num_samples: int, ddim_steps: int, scored_agents: int = 0):
   """(params, batch, key, draws, draws_valid) -> `evaluate_batch`'s metrics, cached per (model,
-  M, steps): the samples are `ours`' (the sampler program every method shares,
+  M, steps, scored_agents; > 0: only the nearest scored_agents agents scored, `metrics.scored`):
+  the samples are `ours`' (the sampler program every method shares,
   `baselines.sample_futures`: the same samples for the same key as open loop and validation),
   without planning them; the metrics are jitted apart."""
   from jaxplan.eval.baselines import sample_futures
@@ -138,7 +139,7 @@ def make_evaluate_fn(model, num_samples: int, ddim_steps: int):
 
   def evaluate(params, batch, key, draws, draws_valid):
     states = sample_futures(model, params, batch, key, num_samples, ddim_steps)[1]
-    return metrics(states, batch, draws, draws_valid)
+    return metrics(states, scored(batch, scored_agents), draws, draws_valid)
   return evaluate
 
 

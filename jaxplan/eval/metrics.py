@@ -205,3 +205,17 @@ def sample_diversity(samples_xy, final_valid):
   m = samples_xy.shape[1]
   spread = d.sum((1, 2)) / max(m * (m - 1), 1)                         # [B, N]
   return jnp.where(final_valid, spread, 0.0).max(-1)
+
+
+def scored(batch, scored_agents: int):
+  """`batch` [B, A, ...] as the metrics read it: the EV and its `scored_agents` nearest
+  surrounding agents (rows 1..scored_agents; the data orders them by distance now), the rest
+  masked out (`agents_valid`, `future_valid` False). 0 keeps every agent. The model and the
+  planner still see every agent: a run that observes more agents (data.num_agents) is scored
+  on the same ones as a run that observes fewer (eval.scored_agents)."""
+  a = batch.agents_valid.shape[1]
+  if scored_agents <= 0 or scored_agents + 1 >= a:
+    return batch
+  keep = jnp.arange(a) <= scored_agents                                # [A]
+  return batch.replace(agents_valid=batch.agents_valid & keep[None, :, None],
+                       future_valid=batch.future_valid & keep[None, :, None])

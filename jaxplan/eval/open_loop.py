@@ -97,17 +97,19 @@ def _jitted_metrics(dt: float, max_accel: float):
 
 @functools.lru_cache(maxsize=64)
 def make_evaluate_fn(model: PlanningModel, num_samples: int, ddim_steps: int,
-                     method: str = 'ours'):
+                     method: str = 'ours', scored_agents: int = 0):
   """(params, batch, key) -> `evaluate_batch`'s metrics: the method's shared compiled program
-  (`baselines.jitted_method`), then the jitted metrics; cached per (model, M, steps, method), so
-  repeated evaluations in one process (seeds, splits, real data) compile once."""
+  (`baselines.jitted_method`), then the jitted metrics; cached per (model, M, steps, method,
+  scored_agents), so repeated evaluations in one process (seeds, splits, real data) compile
+  once. scored_agents > 0: the metrics score only the EV and its nearest scored_agents agents
+  (`metrics.scored`; eval.scored_agents); the method still sees every agent."""
   if method not in baselines.METHODS:
     raise ValueError(f'unknown method {method!r}; known: {sorted(baselines.METHODS)}')
   run = baselines.jitted_method(model, baselines.METHODS[method], num_samples, ddim_steps)
   metrics = _jitted_metrics(model.planner.dt, model.planner.max_accel)
 
   def evaluate(params, batch, key):
-    return metrics(run(params, batch, key), batch)
+    return metrics(run(params, batch, key), M.scored(batch, scored_agents))
   return evaluate
 
 

@@ -77,7 +77,7 @@ def true_distribution(config, model, params, src, key, progress: bool = False,
     return None
   from jaxplan.data import redraws as redraws_lib
   red = redraws_lib.val_redraws(config, src, routes, progress)
-  fn = dist_lib.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
+  fn = dist_lib.make_evaluate_fn(model, e.num_samples, e.ddim_steps, e.get('scored_agents', 0))
   rows = dist_lib.run_split(fn, params, src, red, jax.random.fold_in(key, 1), e.batch_size,
                             progress)
   ci = ol.confidence(rows)
@@ -181,7 +181,8 @@ def evaluate(config, workdir: str, ablations=None, closed_loop: bool = True, out
   per_sample = {}
   for name in (ablations if open_loop else ()):
     m_model, method, m = resolve(config, model, name)
-    fn = ol.make_evaluate_fn(m_model, m, config.eval.ddim_steps, method)
+    fn = ol.make_evaluate_fn(m_model, m, config.eval.ddim_steps, method,
+                             config.eval.get('scored_agents', 0))
     t0 = time.perf_counter()
     rows = ol.run_split(fn, params, src, config.eval.batch_size, key, config.eval.max_batches,
                         progress=progress, desc=f'open loop {name}')

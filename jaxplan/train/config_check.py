@@ -112,6 +112,9 @@ def check_config(config, num_devices: int = None):
         '(evaluate.py --input)', cl.get('input'))
   _need(cl.get('gifs', 0) >= 0, 'eval.closed_loop.gifs', 'must be >= 0', cl.get('gifs'))
   _need(e.num_samples >= 1, 'eval.num_samples', 'must be >= 1', e.num_samples)
+  _need(0 <= e.get('scored_agents', 0) <= config.data.num_agents, 'eval.scored_agents',
+        f'must be in [0, data.num_agents = {config.data.num_agents}] (0: every agent)',
+        e.get('scored_agents', 0))
   _need(e.ddim_steps >= 1, 'eval.ddim_steps', 'must be >= 1', e.ddim_steps)
   share = config.predictor.get('sampler_step_share', 0.0)
   _need(not share > 0 or e.ddim_steps == config.predictor.ddim_steps, 'eval.ddim_steps',

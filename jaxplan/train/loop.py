@@ -59,7 +59,8 @@ def true_draws(config, model, source, progress: bool = False) -> list:
   if config.input.source != 'synthetic' or e.true_draws <= 0:
     return []
   from jaxplan.data import redraws
-  fn = distribution.make_evaluate_fn(model, e.num_samples, e.ddim_steps)
+  fn = distribution.make_evaluate_fn(model, e.num_samples, e.ddim_steps,
+                                     e.get('scored_agents', 0))
   out = []
   for routes in e.get('true_draw_routes', ('kept',)):
     red = redraws.val_redraws(config, source, routes, progress)
@@ -72,7 +73,8 @@ def make_validation(config, model, source, progress: bool = False):
   (`ours` planning against M samples), key and true draws, so that a kept checkpoint validated
   again (e.g. sampled otherwise: SAMPLING_KEYS) is scored on the same terms."""
   eval_fn = open_loop.make_evaluate_fn(model, config.eval.num_samples, config.eval.ddim_steps,
-                                       baselines.primary_method(model))
+                                       baselines.primary_method(model),
+                                       config.eval.get('scored_agents', 0))
   key = jax.random.key(config.seed + 1)
   truth = true_draws(config, model, source, progress)
   return lambda params: validate(eval_fn, params, source, config, key, truth)
@@ -102,7 +104,7 @@ LEGACY_DEFAULTS = {'predictor.anchor': 'none', 'predictor.loss_space': 'actions'
                    'train.joint_warmup_steps': 0, 'train.planner_grad_scale': 1.0,
                    'train.joint_predictor_lr_scale': 1.0, 'predictor.sampler_step_share': 0.0,
                    'predictor.oversample': 1, 'predictor.reduce': 'mean',
-                   'predictor.reduce_iters': 10}
+                   'predictor.reduce_iters': 10, 'eval.scored_agents': 0}
 
 
 def _flat(d, prefix=''):

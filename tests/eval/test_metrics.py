@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -178,3 +179,34 @@ def test_braking_plan_and_avoidable_drove_into_on_hand_solved_cases():
     out[centre] = (into, avoid)
   assert out[6.0] == (True, False)             # 2 m gap < 10 m braking distance: unavoidable
   assert out[40.0] == (True, True)             # braking stops 26 m short of it: avoidable
+
+
+def test_scored_leaves_the_far_agents_out_of_every_metric(tiny):
+  """A run observing more agents is scored on the nearest ones only (eval.scored_agents): agent
+  3, 10 m off in every sample and in the plan's way, counts with every agent scored and not
+  with the nearest 2."""
+  from jaxplan.eval import baselines, open_loop
+  b = jax.tree.map(lambda x: x[:1], tiny['batch'])
+  a, t = b.future.shape[1], b.future.shape[2]
+  assert a >= 4, 'the tiny config observes too few agents for this case'
+  xs = jnp.arange(t, dtype=jnp.float32)
+  fut = jnp.zeros_like(b.future).at[0, :, :, 1].set(jnp.arange(a, dtype=jnp.float32)[:, None] * 20.0)
+  fut = fut.at[0, 3, :, 0].set(xs).at[0, 3, :, 1].set(0.0)       # agent 3 on the plan's path
+  b = b.replace(future=fut, future_valid=jnp.zeros_like(b.future_valid).at[0, :4].set(True),
+                agents_valid=jnp.zeros_like(b.agents_valid).at[0, :4].set(True),
+                agents_size=jnp.full_like(b.agents_size, 2.0))
+  pred = jnp.broadcast_to(fut, (1, 2) + fut.shape[1:])
+  pred = pred.at[:, :, 1:3, :, 0].add(1.0).at[:, :, 3, :, 1].add(10.0)   # 1 m, 1 m, 10 m off
+  plan = jnp.zeros((1, t, 3)).at[0, :, 0].set(xs)
+  out = baselines.Outcome(plan=plan, predictions=pred, converged=jnp.ones(1))
+  dt, amax = tiny['model'].planner.dt, tiny['model'].planner.max_accel
+  every = open_loop.outcome_metrics(out, b, dt, amax)
+  near = open_loop.outcome_metrics(out, M.scored(b, 2), dt, amax)
+  np.testing.assert_allclose(float(every['min_ade'][0]), 4.0, rtol=1e-6)   # (1 + 1 + 10) / 3
+  np.testing.assert_allclose(float(near['min_ade'][0]), 1.0, rtol=1e-6)
+  assert bool(every['collision'][0]) and not bool(near['collision'][0])
+  # 0 and every agent keep the batch as it is; the model's inputs are never touched
+  assert M.scored(b, 0) is b and M.scored(b, a - 1) is b
+  s = M.scored(b, 2)
+  assert not bool(s.future_valid[0, 3:].any()) and bool(s.future_valid[0, :3].all())
+  assert s.agents is b.agents and s.future is b.future

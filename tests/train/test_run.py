@@ -227,7 +227,9 @@ def test_config_errors_name_the_key(tiny):
                           ('train.planner_grad_scale', 1.5, 'train.planner_grad_scale'),
                           ('train.joint_predictor_lr_scale', -0.1,
                            'train.joint_predictor_lr_scale'),
-                          ('predictor.sampler_step_share', 1.5, 'sampler_step_share')):
+                          ('predictor.sampler_step_share', 1.5, 'sampler_step_share'),
+                          ('eval.scored_agents', 11, 'eval.scored_agents.*data.num_agents = 10'),
+                          ('eval.scored_agents', -1, 'eval.scored_agents')):
     c = default.get_config()
     node, leaf = c, key.split('.')
     for k in leaf[:-1]:
