@@ -167,6 +167,13 @@ def main(argv=None):
     reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}
     index = reds['kept'].index
     arrays = pipeline.stack([src[int(i)] for i in index])
+    # a run observing more agents is scored on the nearest ones (eval.scored_agents), as its
+    # validation is: the agents after them count as absent here (the model still sees them)
+    n = e.get('scored_agents', 0)
+    if n > 0:
+      for k in ('agents_valid', 'future_valid'):
+        arrays[k] = arrays[k].copy()
+        arrays[k][:, n + 1:] = False
     future = arrays['future'][:, 1:, :, :2]
     valid = (arrays['future_valid'] & arrays['agents_valid'][:, :, -1:])[:, 1:]
     agent_valid = valid.any(-1)

@@ -655,11 +655,16 @@ LEVERS.update({
                                               {**STEPS13600, 'data.conflict_distance': 3.0,
                                                'predictor.lane_edge_types': 6}),
 })
-# The truth simulates every vehicle of the scene; the model sees the EV's 10 nearest. On the 40
-# held-out scenes' windows (scratch count, 892 scored vehicles) 11 % of the scored vehicles
-# follow a leader (the nearest vehicle 0-40 m ahead within 2.5 m of their heading line) that is
-# not among them, and 37 % come within 8 m of an unseen vehicle in the next 5 s. Observing 16
-# (data.num_agents), scored on the same 10 nearest (eval.scored_agents), in the same steps
+# The truth simulates every agent of the scene; the model sees the EV's 10 nearest, and a scene
+# holds 5.1 more on average. Taking those out of the true draws moves the observed agents'
+# conditional mean by 0.31 m per agent (bench/results/observability.md, 2026-12-22), which
+# was judged "not the lever" against a fit then at 1.6 m per agent. The config's one-shot
+# conditional mean is now at 1.21 m against the truth's 0.36-0.79 m (denoiser_fit.md), so it
+# may be half of what is left. A scratch count on the held-out windows agrees: 11 % of the 892
+# scored vehicles follow a leader (the nearest vehicle 0-40 m ahead within 2.5 m of their
+# heading line) the model does not see, and 37 % come within 8 m of an unseen vehicle in the
+# next 5 s. Observing 16 (data.num_agents), scored on the same 10 nearest (eval.scored_agents,
+# so that every number compares with the other levers'), in the same steps
 LEVERS.update({
     'joint_noise4_pre13600_ema_k3_agents16': ('the config (joint_noise4_pre13600_ema_k3) '
                                               'observing the EV\'s 16 nearest agents '
@@ -921,9 +926,20 @@ DRAW_LABEL = {'kept': 'kept routes', 'redrawn': 'routes redrawn',
               'drivers': 'routes and drivers redrawn'}
 
 
+def reference_config(cfg):
+  """The config the references are computed on: `cfg`, or where it scores only the nearest
+  eval.scored_agents agents, its data of just those (CTRV and the true draws are per agent,
+  the same whatever else the data holds)."""
+  n = cfg.eval.get('scored_agents', 0)
+  if n > 0:
+    cfg = cfg.copy_and_resolve_references()
+    cfg.data.num_agents, cfg.eval.scored_agents = n, 0
+  return cfg
+
+
 def references(size: str):
   """name -> {metric: value} for CTRV and the true-draw floors on the size's held-out split."""
-  cfg = base_config(size)
+  cfg = reference_config(base_config(size))
   e = cfg.eval
   src = pipeline.make_source(cfg, 'val')
   reds = {routes: redraws_lib.val_redraws(cfg, src, routes) for routes in redraws_lib.ROUTES}

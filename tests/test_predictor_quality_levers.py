@@ -149,6 +149,27 @@ def test_keys_added_since_runs_were_saved_leave_their_hash_alone():
   assert pq.run_hash(cfg) != before
 
 
+def test_a_lever_observing_more_agents_is_scored_and_referenced_on_the_same_ones():
+  """joint_noise4_pre13600_ema_k3_agents16 observes 16 agents and is scored on the 10 the config
+  observes; its references (CTRV, the true-draw floors) are those of the config's 10 agents;
+  eval.scored_agents at 0 (every lever before it) leaves a hash alone."""
+  import bench.predictor_quality as pq
+  base = lever_config('full', 'joint_noise4_pre13600_ema_k3', 0)
+  cfg = lever_config('full', 'joint_noise4_pre13600_ema_k3_agents16', 0)
+  assert (cfg.data.num_agents, cfg.eval.scored_agents) == (16, base.data.num_agents)
+  ref = pq.reference_config(cfg)
+  assert (ref.data.num_agents, ref.eval.scored_agents) == (base.data.num_agents, 0)
+  assert cfg.data.num_agents == 16                           # the lever's own config untouched
+  assert pq.reference_config(base) is base
+  before = pq.run_hash(base)
+  with base.unlocked():
+    del base.eval['scored_agents']                         # as the runs before it were saved
+  assert pq.run_hash(base) == before
+  with base.unlocked():
+    base.eval.scored_agents = 10
+  assert pq.run_hash(base) != before
+
+
 def test_where_a_run_keeps_checkpoints_leaves_its_hash_alone():
   """Joint levers now also keep the end of their pre-training (checkpoint_every); a resume is
   exact, so the saved runs (which kept only the end) are found again."""
