@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from bench.common import across_seeds, fmt, header, table, write  # noqa: E402
 from bench.predictor_quality import CONFIG_NAME, lever_config  # noqa: E402
 from jaxplan.data import pipeline, redraws as redraws_lib  # noqa: E402
-from jaxplan.eval import baselines, distribution as D  # noqa: E402
+from jaxplan.eval import baselines, distribution as D, metrics as M  # noqa: E402
 from jaxplan.train.checkpoint import load_trained  # noqa: E402
 from jaxplan.train.loop import check_workdir_config  # noqa: E402
 
@@ -169,11 +169,9 @@ def main(argv=None):
     arrays = pipeline.stack([src[int(i)] for i in index])
     # a run observing more agents is scored on the nearest ones (eval.scored_agents), as its
     # validation is: the agents after them count as absent here (the model still sees them)
-    n = e.get('scored_agents', 0)
-    if n > 0:
-      for k in ('agents_valid', 'future_valid'):
-        arrays[k] = arrays[k].copy()
-        arrays[k][:, n + 1:] = False
+    kept = M.scored(pipeline.to_batch(arrays), e.get('scored_agents', 0))
+    arrays = {**arrays, 'agents_valid': np.asarray(kept.agents_valid),
+              'future_valid': np.asarray(kept.future_valid)}
     future = arrays['future'][:, 1:, :, :2]
     valid = (arrays['future_valid'] & arrays['agents_valid'][:, :, -1:])[:, 1:]
     agent_valid = valid.any(-1)
