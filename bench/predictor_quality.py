@@ -674,6 +674,11 @@ LEVERS.update({
                                               {**STEPS13600, 'data.num_agents': 16,
                                                'eval.scored_agents': 10}),
 })
+# configs/synthetic.py as it was until 2026-12-25 (night): the EV's 10 nearest agents observed
+# and scored. Every lever above keeps it at size 'full' (joint_noise4_pre13600_ema_k3_agents16's
+# own values win); the config as it is now is that lever's
+SYNTHETIC_UNTIL_AGENTS16 = {'data.num_agents': 10, 'eval.scored_agents': 0}
+PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_AGENTS16)
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider

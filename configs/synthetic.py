@@ -1,6 +1,7 @@
 """The CPU results run behind bench/results/synthetic.md (bench/synthetic.py trains it for 3
 seeds; 21-23 minutes per seed alone on the 2-core machine of 2026-12-24 (night) at its usual
-rate, 29-38 when it ran at about 0.6-0.7x of it; about twice that on the slower 2-core machine
+rate observing 10 agents, about 25 (up to 30) observing 16 since 2026-12-25 (night), 29-38 with 10
+when it ran at about 0.6-0.7x of it; about twice that on the slower 2-core machine
 its earlier steps were sized on; after generating its 2000-scene pool once, about 8 min, cached
 under input.cache_dir):
 
@@ -126,6 +127,17 @@ def get_config(size: str = 'full'):
   # 1300 steps' predictor (one run) minADE -0.07 m but coverage (r) -0.04
   c.predictor.oversample = 3
   c.predictor.noise_draws = 4
+  # Since 2026-12-25 (night): the model and the planner observe the EV's 16 nearest agents
+  # (data.num_agents), and every metric scores the 10 nearest, as the paper and every earlier
+  # run (eval.scored_agents; the closed loop tests the EV against every logged agent either way).
+  # 11 % of the scored vehicles follow a leader that 10 agents leave out, 37 % come within 8 m of
+  # one (bench/results/predictor_quality.md, "The EV's 16 nearest agents observed"). On 3 seeds,
+  # in the same steps: minADE / minFDE 0.915 / 2.25 m (0.35x / 0.31x CTRV) against 0.997 / 2.44,
+  # better in every seed; precision (r) +0.02, coverage level; the plan's collision rate 5.0 %
+  # against 7 %. A pre-training step takes 1.09-1.29x and a joint step 1.03-1.68x as long (timed
+  # interleaved, idle): about 25 min a seed at the rate the steps were sized on (22), 30 at most
+  c.data.num_agents = 16
+  c.eval.scored_agents = 10
   c.train.num_steps = 15600
   c.train.pretrain_steps = 13600
   c.train.learning_rate = 1e-3

@@ -27,8 +27,10 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   SYNTHETIC_UNTIL_PRE13600); then that with 13600 + 2000, which is joint_noise4_pre13600's
   config (every lever until 2026-12-25 keeps it, SYNTHETIC_UNTIL_EMA); then that validated with
   a moving average of the weights, which is joint_noise4_pre13600_ema's config (every lever
-  until 2026-12-25, later, keeps it: SYNTHETIC_UNTIL_K3); the config as it is now: that sampled
-  as the k-means centres of 3 M draws, which is joint_noise4_pre13600_ema_k3's config."""
+  until 2026-12-25, later, keeps it: SYNTHETIC_UNTIL_K3); then that sampled as the k-means
+  centres of 3 M draws, which is joint_noise4_pre13600_ema_k3's config (every lever until
+  2026-12-25, night, keeps it: SYNTHETIC_UNTIL_AGENTS16); the config as it is now: that
+  observing 16 agents, scored on 10, which is joint_noise4_pre13600_ema_k3_agents16's config."""
   import bench.predictor_quality as pq
   now = lever_config('full', 'joint', 0)
   assert (now.predictor.encoder, now.predictor.residual_frame, now.batch_size,
@@ -74,9 +76,18 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   assert (current.predictor.noise_draws, current.train.pretrain_steps, current.train.num_steps,
           current.train.joint_learning_rate, current.train.joint_warmup_steps,
           current.train.planner_grad_scale, current.train.ema_decay,
-          current.predictor.oversample) == (4, 13600, 15600, 3e-4, 100, 0.1, 0.999, 3)
-  assert lever_config('full', 'joint_noise4_pre13600_ema_k3', 0).to_dict() == current.to_dict()
+          current.predictor.oversample, current.data.num_agents,
+          current.eval.scored_agents) == (4, 13600, 15600, 3e-4, 100, 0.1, 0.999, 3, 16, 10)
+  assert lever_config('full', 'joint_noise4_pre13600_ema_k3_agents16', 0).to_dict() == \
+      current.to_dict()
   monkeypatch.undo()
+  assert lever_config('full', 'joint_noise4_pre13600_ema_k3_agents16', 0).to_dict() == \
+      current.to_dict()                                    # its own values win over the pin
+  k3 = lever_config('full', 'joint_noise4_pre13600_ema_k3', 0)   # the config until 2026-12-25, night
+  assert (k3.data.num_agents, k3.eval.scored_agents) == (10, 0)
+  with k3.unlocked():
+    k3.data.num_agents, k3.eval.scored_agents = 16, 10
+  assert k3.to_dict() == current.to_dict()   # the two differ in the agents alone
   ema = lever_config('full', 'joint_noise4_pre13600_ema', 0)   # the config until 2026-12-25, later
   assert ema.predictor.oversample == 1
   with pre.unlocked():
@@ -84,7 +95,8 @@ def test_the_old_synthetic_config_is_a_lever(monkeypatch):
   assert pre.to_dict() == ema.to_dict()   # the two differ in the moving average alone
   with ema.unlocked():
     ema.predictor.oversample = 3
-  assert ema.to_dict() == current.to_dict()   # and these two in the sampler alone
+    ema.data.num_agents, ema.eval.scored_agents = 16, 10
+  assert ema.to_dict() == current.to_dict()   # and these two in the sampler and the agents alone
 
 
 def test_the_old_default_joint_stage_is_pinned_at_size_default(monkeypatch):
