@@ -679,6 +679,16 @@ LEVERS.update({
 # own values win); the config as it is now is that lever's
 SYNTHETIC_UNTIL_AGENTS16 = {'data.num_agents': 10, 'eval.scored_agents': 0}
 PINNED = pin_defined(PINNED, SYNTHETIC_UNTIL_AGENTS16)
+# The config's minutes at 16 agents: a pre-training step 1.09-1.29x (median about 1.15) and a
+# joint step about 1.27x as long as at 10 (timed interleaved, idle: about 100 / 115 ms at 10,
+# 115 / 146 ms at 16), so 11400 + 2000 steps at 16 cost what 13600 + 2000 cost at 10 (about
+# 1600 s of steps either way)
+LEVERS.update({
+    'agents16_pre11400': ('the config (16 agents observed, 10 scored) in the minutes of the 10-agent '
+                          'config: 11400 + 2000 steps', {'joint': True,
+                                                         'train.pretrain_steps': 11400,
+                                                         'train.num_steps': 13400}),
+})
 # against the draws that keep the hidden junction choices (true_*), then against those that draw
 # them again (true_redrawn_*: closer to the future given the observable past; jaxplan.data.redraws)
 # and against those that also draw the drivers' hidden parameters again (true_drivers_*: (d), wider

@@ -135,7 +135,10 @@ def get_config(size: str = 'full'):
   # in the same steps: minADE / minFDE 0.915 / 2.25 m (0.35x / 0.31x CTRV) against 0.997 / 2.44,
   # better in every seed; precision (r) +0.02, coverage level; the plan's collision rate 5.0 %
   # against 7 %. A pre-training step takes 1.09-1.29x and a joint step 1.03-1.68x as long (timed
-  # interleaved, idle): about 25 min a seed at the rate the steps were sized on (22), 30 at most
+  # interleaved, idle): about 25 min a seed at the rate the steps were sized on (22), 30 at most.
+  # Cut to the 10-agent config's minutes (11400 + 2000 steps, lever agents16_pre11400) it is
+  # level with 10 agents (seed 0: 1.014 vs 1.030 m); with the minutes it uses them better than
+  # more steps do (10 agents at 17000 + 2000 ended level with 13600 + 2000)
   c.data.num_agents = 16
   c.eval.scored_agents = 10
   c.train.num_steps = 15600
